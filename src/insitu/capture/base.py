@@ -35,7 +35,11 @@ class CaptureOptions:
     """Resize the colour image by this factor (intrinsics follow). Depth keeps its own
     resolution: it is never interpolated, so no "flying pixels" are invented at edges."""
     intrinsics: tuple[float, float, float, float] | None = None
-    """Explicit (fx, fy, cx, cy) for formats whose files lack intrinsics (TUM)."""
+    """Explicit depth-camera (fx, fy, cx, cy), for formats whose files lack intrinsics (TUM)."""
+    color_intrinsics: tuple[float, float, float, float] | None = None
+    """Explicit colour-camera (fx, fy, cx, cy) at the colour image's stored resolution, for
+    captures whose colour is not registered to depth (7-Scenes' Kinect: about 525, 525, 314,
+    238 while its depth K is 585, 585, 320, 240)."""
 
     def __post_init__(self) -> None:
         if self.stride < 1:

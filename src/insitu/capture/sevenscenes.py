@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from insitu.capture.base import CaptureReader, check_pose
-from insitu.capture.conventions import scale_intrinsics
+from insitu.capture.conventions import intrinsics_matrix, scale_intrinsics
 from insitu.capture.frame import Frame
 from insitu.capture.imageio import read_color, read_depth_u16, read_matrix
 from insitu.errors import CaptureError
@@ -61,8 +61,10 @@ class SevenScenesReader(CaptureReader):
         depth = self.postprocess_depth(depth, str(depth_path))
         rgb = read_color(color_path, self.options.color_scale)
         T = check_pose(read_matrix(pose_path, (4, 4)), str(pose_path))
-        if self.K_color_file is not None:
-            s = self.options.color_scale
+        s = self.options.color_scale
+        if self.options.color_intrinsics is not None:
+            K_color = scale_intrinsics(intrinsics_matrix(*self.options.color_intrinsics), s, s)
+        elif self.K_color_file is not None:
             K_color = scale_intrinsics(self.K_color_file, s, s)
         else:
             K_color = scale_intrinsics(

@@ -1,0 +1,57 @@
+"""The ``insitu`` command line: thin wrappers that parse input, call the library, print.
+
+Each command group lives in its own module with a ``register(subparsers)`` function; the
+module list below is the whole registry.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from importlib import import_module
+
+from insitu import __version__
+from insitu.errors import InsituError
+
+# Modules under insitu.cli that each add one or more sub-commands.
+COMMAND_MODULES = [
+    "insitu.cli.capture_cmds",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="insitu",
+        description="RGB-D scans to searchable, versioned virtual twins.",
+    )
+    parser.add_argument("--version", action="version", version=f"insitu {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        import_module(name).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(levelname)s: %(message)s",
+    )
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except InsituError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
