@@ -6,12 +6,16 @@ from pathlib import Path
 
 from insitu.capture.base import CaptureOptions, CaptureReader, SkipLog
 from insitu.capture.frame import Frame
+from insitu.capture.nerfstudio import NerfstudioReader
+from insitu.capture.scanner3d import Scanner3DReader
+from insitu.capture.scannet import ScanNetReader
 from insitu.capture.sevenscenes import SevenScenesReader
+from insitu.capture.tum import TumReader
 from insitu.errors import CaptureError
 
 READERS: dict[str, type[CaptureReader]] = {
     r.format_name: r
-    for r in (SevenScenesReader,)
+    for r in (SevenScenesReader, TumReader, Scanner3DReader, ScanNetReader, NerfstudioReader)
 }
 """Built-in readers by format name."""
 
@@ -27,9 +31,7 @@ def detect_format(path: str | Path) -> str:
         raise CaptureError(f"{path}: not a folder (a capture is a folder of frames)")
     matches = [name for name, reader in READERS.items() if reader.probe(path)]
     if not matches:
-        raise CaptureError(
-            f"{path}: not a known capture format; supported: {', '.join(READERS)}"
-        )
+        raise CaptureError(f"{path}: not a known capture format; supported: {', '.join(READERS)}")
     if len(matches) > 1:
         raise CaptureError(
             f"{path}: ambiguous capture format, matches {', '.join(matches)}; pass the format"

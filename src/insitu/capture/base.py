@@ -138,8 +138,7 @@ class CaptureReader(ABC):
         if confidence is not None:
             if confidence.shape != depth.shape:
                 raise CaptureError(
-                    f"{where}: confidence map {confidence.shape} does not match depth "
-                    f"{depth.shape}"
+                    f"{where}: confidence map {confidence.shape} does not match depth {depth.shape}"
                 )
             depth[confidence < self.options.min_confidence] = 0
         return depth

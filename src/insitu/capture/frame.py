@@ -56,8 +56,12 @@ class Frame:
             if not np.isfinite(mat).all():
                 raise ShapeError(f"{self._where()}: {name} contains NaN or inf")
         if self.confidence is not None:
-            _check(self.confidence.shape == self.depth.shape, "confidence", "depth's shape",
-                   self.confidence)
+            _check(
+                self.confidence.shape == self.depth.shape,
+                "confidence",
+                "depth's shape",
+                self.confidence,
+            )
 
     def _where(self) -> str:
         return f"frame {self.index}" + (f" ({self.name})" if self.name else "")

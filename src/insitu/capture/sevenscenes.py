@@ -36,8 +36,9 @@ class SevenScenesReader(CaptureReader):
         kc = self.path / "color-intrinsics.txt"
         self.K_color_file = read_matrix(kc, (3, 3)) if kc.is_file() else None
         d2c = self.path / "depth-to-color.txt"
-        self.T_color_depth = check_pose(read_matrix(d2c, (4, 4)), str(d2c)) if d2c.is_file() \
-            else np.eye(4)
+        self.T_color_depth = (
+            check_pose(read_matrix(d2c, (4, 4)), str(d2c)) if d2c.is_file() else np.eye(4)
+        )
         entries = []
         for p in sorted(self.path.glob("frame-*.depth.png")):
             m = _DEPTH.match(p.name)
@@ -50,7 +51,9 @@ class SevenScenesReader(CaptureReader):
             pose = self.path / f"{stem}.pose.txt"
             for needed in (color, pose):
                 if not needed.is_file():
-                    raise CaptureError(f"{needed}: file is missing (its depth image {p.name} exists)")
+                    raise CaptureError(
+                        f"{needed}: file is missing (its depth image {p.name} exists)"
+                    )
             entries.append((stem, color, p, pose))
         return entries
 
@@ -71,6 +74,13 @@ class SevenScenesReader(CaptureReader):
                 self.K_depth, rgb.shape[1] / depth.shape[1], rgb.shape[0] / depth.shape[0]
             )
         return Frame(
-            rgb=rgb, depth=depth, K_depth=self.K_depth, K_color=K_color, T_world_cam=T,
-            timestamp=float(index), index=index, T_color_depth=self.T_color_depth, name=stem,
+            rgb=rgb,
+            depth=depth,
+            K_depth=self.K_depth,
+            K_color=K_color,
+            T_world_cam=T,
+            timestamp=float(index),
+            index=index,
+            T_color_depth=self.T_color_depth,
+            name=stem,
         )

@@ -26,19 +26,29 @@ def add_capture_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--max-frames", type=int, metavar="N", help="use at most N frames")
     g.add_argument("--max-depth", type=float, metavar="M", help="ignore depth beyond M metres")
     g.add_argument(
-        "--min-confidence", type=int, default=1, metavar="C",
+        "--min-confidence",
+        type=int,
+        default=1,
+        metavar="C",
         help="drop depth pixels with confidence below C (ARKit 0/1/2; default 1)",
     )
     g.add_argument(
-        "--color-scale", type=float, default=1.0, metavar="S",
+        "--color-scale",
+        type=float,
+        default=1.0,
+        metavar="S",
         help="resize colour images by S (depth keeps its own resolution)",
     )
     g.add_argument(
-        "--intrinsics", type=_four_floats, metavar="FX,FY,CX,CY",
+        "--intrinsics",
+        type=_four_floats,
+        metavar="FX,FY,CX,CY",
         help="depth intrinsics for formats whose files have none (TUM)",
     )
     g.add_argument(
-        "--color-intrinsics", type=_four_floats, metavar="FX,FY,CX,CY",
+        "--color-intrinsics",
+        type=_four_floats,
+        metavar="FX,FY,CX,CY",
         help="colour-camera intrinsics when colour is not registered to depth",
     )
 

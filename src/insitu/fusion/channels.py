@@ -1,0 +1,162 @@
+"""Storage and update of one named channel of a volume.
+
+A dense channel keeps a row for every voxel of every block (cheap for 3-wide colour). A pooled
+channel keeps rows only for voxels that received a sample, through a per-voxel slot table:
+512-wide features then cost memory per surface voxel, not per allocated voxel.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from insitu.fusion import kernels_numba as kn
+from insitu.fusion import kernels_torch as kt
+from insitu.fusion.config import ChannelSpec
+from insitu.models.base import FeatureMap
+
+
+class Channel:
+    def __init__(self, spec: ChannelSpec, nvox: int, device: torch.device) -> None:
+        self.spec = spec
+        self.nvox = nvox
+        self.device = device
+        self.sum = torch.zeros((0, spec.width), dtype=torch.float32, device=device)
+        self.w = torch.zeros(0, dtype=torch.float32, device=device)
+        # Pooled only: flat voxel -> row (-1 = none), and the rows in use.
+        self.slots = torch.zeros(0, dtype=torch.int32, device=device)
+        self.n_rows = 0
+
+    # ------------------------------------------------------------------------- storage
+    def reserve_blocks(self, block_cap: int, n_blocks: int) -> None:
+        n_old, n_new = n_blocks * self.nvox, block_cap * self.nvox
+        if self.spec.pooled:
+            slots = torch.full((n_new,), -1, dtype=torch.int32, device=self.device)
+            slots[:n_old] = self.slots[:n_old]
+            self.slots = slots
+        else:
+            self.sum = _grow(self.sum, n_new, n_old)
+            self.w = _grow(self.w, n_new, n_old)
+
+    def _reserve_rows(self, rows: int) -> None:
+        if rows > self.sum.shape[0]:
+            cap = max(rows, 2 * self.sum.shape[0], 4096)
+            self.sum = _grow(self.sum, cap, self.n_rows)
+            self.w = _grow(self.w, cap, self.n_rows)
+
+    def nbytes(self, n_blocks: int) -> int:
+        rows = self.n_rows if self.spec.pooled else n_blocks * self.nvox
+        per_row = (self.spec.width + 1) * 4
+        return rows * per_row + (n_blocks * self.nvox * 4 if self.spec.pooled else 0)
+
+    # -------------------------------------------------------------------------- access
+    def rows_for(self, flat: torch.Tensor) -> torch.Tensor:
+        """Storage rows of flat voxel indices (-1 where a pooled channel has none)."""
+        if not self.spec.pooled:
+            return flat.to(torch.int64)
+        return self.slots[flat.to(torch.int64)].to(torch.int64)
+
+    def mean(self, flat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Running means (M, C) and weights (M,) at flat voxel indices (0 where unsampled)."""
+        rows = self.rows_for(flat)
+        ok = rows >= 0
+        r = rows.clamp(min=0)
+        w = torch.where(ok, self.w[r], torch.zeros_like(self.w[r]))
+        mean = self.sum[r] / w.clamp(min=1e-12)[:, None]
+        return torch.where(w[:, None] > 0, mean, torch.zeros_like(mean)), w
+
+    # ------------------------------------------------------------------------- updates
+    def accumulate(self, band, source: FeatureMap, *, backend: str) -> None:
+        """Add samples of ``source`` at the band voxels of one frame.
+
+        ``band`` is what the backend's TSDF kernel returned: numba (flat, uv, w, count per
+        touched block), torch (flat, uv, w).
+        """
+        H, W = source.image_hw
+        if backend == "numba":
+            flat, uv, wv, count = band
+            values = (
+                source.features.numpy()
+                if source.features.dtype == torch.uint8
+                else source.features.detach().to(torch.float32).cpu().numpy()
+            )
+            gx = source.x.detach().cpu().numpy().astype(np.float64)
+            gy = source.y.detach().cpu().numpy().astype(np.float64)
+            slots = np.zeros(0, np.int32)
+            if self.spec.pooled:
+                slots = self.slots.numpy()
+                while True:
+                    n = kn.assign_slots(
+                        flat, count, self.nvox, slots, self.n_rows, self.sum.shape[0]
+                    )
+                    if n >= 0:
+                        self.n_rows = n
+                        break
+                    self._reserve_rows(self.n_rows + int(count.sum()))
+            kn.accumulate_channel(
+                flat,
+                uv,
+                wv,
+                count,
+                self.nvox,
+                gx,
+                gy,
+                W,
+                H,
+                values,
+                slots,
+                self.sum.numpy(),
+                self.w.numpy(),
+            )
+            return
+        flat, uv, wv = band
+        if self.spec.pooled:
+            self._assign_torch(flat)
+        kt.accumulate_channel(
+            flat,
+            uv,
+            wv,
+            gx=source.x.to(self.device, torch.float32),
+            gy=source.y.to(self.device, torch.float32),
+            width=W,
+            height=H,
+            values=source.features.to(self.device),
+            slots=self.slots if self.spec.pooled else None,
+            ch_sum=self.sum,
+            ch_w=self.w,
+        )
+
+    def _assign_torch(self, flat: torch.Tensor) -> None:
+        new = flat[self.slots[flat] < 0]
+        if len(new):
+            new = torch.unique(new)
+            self._reserve_rows(self.n_rows + len(new))
+            self.slots[new] = torch.arange(
+                self.n_rows, self.n_rows + len(new), dtype=torch.int32, device=self.device
+            )
+            self.n_rows += len(new)
+
+    def merge_(self, other: Channel, rows: torch.Tensor, n_other_blocks: int) -> None:
+        """Add ``other``'s sums; ``rows[i]`` is this volume's block for other's block i."""
+        nv = self.nvox
+        local = torch.arange(nv, device=self.device)
+        flat_here = (rows.to(torch.int64)[:, None] * nv + local).reshape(-1)
+        if not self.spec.pooled:
+            n = n_other_blocks * nv
+            self.sum.index_add_(0, flat_here, other.sum[:n].to(self.device))
+            self.w.index_add_(0, flat_here, other.w[:n].to(self.device))
+            return
+        their_slots = other.slots[: n_other_blocks * nv].to(self.device).to(torch.int64)
+        has = their_slots >= 0
+        target = flat_here[has]
+        self._assign_torch(target)
+        dst = self.slots[target].to(torch.int64)
+        src = their_slots[has]
+        self.sum.index_add_(0, dst, other.sum.to(self.device)[src])
+        self.w.index_add_(0, dst, other.w.to(self.device)[src])
+
+
+def _grow(t: torch.Tensor, cap: int, keep: int) -> torch.Tensor:
+    out = torch.zeros((cap, *t.shape[1:]), dtype=t.dtype, device=t.device)
+    out[:keep] = t[:keep]
+    return out

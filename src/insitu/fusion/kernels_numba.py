@@ -1,0 +1,300 @@
+"""CPU integration kernels (numba). The torch twins in ``kernels_torch`` compute the same.
+
+Why numba: on CPU the per-voxel work (project, sample, running average) is a few dozen flops
+per voxel, and as a chain of torch ops it is dominated by allocating and re-reading large
+temporaries; fused into one loop it runs 10-30x faster (see DESIGN.md).
+
+Conventions: voxel (i, j, k) has its centre at ``(i, j, k) * voxel_size`` in world metres; block
+``b`` holds voxels ``b * B + (0..B-1)`` per axis, flattened x-major (``v = (x*B + y)*B + z``).
+Pixel (u, v) has its centre at integer coordinates (OpenCV convention).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from insitu.fusion.blockindex import hash_find, hash_insert, pack_key
+
+# Status codes of allocate_blocks.
+OK, NEED_BLOCKS, NEED_TABLE = 0, 1, 2
+
+
+@nb.njit(cache=True)
+def allocate_blocks(
+    depth,
+    fx,
+    fy,
+    cx,
+    cy,
+    T_world_cam,
+    pixel_stride,
+    trunc_m,
+    block_m,
+    table_keys,
+    table_vals,
+    block_keys,
+    n_blocks,
+    stamp,
+    frame_id,
+    touched,
+):
+    """Allocate every block within the truncation band of ``depth``; list the touched ones.
+
+    Each sampled pixel's surface point claims the blocks overlapping a cube around it whose
+    half-size covers the truncation band plus the gap to the next sampled pixel.
+
+    Returns:
+        (status, n_blocks, n_touched). status NEED_BLOCKS / NEED_TABLE: block arrays or hash
+        table are full; the caller grows them and calls again with a new ``frame_id``.
+    """
+    h, w = depth.shape
+    n_touched = 0
+    table_cap = table_keys.shape[0]
+    block_cap = block_keys.shape[0]
+    last_key = np.int64(-2)
+    for v in range(0, h, pixel_stride):
+        for u in range(0, w, pixel_stride):
+            z = depth[v, u]
+            if z <= 0.0:
+                continue
+            x = (u - cx) / fx * z
+            y = (v - cy) / fy * z
+            px = (
+                T_world_cam[0, 0] * x
+                + T_world_cam[0, 1] * y
+                + T_world_cam[0, 2] * z
+                + T_world_cam[0, 3]
+            )
+            py = (
+                T_world_cam[1, 0] * x
+                + T_world_cam[1, 1] * y
+                + T_world_cam[1, 2] * z
+                + T_world_cam[1, 3]
+            )
+            pz = (
+                T_world_cam[2, 0] * x
+                + T_world_cam[2, 1] * y
+                + T_world_cam[2, 2] * z
+                + T_world_cam[2, 3]
+            )
+            # Ray slant makes the band longer than trunc in world units; sparse pixel sampling
+            # leaves a lateral gap of stride * z / f between claimed points.
+            r = trunc_m * 1.25 + pixel_stride * z / min(fx, fy)
+            x0 = int(math.floor((px - r) / block_m))
+            x1 = int(math.floor((px + r) / block_m))
+            y0 = int(math.floor((py - r) / block_m))
+            y1 = int(math.floor((py + r) / block_m))
+            z0 = int(math.floor((pz - r) / block_m))
+            z1 = int(math.floor((pz + r) / block_m))
+            for bx in range(x0, x1 + 1):
+                for by in range(y0, y1 + 1):
+                    for bz in range(z0, z1 + 1):
+                        key = pack_key(bx, by, bz)
+                        if key == last_key:
+                            continue
+                        row = hash_find(table_keys, table_vals, key)
+                        if row < 0:
+                            if n_blocks >= block_cap:
+                                return NEED_BLOCKS, n_blocks, n_touched
+                            if 2 * (n_blocks + 1) > table_cap:
+                                return NEED_TABLE, n_blocks, n_touched
+                            row = n_blocks
+                            hash_insert(table_keys, table_vals, key, row)
+                            block_keys[row] = key
+                            n_blocks += 1
+                        if stamp[row] != frame_id:
+                            stamp[row] = frame_id
+                            touched[n_touched] = row
+                            n_touched += 1
+                        last_key = key
+    return OK, n_blocks, n_touched
+
+
+@nb.njit(parallel=True, cache=True, error_model="numpy")
+def integrate_tsdf(
+    touched,
+    n_touched,
+    block_coords,
+    bdim,
+    voxel_m,
+    depth,
+    K_depth,
+    T_cam_world,
+    trunc_m,
+    K_color,
+    T_color_depth,
+    tsdf_sum,
+    weight,
+    band_flat,
+    band_uv,
+    band_w,
+    band_count,
+):
+    """Running-average TSDF update of every voxel of the touched blocks.
+
+    Voxels whose signed distance lies within the truncation band are also listed, per touched
+    block ``t``, in ``band_*[t * B^3 : t * B^3 + band_count[t]]`` (flat voxel index,
+    colour-camera pixel position, view weight), which the channel kernels then consume.
+    """
+    h, w = depth.shape
+    nvox = bdim * bdim * bdim
+    fx, fy, cx, cy = K_depth[0, 0], K_depth[1, 1], K_depth[0, 2], K_depth[1, 2]
+    fxc, fyc, cxc, cyc = K_color[0, 0], K_color[1, 1], K_color[0, 2], K_color[1, 2]
+    R, C = T_cam_world, T_color_depth
+    for t in nb.prange(n_touched):
+        b = touched[t]
+        base = t * nvox
+        cnt = 0
+        for ix in range(bdim):
+            wx = (block_coords[b, 0] * bdim + ix) * voxel_m
+            ax = R[0, 0] * wx + R[0, 3]
+            ay = R[1, 0] * wx + R[1, 3]
+            az = R[2, 0] * wx + R[2, 3]
+            for iy in range(bdim):
+                wy = (block_coords[b, 1] * bdim + iy) * voxel_m
+                bx = ax + R[0, 1] * wy
+                by = ay + R[1, 1] * wy
+                bz = az + R[2, 1] * wy
+                for iz in range(bdim):
+                    wz = (block_coords[b, 2] * bdim + iz) * voxel_m
+                    z = bz + R[2, 2] * wz
+                    if z <= 1e-6:
+                        continue
+                    x = bx + R[0, 2] * wz
+                    y = by + R[1, 2] * wz
+                    u = int(math.floor(fx * x / z + cx + 0.5))
+                    v = int(math.floor(fy * y / z + cy + 0.5))
+                    if u < 0 or u >= w or v < 0 or v >= h:
+                        continue
+                    d = depth[v, u]
+                    if d <= 0.0:
+                        continue
+                    sdf = d - z
+                    if sdf < -trunc_m:
+                        continue
+                    i = (ix * bdim + iy) * bdim + iz
+                    wv = 1.0
+                    tsdf_sum[b, i] += wv * min(1.0, sdf / trunc_m)
+                    weight[b, i] += wv
+                    if sdf >= trunc_m:
+                        continue
+                    zc = C[2, 0] * x + C[2, 1] * y + C[2, 2] * z + C[2, 3]
+                    if zc <= 1e-6:
+                        continue
+                    xc = C[0, 0] * x + C[0, 1] * y + C[0, 2] * z + C[0, 3]
+                    yc = C[1, 0] * x + C[1, 1] * y + C[1, 2] * z + C[1, 3]
+                    e = base + cnt
+                    band_flat[e] = np.int64(b) * nvox + i
+                    band_uv[e, 0] = fxc * xc / zc + cxc
+                    band_uv[e, 1] = fyc * yc / zc + cyc
+                    band_w[e] = wv
+                    cnt += 1
+        band_count[t] = cnt
+
+
+@nb.njit(inline="always", cache=True)
+def _grid_pos(g, g0, step, p):
+    """Index i and fraction f with p = g[i] + f * (g[i+1] - g[i]), clamped to the grid.
+
+    ``step > 0`` marks an evenly spaced grid (direct arithmetic instead of a binary search).
+    """
+    n = g.shape[0]
+    if n == 1 or p <= g[0]:
+        return 0, 0.0
+    if p >= g[n - 1]:
+        return n - 2, 1.0
+    if step > 0:
+        q = (p - g0) / step
+        i = min(int(q), n - 2)
+        return i, q - i
+    i = np.searchsorted(g, p, side="right") - 1
+    return i, (p - g[i]) / (g[i + 1] - g[i])
+
+
+@nb.njit(cache=True)
+def assign_slots(band_flat, band_count, nvox, slots, n_rows, row_cap):
+    """Give every band voxel without a row of a pooled channel the next free row.
+
+    Returns the new row count, or -1 when more than ``row_cap`` rows would be needed.
+    """
+    for t in range(band_count.shape[0]):
+        for k in range(band_count[t]):
+            f = band_flat[t * nvox + k]
+            if slots[f] < 0:
+                if n_rows >= row_cap:
+                    return -1
+                slots[f] = n_rows
+                n_rows += 1
+    return n_rows
+
+
+@nb.njit(parallel=True, cache=True, error_model="numpy")
+def accumulate_channel(
+    band_flat,
+    band_uv,
+    band_w,
+    band_count,
+    nvox,
+    gx,
+    gy,
+    width,
+    height,
+    values,
+    slots,
+    ch_sum,
+    ch_w,
+):
+    """Add bilinear samples of a (h, w, C) map at each band voxel's projection.
+
+    ``values`` may be any numeric dtype (uint8 colour, float features); the map's cells lie at
+    ``(gx[j], gy[i])`` in a ``width x height`` colour image. Projections outside the image
+    are skipped. ``slots`` maps flat voxel -> storage row (pooled channel) or is empty, in
+    which case the row is the flat voxel index (dense channel).
+    """
+    C = values.shape[2]
+    pooled = slots.shape[0] > 0
+    sx = _uniform_step(gx)
+    sy = _uniform_step(gy)
+    for t in nb.prange(band_count.shape[0]):
+        for k in range(band_count[t]):
+            e = t * nvox + k
+            u = band_uv[e, 0]
+            v = band_uv[e, 1]
+            if u < -0.5 or v < -0.5 or u > width - 0.5 or v > height - 0.5:
+                continue
+            f = band_flat[e]
+            row = slots[f] if pooled else f
+            i0, fy = _grid_pos(gy, gy[0], sy, v)
+            j0, fx = _grid_pos(gx, gx[0], sx, u)
+            i1 = min(i0 + 1, gy.shape[0] - 1)
+            j1 = min(j0 + 1, gx.shape[0] - 1)
+            w00 = (1 - fy) * (1 - fx)
+            w01 = (1 - fy) * fx
+            w10 = fy * (1 - fx)
+            w11 = fy * fx
+            wv = band_w[e]
+            for c in range(C):
+                s = (
+                    w00 * values[i0, j0, c]
+                    + w01 * values[i0, j1, c]
+                    + w10 * values[i1, j0, c]
+                    + w11 * values[i1, j1, c]
+                )
+                ch_sum[row, c] += wv * s
+            ch_w[row] += wv
+
+
+@nb.njit(cache=True)
+def _uniform_step(g):
+    """The grid's spacing when evenly spaced (to 1e-6 relative), else 0."""
+    n = g.shape[0]
+    if n < 2:
+        return 0.0
+    step = (g[n - 1] - g[0]) / (n - 1)
+    for i in range(1, n):
+        if abs(g[i] - g[i - 1] - step) > 1e-6 * abs(step):
+            return 0.0
+    return step

@@ -1,0 +1,331 @@
+"""The sparse multichannel TSDF volume.
+
+Storage is sparse in blocks of ``B^3`` voxels, allocated only where the truncation band of
+observed depth reaches, so no bounds are needed in advance and frames can be added at any time.
+Every running average is kept as (weighted sum, weight): two volumes fused from disjoint frame
+sets merge by addition into the volume fused from all frames (up to float rounding).
+
+On CPU the per-frame work runs in numba kernels; on CUDA (or with ``backend="torch"``) in
+torch ops that compute the same thing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from insitu.capture.frame import Frame
+from insitu.device import resolve_device
+from insitu.errors import ConfigError, ShapeError
+from insitu.fusion import kernels_numba as kn
+from insitu.fusion import kernels_torch as kt
+from insitu.fusion.blockindex import (
+    HashBlockIndex,
+    pack_keys_torch,
+    sorted_lookup,
+    unpack_keys_torch,
+)
+from insitu.fusion.channels import Channel
+from insitu.fusion.config import COLOR, ChannelSpec, FusionConfig
+from insitu.models.base import FeatureMap
+
+
+class Volume:
+    """Sparse TSDF + weight + named channels, on CPU or CUDA.
+
+    Example:
+        >>> vol = Volume(FusionConfig(voxel_size_m=0.04))
+        >>> for frame in open_capture("scan/"):
+        ...     vol.integrate(frame)
+        >>> mesh = extract_mesh(vol)  # insitu.scene.mesh
+    """
+
+    def __init__(
+        self,
+        config: FusionConfig | None = None,
+        *,
+        channels: tuple[ChannelSpec, ...] = (COLOR,),
+        device: str | torch.device | None = None,
+        backend: str = "auto",
+    ) -> None:
+        self.config = config or FusionConfig()
+        self.device = resolve_device(device)
+        if backend == "auto":
+            backend = "numba" if self.device.type == "cpu" else "torch"
+        if backend not in ("numba", "torch") or (backend == "numba" and self.device.type != "cpu"):
+            raise ConfigError(f"backend {backend!r} is not available on device {self.device}")
+        self.backend = backend
+        names = [c.name for c in channels]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"duplicate channel names in {names}")
+        self.nvox = self.config.block_voxels**3
+        self.n_blocks = 0
+        self.frames_integrated = 0
+        self._cap = 0
+        self._keys = torch.zeros(0, dtype=torch.int64, device=self.device)
+        self._coords = torch.zeros((0, 3), dtype=torch.int32, device=self.device)
+        self._tsdf_sum = torch.zeros((0, self.nvox), dtype=torch.float32, device=self.device)
+        self._weight = torch.zeros((0, self.nvox), dtype=torch.float32, device=self.device)
+        self._stamp = np.zeros(0, dtype=np.int64)
+        self._frame_id = 0
+        self.channels: dict[str, Channel] = {
+            c.name: Channel(c, self.nvox, self.device) for c in channels
+        }
+        self._index: HashBlockIndex | None = None
+        self._sorted: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    # ----------------------------------------------------------------------------- views
+    @property
+    def block_coords(self) -> torch.Tensor:
+        """(N, 3) int32 block coordinates, in allocation order."""
+        return self._coords[: self.n_blocks]
+
+    @property
+    def tsdf_sum(self) -> torch.Tensor:
+        """(N, B^3) weighted sum of truncated signed distances (in units of truncation)."""
+        return self._tsdf_sum[: self.n_blocks]
+
+    @property
+    def weight(self) -> torch.Tensor:
+        """(N, B^3) summed view weights; 0 = never observed."""
+        return self._weight[: self.n_blocks]
+
+    def tsdf(self) -> torch.Tensor:
+        """(N, B^3) running-average TSDF in [-1, 1]; 1 where unobserved."""
+        w = self.weight
+        return torch.where(w > 0, self.tsdf_sum / w.clamp(min=1e-12), torch.ones_like(w))
+
+    def voxel_coords(self) -> torch.Tensor:
+        """(N, B^3, 3) int64 voxel coordinates of every allocated voxel."""
+        local = kt.local_voxel_offsets(self.config.block_voxels, self.device)
+        return self.block_coords.to(torch.int64)[:, None, :] * self.config.block_voxels + local
+
+    @property
+    def n_voxels(self) -> int:
+        return self.n_blocks * self.nvox
+
+    def observed_voxels(self) -> int:
+        return int((self.weight > 0).sum())
+
+    def nbytes(self) -> int:
+        own = sum(t.numel() * t.element_size() for t in (self.tsdf_sum, self.weight))
+        return own + sum(c.nbytes(self.n_blocks) for c in self.channels.values())
+
+    # ----------------------------------------------------------------------------- growth
+    def _reserve_blocks(self, needed: int) -> None:
+        if needed <= self._cap:
+            return
+        cap = max(needed, 2 * self._cap, 1024)
+
+        def grow(t: torch.Tensor, fill: float = 0) -> torch.Tensor:
+            out = torch.full((cap, *t.shape[1:]), fill, dtype=t.dtype, device=t.device)
+            out[: self.n_blocks] = t[: self.n_blocks]
+            return out
+
+        self._keys = grow(self._keys, -1)
+        self._coords = grow(self._coords)
+        self._tsdf_sum = grow(self._tsdf_sum)
+        self._weight = grow(self._weight)
+        stamp = np.full(cap, -1, dtype=np.int64)
+        stamp[: self.n_blocks] = self._stamp[: self.n_blocks]
+        self._stamp = stamp
+        for ch in self.channels.values():
+            ch.reserve_blocks(cap, self.n_blocks)
+        self._cap = cap
+
+    def _append_keys(self, keys: torch.Tensor) -> torch.Tensor:
+        """Allocate blocks for new packed ``keys``; returns their rows."""
+        n0, n = self.n_blocks, len(keys)
+        self._reserve_blocks(n0 + n)
+        self._keys[n0 : n0 + n] = keys
+        self._coords[n0 : n0 + n] = unpack_keys_torch(keys)
+        self.n_blocks = n0 + n
+        self._index = None
+        self._sorted = None
+        return torch.arange(n0, n0 + n, device=self.device)
+
+    def rows_of(self, coords: torch.Tensor, *, allocate: bool = False) -> torch.Tensor:
+        """Rows of blocks with coordinates ``coords`` (N, 3); -1 where absent (or allocated)."""
+        keys = pack_keys_torch(coords.to(self.device))
+        if self._sorted is None:
+            sk, order = torch.sort(self._keys[: self.n_blocks])
+            self._sorted = (sk, order)
+        rows = sorted_lookup(*self._sorted, keys)
+        if allocate and bool((rows < 0).any()):
+            missing = torch.unique(keys[rows < 0])
+            self._append_keys(missing)
+            return self.rows_of(coords)
+        return rows
+
+    # ------------------------------------------------------------------------- integration
+    def integrate(self, frame: Frame, maps: dict[str, FeatureMap] | None = None) -> int:
+        """Fuse one frame; returns the number of blocks it touched.
+
+        Args:
+            frame: posed RGB-D frame (depth in metres, camera-to-world pose).
+            maps: per-channel maps for channels other than ``color`` (features, class
+                probabilities), in colour-image pixel positions. A channel without a map in
+                this call is left unchanged for this frame.
+        """
+        maps = maps or {}
+        unknown = set(maps) - set(self.channels)
+        if unknown:
+            raise ConfigError(f"maps for undeclared channels: {sorted(unknown)}")
+        for name, fmap in maps.items():
+            width = self.channels[name].spec.width
+            if fmap.dim != width:
+                raise ShapeError(f"map {name!r}: expected {width} channels, got {fmap.dim}")
+        depth = frame.depth
+        if self.config.depth_max_m is not None:
+            depth = np.where(depth > self.config.depth_max_m, np.float32(0), depth)
+        T_world_cam = frame.T_world_cam.astype(np.float64)
+        T_cam_world = np.linalg.inv(T_world_cam)
+        if self.backend == "numba":
+            rows, band = self._integrate_numba(frame, depth, T_world_cam, T_cam_world)
+        else:
+            rows, band = self._integrate_torch(frame, depth, T_world_cam, T_cam_world)
+        for name, ch in self.channels.items():
+            if name == COLOR.name:
+                h, w = frame.color_hw
+                source = FeatureMap(
+                    torch.from_numpy(frame.rgb),
+                    torch.arange(w, dtype=torch.float32),
+                    torch.arange(h, dtype=torch.float32),
+                    (h, w),
+                )
+            elif name in maps:
+                source = maps[name]
+            else:
+                continue
+            ch.accumulate(band, source, backend=self.backend)
+        self.frames_integrated += 1
+        return len(rows)
+
+    def _integrate_numba(self, frame, depth, T_world_cam, T_cam_world):
+        cfg = self.config
+        K = frame.K_depth.astype(np.float64)
+        stride = cfg.pixel_stride(depth.shape[1])
+        if self._index is None:
+            self._index = HashBlockIndex(self._keys[: self.n_blocks].numpy())
+        touched = np.empty(max(1024, self._cap), dtype=np.int32)
+        while True:
+            self._frame_id += 1
+            status, n_blocks, n_touched = kn.allocate_blocks(
+                depth,
+                K[0, 0],
+                K[1, 1],
+                K[0, 2],
+                K[1, 2],
+                T_world_cam,
+                stride,
+                cfg.trunc_m,
+                cfg.block_m,
+                self._index.table_keys,
+                self._index.table_vals,
+                self._keys.numpy(),
+                self.n_blocks,
+                self._stamp,
+                self._frame_id,
+                touched,
+            )
+            if n_blocks > self.n_blocks:  # record coordinates of the new blocks
+                new = self._keys[self.n_blocks : n_blocks]
+                self._coords[self.n_blocks : n_blocks] = unpack_keys_torch(new)
+                self.n_blocks = n_blocks
+                self._sorted = None
+            if status == kn.OK:
+                break
+            if status == kn.NEED_BLOCKS:
+                self._reserve_blocks(max(1024, 2 * self._cap))
+                touched = np.empty(self._cap, dtype=np.int32)
+            else:
+                self._index.size = self.n_blocks
+                self._index.reserve(self.n_blocks, self._keys.numpy())
+        self._index.size = self.n_blocks
+        m = n_touched * self.nvox
+        band_flat = np.empty(m, dtype=np.int64)
+        band_uv = np.empty((m, 2), dtype=np.float32)
+        band_w = np.empty(m, dtype=np.float32)
+        band_count = np.empty(n_touched, dtype=np.int64)
+        kn.integrate_tsdf(
+            touched,
+            n_touched,
+            self._coords.numpy(),
+            cfg.block_voxels,
+            cfg.voxel_size_m,
+            depth,
+            K,
+            T_cam_world,
+            cfg.trunc_m,
+            frame.K_color.astype(np.float64),
+            frame.T_color_depth.astype(np.float64),
+            self._tsdf_sum.numpy(),
+            self._weight.numpy(),
+            band_flat,
+            band_uv,
+            band_w,
+            band_count,
+        )
+        return touched[:n_touched], (band_flat, band_uv, band_w, band_count)
+
+    def _integrate_torch(self, frame, depth, T_world_cam, T_cam_world):
+        cfg, dev = self.config, self.device
+
+        def tt(a: np.ndarray) -> torch.Tensor:
+            return torch.as_tensor(np.asarray(a, dtype=np.float32), device=dev)
+
+        depth_t = tt(depth)
+        coords = kt.candidate_block_coords(
+            depth_t,
+            tt(frame.K_depth),
+            tt(T_world_cam),
+            pixel_stride=cfg.pixel_stride(depth.shape[1]),
+            trunc_m=cfg.trunc_m,
+            block_m=cfg.block_m,
+        )
+        rows = self.rows_of(coords, allocate=True)
+        band = kt.integrate_tsdf(
+            rows,
+            self._coords,
+            bdim=cfg.block_voxels,
+            voxel_m=cfg.voxel_size_m,
+            depth=depth_t,
+            K_depth=tt(frame.K_depth),
+            T_cam_world=tt(T_cam_world),
+            trunc_m=cfg.trunc_m,
+            K_color=tt(frame.K_color),
+            T_color_depth=tt(frame.T_color_depth),
+            tsdf_sum=self._tsdf_sum,
+            weight=self._weight,
+        )
+        return rows, band
+
+    # ------------------------------------------------------------------------------ merge
+    def merge_(self, other: Volume) -> Volume:
+        """Add ``other``'s sums and weights into this volume (in place); returns self.
+
+        Both volumes must share voxel size, truncation, block size and channels.
+        """
+        mine = (self.config.voxel_size_m, self.config.trunc_voxels, self.config.block_voxels)
+        theirs = (other.config.voxel_size_m, other.config.trunc_voxels, other.config.block_voxels)
+        if mine != theirs:
+            raise ConfigError(
+                f"cannot merge volumes with (voxel, trunc, block) {mine} and {theirs}"
+            )
+        if [c.spec for c in self.channels.values()] != [c.spec for c in other.channels.values()]:
+            raise ConfigError("cannot merge volumes with different channels")
+        rows = self.rows_of(other.block_coords, allocate=True)
+        self._tsdf_sum[rows] += other.tsdf_sum.to(self.device)
+        self._weight[rows] += other.weight.to(self.device)
+        for name, ch in self.channels.items():
+            ch.merge_(other.channels[name], rows, other.n_blocks)
+        self.frames_integrated += other.frames_integrated
+        return self
+
+    # ----------------------------------------------------------------------------- device
+    def to(self, device: str | torch.device) -> Volume:
+        """A copy of this volume on ``device``."""
+        from insitu.fusion.io import volume_from_arrays, volume_to_arrays
+
+        header, arrays = volume_to_arrays(self)
+        return volume_from_arrays(header, arrays, device=device)
