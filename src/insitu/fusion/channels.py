@@ -13,7 +13,6 @@ import torch
 from insitu.fusion import kernels_numba as kn
 from insitu.fusion import kernels_torch as kt
 from insitu.fusion.config import ChannelSpec
-from insitu.models.base import FeatureMap
 
 
 class Channel:
@@ -66,22 +65,24 @@ class Channel:
         return torch.where(w[:, None] > 0, mean, torch.zeros_like(mean)), w
 
     # ------------------------------------------------------------------------- updates
-    def accumulate(self, band, source: FeatureMap, *, backend: str) -> None:
-        """Add samples of ``source`` at the band voxels of one frame.
+    def accumulate(self, band, values, x, y, image_hw: tuple[int, int], *, backend: str) -> None:
+        """Add bilinear samples of one frame's map at the frame's band voxels.
 
-        ``band`` is what the backend's TSDF kernel returned: numba (flat, uv, w, count per
-        touched block), torch (flat, uv, w).
+        Args:
+            band: what the backend's TSDF kernel returned: numba (flat, uv, w, count per
+                touched block), torch (flat, uv, w).
+            values: (h, w, C) map, numpy or torch, any numeric dtype.
+            x, y: (w,) and (h,) cell centres in colour-image pixels.
+            image_hw: (H, W) of the colour image.
         """
-        H, W = source.image_hw
+        H, W = image_hw
         if backend == "numba":
             flat, uv, wv, count = band
-            values = (
-                source.features.numpy()
-                if source.features.dtype == torch.uint8
-                else source.features.detach().to(torch.float32).cpu().numpy()
-            )
-            gx = source.x.detach().cpu().numpy().astype(np.float64)
-            gy = source.y.detach().cpu().numpy().astype(np.float64)
+            values = _np(values)
+            if values.dtype != np.uint8:
+                values = values.astype(np.float32, copy=False)
+            gx = _np(x).astype(np.float64)
+            gy = _np(y).astype(np.float64)
             slots = np.zeros(0, np.int32)
             if self.spec.pooled:
                 slots = self.slots.numpy()
@@ -116,11 +117,11 @@ class Channel:
             flat,
             uv,
             wv,
-            gx=source.x.to(self.device, torch.float32),
-            gy=source.y.to(self.device, torch.float32),
+            gx=_t(x, self.device).float(),
+            gy=_t(y, self.device).float(),
             width=W,
             height=H,
-            values=source.features.to(self.device),
+            values=_t(values, self.device),
             slots=self.slots if self.spec.pooled else None,
             ch_sum=self.sum,
             ch_w=self.w,
@@ -154,6 +155,16 @@ class Channel:
         src = their_slots[has]
         self.sum.index_add_(0, dst, other.sum.to(self.device)[src])
         self.w.index_add_(0, dst, other.w.to(self.device)[src])
+
+
+def _np(a) -> np.ndarray:
+    return a.detach().cpu().numpy() if isinstance(a, torch.Tensor) else np.asarray(a)
+
+
+def _t(a, device: torch.device) -> torch.Tensor:
+    if isinstance(a, torch.Tensor):
+        return a.to(device)
+    return torch.as_tensor(np.array(a), device=device)  # copy: inputs may be read-only
 
 
 def _grow(t: torch.Tensor, cap: int, keep: int) -> torch.Tensor:

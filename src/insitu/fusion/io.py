@@ -11,6 +11,7 @@ import torch
 
 from insitu import __version__
 from insitu.errors import InsituError
+from insitu.fusion.blockindex import pack_keys_torch
 from insitu.fusion.config import ChannelSpec, FusionConfig
 
 FORMAT = "insitu-volume"
@@ -56,9 +57,10 @@ def volume_from_arrays(header: dict, arrays: dict[str, np.ndarray], *, device=No
     specs = tuple(ChannelSpec(**c) for c in header["channels"])
     vol = Volume(FusionConfig(**header["config"]), channels=specs, device=device)
     coords = torch.as_tensor(arrays["block_coords"], dtype=torch.int32, device=vol.device)
-    rows = vol.rows_of(coords, allocate=True)
-    if not torch.equal(rows.cpu(), torch.arange(len(coords))):
+    keys = pack_keys_torch(coords)
+    if len(torch.unique(keys)) != len(keys):
         raise InsituError("volume file has duplicate block coordinates")
+    rows = vol._append_keys(keys)
     vol._tsdf_sum[rows] = torch.as_tensor(arrays["tsdf_sum"], device=vol.device)
     vol._weight[rows] = torch.as_tensor(arrays["weight"], device=vol.device)
     n = len(coords) * vol.nvox

@@ -187,17 +187,17 @@ class Volume:
         for name, ch in self.channels.items():
             if name == COLOR.name:
                 h, w = frame.color_hw
-                source = FeatureMap(
-                    torch.from_numpy(frame.rgb),
-                    torch.arange(w, dtype=torch.float32),
-                    torch.arange(h, dtype=torch.float32),
+                ch.accumulate(
+                    band,
+                    frame.rgb,
+                    np.arange(w, dtype=np.float64),
+                    np.arange(h, dtype=np.float64),
                     (h, w),
+                    backend=self.backend,
                 )
             elif name in maps:
-                source = maps[name]
-            else:
-                continue
-            ch.accumulate(band, source, backend=self.backend)
+                m = maps[name]
+                ch.accumulate(band, m.features, m.x, m.y, m.image_hw, backend=self.backend)
         self.frames_integrated += 1
         return len(rows)
 

@@ -1,0 +1,36 @@
+"""Shared fixtures: real captures from ../shared/data, device selection, gpu marker."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO.parent / "shared" / "data"
+
+
+def pytest_collection_modifyitems(config, items):
+    if torch.cuda.is_available():
+        return
+    skip = pytest.mark.skip(reason="needs a CUDA device")
+    for item in items:
+        if "gpu" in item.keywords:
+            item.add_marker(skip)
+
+
+@pytest.fixture(scope="session")
+def redkitchen() -> Path:
+    path = DATA / "7scenes-redkitchen"
+    if not path.is_dir():
+        pytest.skip(f"real capture not present: {path}")
+    return path
+
+
+@pytest.fixture(scope="session")
+def tum_rpy() -> Path:
+    path = DATA / "tum-fr1-rpy"
+    if not path.is_dir():
+        pytest.skip(f"real capture not present: {path}")
+    return path

@@ -1,0 +1,241 @@
+"""Sparse TSDF volume: exact answers on synthetic planes, mergeability, backends, save/load."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from insitu.capture import CaptureOptions, open_capture
+from insitu.capture.frame import Frame
+from insitu.errors import ConfigError, ShapeError
+from insitu.fusion import ChannelSpec, FusionConfig, Volume, load_volume, save_volume
+from insitu.models.base import FeatureMap
+from insitu.scene import extract_mesh
+
+K = np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
+
+
+def plane_frame(z: float, *, T=None, color=(128, 64, 32), index=0) -> Frame:
+    """A 64x48 camera looking along +z at a fronto-parallel plane at depth ``z``."""
+    return Frame(
+        rgb=np.broadcast_to(np.array(color, np.uint8), (48, 64, 3)).copy(),
+        depth=np.full((48, 64), z, np.float32),
+        K_depth=K,
+        K_color=K,
+        T_world_cam=np.eye(4) if T is None else T,
+        timestamp=0.0,
+        index=index,
+    )
+
+
+def translated(x: float, y: float = 0.0) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = (x, y, 0)
+    return T
+
+
+def dense(vol: Volume) -> dict[tuple[int, int, int], tuple[float, float]]:
+    """{voxel coordinate: (tsdf_sum, weight)} of observed voxels, for backend-free comparison."""
+    coords = vol.voxel_coords().reshape(-1, 3).cpu().numpy()
+    s = vol.tsdf_sum.reshape(-1).cpu().numpy()
+    w = vol.weight.reshape(-1).cpu().numpy()
+    return {tuple(c): (a, b) for c, a, b in zip(coords, s, w, strict=True) if b > 0}
+
+
+class TestPlane:
+    @pytest.mark.parametrize("z", [0.5, 1.0, 1.37])
+    def test_mesh_lies_at_the_plane_depth(self, z):
+        vol = Volume(FusionConfig(voxel_size_m=0.01), device="cpu")
+        vol.integrate(plane_frame(z))
+        mesh = extract_mesh(vol)
+        assert mesh.n_faces > 1000
+        assert np.abs(mesh.vertices[:, 2] - z).max() < 0.01  # within one voxel
+        # Faces point back at the camera (free space side).
+        assert mesh.to_trimesh().face_normals[:, 2].mean() < -0.99
+
+    def test_tsdf_values_are_truncated_signed_distances(self):
+        cfg = FusionConfig(voxel_size_m=0.01, trunc_voxels=3)
+        vol = Volume(cfg, device="cpu")
+        vol.integrate(plane_frame(1.0))
+        coords = vol.voxel_coords().reshape(-1, 3).numpy()
+        tsdf = vol.tsdf().reshape(-1).numpy()
+        w = vol.weight.reshape(-1).numpy()
+        on_axis = (coords[:, 0] == 0) & (coords[:, 1] == 0) & (w > 0)
+        zs = coords[on_axis, 2] * 0.01
+        expected = np.clip((1.0 - zs) / cfg.trunc_m, None, 1.0)
+        np.testing.assert_allclose(tsdf[on_axis], expected, atol=1e-5)
+        assert zs.max() <= 1.0 + cfg.trunc_m + 1e-6  # nothing integrated behind the band
+        assert np.all(tsdf[on_axis][zs < 1.0 - cfg.trunc_m] == 1.0)  # free space in front
+
+    def test_mesh_stays_inside_what_was_seen(self):
+        vol = Volume(FusionConfig(voxel_size_m=0.01), device="cpu")
+        vol.integrate(plane_frame(1.0))
+        mesh = extract_mesh(vol)
+        half_w = 32 / 100 * 1.0  # frustum half-width at 1 m
+        assert np.abs(mesh.vertices[:, 0]).max() <= half_w + 0.02
+
+    def test_colour_is_the_observed_colour(self):
+        vol = Volume(FusionConfig(voxel_size_m=0.01), device="cpu")
+        vol.integrate(plane_frame(1.0, color=(10, 200, 90)))
+        mesh = extract_mesh(vol)
+        assert np.abs(mesh.colors.astype(int) - [10, 200, 90]).max() <= 1
+
+
+class TestMerge:
+    def test_two_halves_merge_into_the_whole(self, redkitchen):
+        frames = list(open_capture(redkitchen, CaptureOptions(max_frames=6, stride=5)))
+        cfg = FusionConfig(voxel_size_m=0.04)
+        whole = Volume(cfg, device="cpu")
+        a, b = Volume(cfg, device="cpu"), Volume(cfg, device="cpu")
+        for i, f in enumerate(frames):
+            whole.integrate(f)
+            (a if i % 2 else b).integrate(f)
+        a.merge_(b)
+        da, dw = dense(a), dense(whole)
+        assert da.keys() == dw.keys()
+        got = np.array([da[k] for k in dw])
+        want = np.array([dw[k] for k in dw])
+        np.testing.assert_allclose(got, want, atol=1e-4)
+        assert a.frames_integrated == whole.frames_integrated
+
+    def test_merge_rejects_other_voxel_size(self):
+        with pytest.raises(ConfigError, match="cannot merge"):
+            Volume(FusionConfig(voxel_size_m=0.04)).merge_(Volume(FusionConfig(voxel_size_m=0.02)))
+
+
+class TestChannels:
+    @pytest.mark.parametrize("pooled", [False, True])
+    def test_extra_channel_running_average(self, pooled):
+        spec = ChannelSpec("feat", 5, pooled=pooled)
+        vol = Volume(FusionConfig(voxel_size_m=0.02), channels=(spec,), device="cpu")
+        for value in (1.0, 3.0):
+            fmap = FeatureMap.regular(torch.full((6, 8, 5), value), (48, 64))
+            vol.integrate(plane_frame(1.0), maps={"feat": fmap})
+        flat = torch.arange(vol.n_voxels)
+        mean, w = vol.channels["feat"].mean(flat)
+        sampled = w > 0
+        assert int(sampled.sum()) > 100
+        torch.testing.assert_close(mean[sampled], torch.full_like(mean[sampled], 2.0))
+        assert torch.all(w[sampled] == 2)
+
+    def test_pooled_channel_stores_only_band_voxels(self):
+        spec = ChannelSpec("feat", 64, pooled=True)
+        vol = Volume(FusionConfig(voxel_size_m=0.02), channels=(spec,), device="cpu")
+        fmap = FeatureMap.regular(torch.ones(6, 8, 64), (48, 64))
+        vol.integrate(plane_frame(1.0), maps={"feat": fmap})
+        assert 0 < vol.channels["feat"].n_rows < vol.n_voxels / 4
+
+    def test_map_width_is_checked(self):
+        vol = Volume(channels=(ChannelSpec("feat", 5),), device="cpu")
+        with pytest.raises(ShapeError, match="expected 5 channels"):
+            vol.integrate(
+                plane_frame(1.0), maps={"feat": FeatureMap.regular(torch.ones(2, 2, 4), (48, 64))}
+            )
+
+    def test_bilinear_sampling_at_true_cell_positions(self):
+        # A map whose value is the cell's x position: the fused value must be the voxel's
+        # projected column, wherever the cells are placed.
+        spec = ChannelSpec("ux", 1)
+        vol = Volume(FusionConfig(voxel_size_m=0.01), channels=(spec,), device="cpu")
+        x = torch.tensor([0.0, 10.0, 40.0, 63.0])  # uneven cell centres
+        fmap = FeatureMap(
+            x.reshape(1, 4, 1).expand(3, 4, 1).contiguous(),
+            x,
+            torch.tensor([0.0, 20.0, 47.0]),
+            (48, 64),
+        )
+        vol.integrate(plane_frame(1.0), maps={"ux": fmap})
+        coords = vol.voxel_coords().reshape(-1, 3)
+        mean, w = vol.channels["ux"].mean(torch.arange(vol.n_voxels))
+        ok = w > 0
+        c = coords[ok].double() * 0.01
+        u = 100 * c[:, 0] / c[:, 2] + 31.5
+        inside = (u >= 0) & (u <= 63)  # beyond the outer cell centres the map is clamped
+        assert int(inside.sum()) > 1000
+        torch.testing.assert_close(mean[ok, 0].double()[inside], u[inside], atol=1e-3, rtol=0)
+
+
+class TestBackends:
+    def test_torch_backend_matches_numba(self, redkitchen):
+        frames = list(open_capture(redkitchen, CaptureOptions(max_frames=3, stride=10)))
+        cfg = FusionConfig(voxel_size_m=0.04)
+        vn = Volume(cfg, device="cpu", backend="numba")
+        vt = Volume(cfg, device="cpu", backend="torch")
+        for f in frames:
+            vn.integrate(f)
+            vt.integrate(f)
+        dn, dt = dense(vn), dense(vt)
+        common = dn.keys() & dt.keys()
+        assert len(common) > 0.99 * max(len(dn), len(dt))
+        a = np.array([dn[k] for k in common])
+        b = np.array([dt[k] for k in common])
+        assert np.mean(np.abs(a - b) > 1e-3) < 0.002  # float32 vs float64 rounding at pixel edges
+        mn, mt = extract_mesh(vn), extract_mesh(vt)
+        assert abs(mn.n_faces - mt.n_faces) < 0.01 * mn.n_faces
+
+    @pytest.mark.gpu
+    def test_cuda_matches_cpu(self, redkitchen):
+        frames = list(open_capture(redkitchen, CaptureOptions(max_frames=3, stride=10)))
+        vc = Volume(FusionConfig(), device="cpu")
+        vg = Volume(FusionConfig(), device="cuda")
+        for f in frames:
+            vc.integrate(f)
+            vg.integrate(f)
+        dc, dg = dense(vc), dense(vg)
+        common = dc.keys() & dg.keys()
+        assert len(common) > 0.99 * len(dc)
+
+
+class TestIO:
+    @pytest.mark.parametrize("pooled", [False, True])
+    def test_save_load_round_trip(self, tmp_path, pooled):
+        spec = ChannelSpec("feat", 4, pooled=pooled)
+        vol = Volume(
+            FusionConfig(voxel_size_m=0.02), channels=(ChannelSpec("color", 3), spec), device="cpu"
+        )
+        fmap = FeatureMap.regular(torch.rand(6, 8, 4), (48, 64))
+        vol.integrate(plane_frame(1.0), maps={"feat": fmap})
+        vol.integrate(plane_frame(1.2, T=translated(0.3)), maps={"feat": fmap})
+        save_volume(vol, tmp_path / "v")
+        back = load_volume(tmp_path / "v")
+        assert back.n_blocks == vol.n_blocks
+        torch.testing.assert_close(back.tsdf_sum, vol.tsdf_sum)
+        flat = torch.arange(vol.n_voxels)
+        for name in ("color", "feat"):
+            torch.testing.assert_close(
+                back.channels[name].mean(flat), vol.channels[name].mean(flat)
+            )
+        # Integration continues after loading (the index is rebuilt).
+        back.integrate(plane_frame(1.0), maps={"feat": fmap})
+        assert back.frames_integrated == 3
+
+    def test_load_rejects_garbage(self, tmp_path):
+        from insitu.errors import InsituError
+
+        (tmp_path / "volume.json").write_text("{not json")
+        (tmp_path / "volume.npz").write_bytes(b"zz")
+        with pytest.raises(InsituError, match="volume.json"):
+            load_volume(tmp_path)
+
+
+def test_incremental_without_bounds():
+    vol = Volume(FusionConfig(voxel_size_m=0.02), device="cpu")
+    vol.integrate(plane_frame(1.0))
+    n = vol.n_blocks
+    before = vol.tsdf_sum.clone()
+    vol.integrate(plane_frame(1.0, T=translated(25.0, -40.0)))  # far away: new blocks only
+    assert vol.n_blocks > n
+    torch.testing.assert_close(vol.tsdf_sum[:n], before)
+    assert vol.block_coords[n:, 0].min() * 0.16 > 24
+
+
+def test_real_frames_make_a_plausible_mesh(redkitchen):
+    reader = open_capture(redkitchen, CaptureOptions(max_frames=4, stride=20))
+    vol = Volume(FusionConfig(voxel_size_m=0.04), device="cpu")
+    for f in reader:
+        vol.integrate(f)
+    mesh = extract_mesh(vol)
+    assert mesh.n_faces > 2000
+    extent = mesh.vertices.max(0) - mesh.vertices.min(0)
+    assert np.all(extent > 0.5) and np.all(extent < 10)
