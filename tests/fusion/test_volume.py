@@ -215,7 +215,7 @@ class TestIO:
 
         (tmp_path / "volume.json").write_text("{not json")
         (tmp_path / "volume.npz").write_bytes(b"zz")
-        with pytest.raises(InsituError, match="volume.json"):
+        with pytest.raises(InsituError, match=r"volume\.json"):
             load_volume(tmp_path)
 
 

@@ -17,7 +17,9 @@ from insitu.errors import InsituError
 # Modules under insitu.cli that each add one or more sub-commands.
 COMMAND_MODULES = [
     "insitu.cli.capture_cmds",
+    "insitu.cli.model_cmds",
     "insitu.cli.fuse_cmd",
+    "insitu.cli.demo_cmds",
 ]
 
 

@@ -17,7 +17,13 @@ from insitu.synth.catalog import CLASS_IDS, CLASS_NAMES
 from insitu.synth.day2 import ObjectChange, make_day2
 from insitu.synth.effects import SensorEffects
 from insitu.synth.generate import make_room
-from insitu.synth.groundtruth import GroundTruth, label_points, load_ground_truth, sample_surface
+from insitu.synth.groundtruth import (
+    GroundTruth,
+    label_points,
+    load_ground_truth,
+    sample_surface,
+    surface_distance,
+)
 from insitu.synth.primitives import Box, Cylinder, Rect, Sphere
 from insitu.synth.render import RenderedFrame, render_capture, render_frame
 from insitu.synth.room import Room, SceneObject
@@ -49,5 +55,6 @@ __all__ = [
     "render_capture",
     "render_frame",
     "sample_surface",
+    "surface_distance",
     "write_capture",
 ]

@@ -162,3 +162,15 @@ def load_ground_truth(path: str | Path) -> GroundTruth:
         )
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise CaptureError(f"{f}: malformed ground truth ({exc!r})") from None
+
+
+def surface_distance(room: Room, points: np.ndarray, *, pad_m: float = 0.5) -> np.ndarray:
+    """(N,) unsigned distance in metres from world points (N, 3) to the nearest GT surface.
+
+    Exact for points within ``pad_m`` of an object's bounds (every point, for the floor,
+    walls and ceiling); farther from every object it is the distance to the structure.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ShapeError(f"points: expected (N, 3), got {p.shape}")
+    return np.abs(_min_sdf(room, p, pad_m)[0])

@@ -1,0 +1,59 @@
+"""The command line, end to end on small inputs."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from insitu.cli import main
+
+
+def test_info_prints_the_detected_format(redkitchen, capsys):
+    assert main(["info", str(redkitchen), "--max-frames", "2", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["format"] == "7scenes"
+    assert info["selected_frames"] == 2
+    assert info["depth_resolution"] == "640x480"
+
+
+def test_fuse_writes_volume_and_meshes(redkitchen, tmp_path, capsys):
+    out = tmp_path / "scene"
+    rc = main(
+        [
+            "fuse",
+            str(redkitchen),
+            "--max-frames",
+            "3",
+            "--stride",
+            "10",
+            "--voxel",
+            "0.05",
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
+    assert rc == 0
+    for name in ("volume.json", "volume.npz", "mesh.ply", "mesh.glb"):
+        assert (out / name).stat().st_size > 0
+    summary = capsys.readouterr().out
+    assert "fused 3 frames (0 skipped)" in summary and "vertices" in summary
+
+
+def test_bad_capture_gives_a_clear_error(tmp_path, capsys):
+    (tmp_path / "notes.txt").write_text("hello")
+    assert main(["fuse", str(tmp_path), "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert "not a known capture format" in err and "7scenes" in err
+
+
+@pytest.mark.parametrize("flag", ["--stride=0", "--max-frames=0", "--max-depth=-1"])
+def test_bad_options_are_rejected(redkitchen, flag, capsys):
+    assert main(["info", str(redkitchen), flag]) == 1
+    assert "must be" in capsys.readouterr().err
+
+
+def test_no_command_prints_help(capsys):
+    assert main([]) == 2
+    assert "fuse" in capsys.readouterr().out
