@@ -239,3 +239,46 @@ def test_real_frames_make_a_plausible_mesh(redkitchen):
     assert mesh.n_faces > 2000
     extent = mesh.vertices.max(0) - mesh.vertices.min(0)
     assert np.all(extent > 0.5) and np.all(extent < 10)
+
+
+class TestViewWeights:
+    def test_uniform_is_one_per_view(self):
+        vol = Volume(FusionConfig(voxel_size_m=0.02), device="cpu")
+        vol.integrate(plane_frame(1.0))
+        w = vol.weight[vol.weight > 0]
+        assert torch.all(w == 1)
+
+    def test_quality_downweights_grazing_and_far_views(self):
+        from insitu.fusion.weights import view_weights
+
+        # A floor seen at a grazing angle: depth grows quickly with image row.
+        rows = np.arange(48, dtype=np.float32)[:, None]
+        slanted = np.broadcast_to(1.0 + 0.05 * rows, (48, 64)).astype(np.float32)
+        w_flat = view_weights(np.full((48, 64), 1.0, np.float32), K, mode="quality")
+        w_slant = view_weights(slanted, K, mode="quality")
+        w_far = view_weights(np.full((48, 64), 3.0, np.float32), K, mode="quality")
+        inner = (slice(2, -2), slice(2, -2))
+        # A fronto-parallel plane is seen at the angle of each pixel's ray.
+        u = (np.arange(64) - K[0, 2]) / K[0, 0]
+        v = (np.arange(48) - K[1, 2]) / K[1, 1]
+        cos = 1 / np.sqrt(1 + u[None, :] ** 2 + v[:, None] ** 2)
+        np.testing.assert_allclose(w_flat[inner], cos[inner], atol=1e-3)
+        assert w_slant[inner].mean() < 0.5 * w_flat[inner].mean()
+        np.testing.assert_allclose(w_far[inner], cos[inner] / 9, atol=1e-3)
+        conf = np.full((48, 64), 1, np.uint8)
+        w_conf = view_weights(np.full((48, 64), 1.0, np.float32), K, mode="quality", confidence=conf)
+        np.testing.assert_allclose(w_conf[inner], cos[inner] * 2 / 3, atol=1e-3)
+
+    def test_quality_weights_agree_across_backends(self):
+        cfg = FusionConfig(voxel_size_m=0.02, weight_mode="quality")
+        vn = Volume(cfg, device="cpu", backend="numba")
+        vt = Volume(cfg, device="cpu", backend="torch")
+        for v in (vn, vt):
+            v.integrate(plane_frame(1.5))
+        dn, dt = dense(vn), dense(vt)
+        common = dn.keys() & dt.keys()
+        assert len(common) > 0.99 * len(dn)
+        a = np.array([dn[k] for k in common])
+        b = np.array([dt[k] for k in common])
+        assert np.mean(np.abs(a - b) > 1e-3) < 0.002  # rounding at pixel edges
+        assert 0.4 < a[:, 1].max() < 0.5  # (1 m / 1.5 m)^2

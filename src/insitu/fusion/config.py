@@ -22,6 +22,9 @@ class FusionConfig:
     """Depth beyond this is ignored during integration (None: use all valid depth)."""
     block_voxels: int = 8
     """Voxels per block edge; blocks are the unit of allocation."""
+    weight_mode: str = "uniform"
+    """Per-view weights: ``uniform`` (1 per view, as the paper) or ``quality`` (down-weights
+    grazing angles, far depth and low device confidence; see ``insitu.fusion.weights``)."""
     alloc_pixel_stride: int | None = None
     """Depth pixels sampled for block allocation (every N-th per axis). None: about 160
     samples across the image width; the claimed region grows to cover the gaps."""
@@ -35,6 +38,8 @@ class FusionConfig:
             raise ConfigError(f"block_voxels must be 4, 8 or 16, got {self.block_voxels}")
         if self.depth_max_m is not None and not self.depth_max_m > 0:
             raise ConfigError(f"depth_max_m must be > 0, got {self.depth_max_m}")
+        if self.weight_mode not in ("uniform", "quality"):
+            raise ConfigError(f"weight_mode must be 'uniform' or 'quality', got {self.weight_mode!r}")
         if self.alloc_pixel_stride is not None and not 1 <= self.alloc_pixel_stride <= 16:
             raise ConfigError(
                 f"alloc_pixel_stride must be in [1, 16], got {self.alloc_pixel_stride}"

@@ -126,6 +126,7 @@ def integrate_tsdf(
     trunc_m,
     K_color,
     T_color_depth,
+    view_w,
     tsdf_sum,
     weight,
     band_flat,
@@ -134,6 +135,8 @@ def integrate_tsdf(
     band_count,
 ):
     """Running-average TSDF update of every voxel of the touched blocks.
+
+    ``view_w`` is an (h, w) per-pixel weight image, or empty for weight 1 everywhere.
 
     Voxels whose signed distance lies within the truncation band are also listed, per touched
     block ``t``, in ``band_*[t * B^3 : t * B^3 + band_count[t]]`` (flat voxel index,
@@ -144,6 +147,7 @@ def integrate_tsdf(
     fx, fy, cx, cy = K_depth[0, 0], K_depth[1, 1], K_depth[0, 2], K_depth[1, 2]
     fxc, fyc, cxc, cyc = K_color[0, 0], K_color[1, 1], K_color[0, 2], K_color[1, 2]
     R, C = T_cam_world, T_color_depth
+    weighted = view_w.shape[0] > 0
     for t in nb.prange(n_touched):
         b = touched[t]
         base = t * nvox
@@ -176,7 +180,9 @@ def integrate_tsdf(
                     if sdf < -trunc_m:
                         continue
                     i = (ix * bdim + iy) * bdim + iz
-                    wv = 1.0
+                    wv = view_w[v, u] if weighted else 1.0
+                    if wv <= 0.0:
+                        continue
                     tsdf_sum[b, i] += wv * min(1.0, sdf / trunc_m)
                     weight[b, i] += wv
                     if sdf >= trunc_m:

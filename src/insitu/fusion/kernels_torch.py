@@ -64,8 +64,11 @@ def integrate_tsdf(
     T_color_depth: torch.Tensor,
     tsdf_sum: torch.Tensor,
     weight: torch.Tensor,
+    view_w: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Update the TSDF of every voxel of blocks ``rows`` in place.
+
+    ``view_w``: optional (h, w) per-pixel weights (None: weight 1).
 
     Returns the band: flat voxel indices (M,), colour-camera pixel positions (M, 2) and view
     weights (M,) of the voxels within the truncation band.
@@ -87,6 +90,11 @@ def integrate_tsdf(
     ok &= (d > 0) & (sdf >= -trunc_m)
     tsdf = torch.clamp(sdf / trunc_m, max=1.0)
     wv = ok.to(torch.float32)
+    if view_w is not None:
+        pix = torch.zeros_like(z)
+        pix[ok] = view_w[v[ok], u[ok]]
+        wv = wv * pix
+        ok &= wv > 0
     tsdf_sum[rows] += torch.where(ok, tsdf, torch.zeros_like(tsdf)) * wv
     weight[rows] += wv
     band = ok & (sdf < trunc_m)

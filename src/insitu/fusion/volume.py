@@ -27,6 +27,7 @@ from insitu.fusion.blockindex import (
 )
 from insitu.fusion.channels import Channel
 from insitu.fusion.config import COLOR, ChannelSpec, FusionConfig
+from insitu.fusion.weights import view_weights
 from insitu.models.base import FeatureMap
 
 
@@ -180,10 +181,13 @@ class Volume:
             depth = np.where(depth > self.config.depth_max_m, np.float32(0), depth)
         T_world_cam = frame.T_world_cam.astype(np.float64)
         T_cam_world = np.linalg.inv(T_world_cam)
+        view_w = view_weights(
+            depth, frame.K_depth, mode=self.config.weight_mode, confidence=frame.confidence
+        )
         if self.backend == "numba":
-            rows, band = self._integrate_numba(frame, depth, T_world_cam, T_cam_world)
+            rows, band = self._integrate_numba(frame, depth, T_world_cam, T_cam_world, view_w)
         else:
-            rows, band = self._integrate_torch(frame, depth, T_world_cam, T_cam_world)
+            rows, band = self._integrate_torch(frame, depth, T_world_cam, T_cam_world, view_w)
         for name, ch in self.channels.items():
             if name == COLOR.name:
                 h, w = frame.color_hw
@@ -201,7 +205,7 @@ class Volume:
         self.frames_integrated += 1
         return len(rows)
 
-    def _integrate_numba(self, frame, depth, T_world_cam, T_cam_world):
+    def _integrate_numba(self, frame, depth, T_world_cam, T_cam_world, view_w):
         cfg = self.config
         K = frame.K_depth.astype(np.float64)
         stride = cfg.pixel_stride(depth.shape[1])
@@ -259,6 +263,7 @@ class Volume:
             cfg.trunc_m,
             frame.K_color.astype(np.float64),
             frame.T_color_depth.astype(np.float64),
+            view_w,
             self._tsdf_sum.numpy(),
             self._weight.numpy(),
             band_flat,
@@ -268,7 +273,7 @@ class Volume:
         )
         return touched[:n_touched], (band_flat, band_uv, band_w, band_count)
 
-    def _integrate_torch(self, frame, depth, T_world_cam, T_cam_world):
+    def _integrate_torch(self, frame, depth, T_world_cam, T_cam_world, view_w):
         cfg, dev = self.config, self.device
 
         def tt(a: np.ndarray) -> torch.Tensor:
@@ -297,6 +302,7 @@ class Volume:
             T_color_depth=tt(frame.T_color_depth),
             tsdf_sum=self._tsdf_sum,
             weight=self._weight,
+            view_w=tt(view_w) if view_w.size else None,
         )
         return rows, band
 
