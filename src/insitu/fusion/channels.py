@@ -65,7 +65,19 @@ class Channel:
         return torch.where(w[:, None] > 0, mean, torch.zeros_like(mean)), w
 
     # ------------------------------------------------------------------------- updates
-    def accumulate(self, band, values, x, y, image_hw: tuple[int, int], *, backend: str) -> None:
+    def accumulate(
+        self,
+        band,
+        values,
+        x,
+        y,
+        image_hw: tuple[int, int],
+        *,
+        backend: str,
+        cell_depth: np.ndarray | None = None,
+        depth_tol_m: float = 0.0,
+        depth_tol_per_m: float = 0.0,
+    ) -> None:
         """Add bilinear samples of one frame's map at the frame's band voxels.
 
         Args:
@@ -74,7 +86,11 @@ class Channel:
             values: (h, w, C) map, numpy or torch, any numeric dtype.
             x, y: (w,) and (h,) cell centres in colour-image pixels.
             image_hw: (H, W) of the colour image.
+            cell_depth: (h, w) depth seen at each cell, for depth-consistent sampling (None:
+                no check); see ``kernels_numba.accumulate_channel``.
         """
+        if cell_depth is None:
+            cell_depth = np.zeros((0, 0), dtype=np.float32)
         H, W = image_hw
         if backend == "numba":
             flat, uv, wv, count = band
@@ -105,6 +121,9 @@ class Channel:
                 W,
                 H,
                 values,
+                cell_depth,
+                depth_tol_m,
+                depth_tol_per_m,
                 slots,
                 self.sum.numpy(),
                 self.w.numpy(),
@@ -123,6 +142,9 @@ class Channel:
             height=H,
             values=_t(values, self.device),
             slots=self.slots if self.spec.pooled else None,
+            cell_depth=_t(cell_depth, self.device) if cell_depth.size else None,
+            depth_tol_m=depth_tol_m,
+            depth_tol_per_m=depth_tol_per_m,
             ch_sum=self.sum,
             ch_w=self.w,
         )

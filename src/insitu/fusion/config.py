@@ -39,7 +39,9 @@ class FusionConfig:
         if self.depth_max_m is not None and not self.depth_max_m > 0:
             raise ConfigError(f"depth_max_m must be > 0, got {self.depth_max_m}")
         if self.weight_mode not in ("uniform", "quality"):
-            raise ConfigError(f"weight_mode must be 'uniform' or 'quality', got {self.weight_mode!r}")
+            raise ConfigError(
+                f"weight_mode must be 'uniform' or 'quality', got {self.weight_mode!r}"
+            )
         if self.alloc_pixel_stride is not None and not 1 <= self.alloc_pixel_stride <= 16:
             raise ConfigError(
                 f"alloc_pixel_stride must be in [1, 16], got {self.alloc_pixel_stride}"

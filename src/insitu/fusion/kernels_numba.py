@@ -140,7 +140,8 @@ def integrate_tsdf(
 
     Voxels whose signed distance lies within the truncation band are also listed, per touched
     block ``t``, in ``band_*[t * B^3 : t * B^3 + band_count[t]]`` (flat voxel index,
-    colour-camera pixel position, view weight), which the channel kernels then consume.
+    colour-camera pixel position and depth (u, v, z), view weight), which the channel kernels
+    then consume.
     """
     h, w = depth.shape
     nvox = bdim * bdim * bdim
@@ -196,6 +197,7 @@ def integrate_tsdf(
                     band_flat[e] = np.int64(b) * nvox + i
                     band_uv[e, 0] = fxc * xc / zc + cxc
                     band_uv[e, 1] = fyc * yc / zc + cyc
+                    band_uv[e, 2] = zc
                     band_w[e] = wv
                     cnt += 1
         band_count[t] = cnt
@@ -249,6 +251,9 @@ def accumulate_channel(
     width,
     height,
     values,
+    cell_depth,
+    depth_tol_m,
+    depth_tol_per_m,
     slots,
     ch_sum,
     ch_w,
@@ -259,8 +264,15 @@ def accumulate_channel(
     ``(gx[j], gy[i])`` in a ``width x height`` colour image. Projections outside the image
     are skipped. ``slots`` maps flat voxel -> storage row (pooled channel) or is empty, in
     which case the row is the flat voxel index (dense channel).
+
+    Depth-consistent sampling: ``cell_depth`` (h, w) is the depth seen at each cell (empty:
+    no check). A cell whose depth differs from the voxel's by more than
+    ``depth_tol_m + depth_tol_per_m * z`` saw another surface (the voxel is occluded there or
+    lies across a depth edge): it is left out and the other corners are renormalised, so
+    features of a chair do not bleed onto the wall behind it.
     """
     C = values.shape[2]
+    check_depth = cell_depth.shape[0] > 0
     pooled = slots.shape[0] > 0
     sx = _uniform_step(gx)
     sy = _uniform_step(gy)
@@ -281,6 +293,20 @@ def accumulate_channel(
             w01 = (1 - fy) * fx
             w10 = fy * (1 - fx)
             w11 = fy * fx
+            if check_depth:
+                z = band_uv[e, 2]
+                tol = depth_tol_m + depth_tol_per_m * z
+                w00 *= _consistent(cell_depth[i0, j0], z, tol)
+                w01 *= _consistent(cell_depth[i0, j1], z, tol)
+                w10 *= _consistent(cell_depth[i1, j0], z, tol)
+                w11 *= _consistent(cell_depth[i1, j1], z, tol)
+                total = w00 + w01 + w10 + w11
+                if total <= 1e-6:
+                    continue
+                w00 /= total
+                w01 /= total
+                w10 /= total
+                w11 /= total
             wv = band_w[e]
             for c in range(C):
                 s = (
@@ -291,6 +317,14 @@ def accumulate_channel(
                 )
                 ch_sum[row, c] += wv * s
             ch_w[row] += wv
+
+
+@nb.njit(inline="always", cache=True)
+def _consistent(d_cell, z, tol):
+    """1.0 when a cell's depth agrees with the voxel's (or is unknown), else 0.0."""
+    if d_cell <= 0.0 or abs(d_cell - z) <= tol:
+        return 1.0
+    return 0.0
 
 
 @nb.njit(cache=True)

@@ -70,8 +70,8 @@ def integrate_tsdf(
 
     ``view_w``: optional (h, w) per-pixel weights (None: weight 1).
 
-    Returns the band: flat voxel indices (M,), colour-camera pixel positions (M, 2) and view
-    weights (M,) of the voxels within the truncation band.
+    Returns the band: flat voxel indices (M,), colour-camera pixel positions and depths
+    (M, 3: u, v, z) and view weights (M,) of the voxels within the truncation band.
     """
     h, w = depth.shape
     nvox = bdim**3
@@ -107,6 +107,7 @@ def integrate_tsdf(
         [
             K_color[0, 0] * cc[:, 0] / cc[:, 2] + K_color[0, 2],
             K_color[1, 1] * cc[:, 1] / cc[:, 2] + K_color[1, 2],
+            cc[:, 2],
         ],
         dim=1,
     )
@@ -133,6 +134,9 @@ def accumulate_channel(
     height: int,
     values: torch.Tensor,
     slots: torch.Tensor | None,
+    cell_depth: torch.Tensor | None = None,
+    depth_tol_m: float = 0.0,
+    depth_tol_per_m: float = 0.0,
     ch_sum: torch.Tensor,
     ch_w: torch.Tensor,
 ) -> None:
@@ -140,21 +144,28 @@ def accumulate_channel(
 
     ``slots`` (pooled channels) must already hold a row for every band voxel.
     """
-    u, v = uv[:, 0], uv[:, 1]
+    u, v, z = uv[:, 0], uv[:, 1], uv[:, 2]
     inside = (u >= -0.5) & (v >= -0.5) & (u <= width - 0.5) & (v <= height - 0.5)
-    flat, u, v, wv = flat[inside], u[inside], v[inside], wv[inside]
+    flat, u, v, z, wv = flat[inside], u[inside], v[inside], z[inside], wv[inside]
     i0, fy = _grid_pos(gy, v)
     j0, fx = _grid_pos(gx, u)
     i1 = (i0 + 1).clamp(max=gy.numel() - 1)
     j1 = (j0 + 1).clamp(max=gx.numel() - 1)
     vals = values.to(torch.float32)
-    fx, fy = fx[:, None], fy[:, None]
-    s = (
-        (1 - fy) * (1 - fx) * vals[i0, j0]
-        + (1 - fy) * fx * vals[i0, j1]
-        + fy * (1 - fx) * vals[i1, j0]
-        + fy * fx * vals[i1, j1]
-    )
+    corners = [(i0, j0), (i0, j1), (i1, j0), (i1, j1)]
+    w = torch.stack([(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx], dim=1)
+    if cell_depth is not None:
+        tol = depth_tol_m + depth_tol_per_m * z
+        ok = torch.stack(
+            [(cell_depth[a, b] <= 0) | ((cell_depth[a, b] - z).abs() <= tol) for a, b in corners], 1
+        )
+        w = w * ok
+        total = w.sum(1)
+        keep = total > 1e-6
+        w = w[keep] / total[keep, None]
+        flat, wv = flat[keep], wv[keep]
+        corners = [(a[keep], b[keep]) for a, b in corners]
+    s = sum(w[:, k : k + 1] * vals[a, b] for k, (a, b) in enumerate(corners))
     rows = flat if slots is None else slots[flat].to(torch.int64)
     ch_sum.index_add_(0, rows, s * wv[:, None])
     ch_w.index_add_(0, rows, wv)

@@ -27,7 +27,7 @@ from insitu.fusion.blockindex import (
 )
 from insitu.fusion.channels import Channel
 from insitu.fusion.config import COLOR, ChannelSpec, FusionConfig
-from insitu.fusion.weights import view_weights
+from insitu.fusion.weights import cell_depths, view_weights
 from insitu.models.base import FeatureMap
 
 
@@ -100,6 +100,16 @@ class Volume:
         """(N, B^3, 3) int64 voxel coordinates of every allocated voxel."""
         local = kt.local_voxel_offsets(self.config.block_voxels, self.device)
         return self.block_coords.to(torch.int64)[:, None, :] * self.config.block_voxels + local
+
+    def flat_index(self, voxel_coords: torch.Tensor) -> torch.Tensor:
+        """Flat indices (row * B^3 + local) of integer voxel coordinates (M, 3); -1 if absent."""
+        B = self.config.block_voxels
+        vc = voxel_coords.to(self.device, torch.int64)
+        blk = torch.div(vc, B, rounding_mode="floor")
+        loc = vc - blk * B
+        rows = self.rows_of(blk)
+        local = (loc[:, 0] * B + loc[:, 1]) * B + loc[:, 2]
+        return torch.where(rows >= 0, rows * self.nvox + local, torch.full_like(rows, -1))
 
     @property
     def n_voxels(self) -> int:
@@ -201,7 +211,23 @@ class Volume:
                 )
             elif name in maps:
                 m = maps[name]
-                ch.accumulate(band, m.features, m.x, m.y, m.image_hw, backend=self.backend)
+                cell_depth = cell_depths(depth, frame, m.x, m.y)
+                # Cells a corner apart see points about spacing * z / f apart laterally; allow
+                # the depth to change that much twice over (surfaces up to ~60 degrees).
+                spacing_px = (
+                    float((m.x[-1] - m.x[0]) / max(1, len(m.x) - 1)) if len(m.x) > 1 else 1.0
+                )
+                ch.accumulate(
+                    band,
+                    m.features,
+                    m.x,
+                    m.y,
+                    m.image_hw,
+                    backend=self.backend,
+                    cell_depth=cell_depth,
+                    depth_tol_m=self.config.trunc_m,
+                    depth_tol_per_m=2.0 * spacing_px / float(frame.K_color[0, 0]),
+                )
         self.frames_integrated += 1
         return len(rows)
 
@@ -248,7 +274,7 @@ class Volume:
         self._index.size = self.n_blocks
         m = n_touched * self.nvox
         band_flat = np.empty(m, dtype=np.int64)
-        band_uv = np.empty((m, 2), dtype=np.float32)
+        band_uv = np.empty((m, 3), dtype=np.float32)
         band_w = np.empty(m, dtype=np.float32)
         band_count = np.empty(n_touched, dtype=np.int64)
         kn.integrate_tsdf(

@@ -48,9 +48,8 @@ def view_weights(
     # A neighbour across a depth edge makes a bogus normal: trust only smooth neighbourhoods.
     z = depth
     smooth = np.ones_like(valid_n)
-    smooth[1:-1, 1:-1] = (
-        (np.abs(z[1:-1, 2:] - z[1:-1, :-2]) < 0.1 * z[1:-1, 1:-1])
-        & (np.abs(z[2:, 1:-1] - z[:-2, 1:-1]) < 0.1 * z[1:-1, 1:-1])
+    smooth[1:-1, 1:-1] = (np.abs(z[1:-1, 2:] - z[1:-1, :-2]) < 0.1 * z[1:-1, 1:-1]) & (
+        np.abs(z[2:, 1:-1] - z[:-2, 1:-1]) < 0.1 * z[1:-1, 1:-1]
     )
     w_angle = np.where(valid_n & smooth, np.maximum(cos, _MIN_COS), 1.0)
     w_depth = np.minimum(1.0, (_REF_DEPTH_M / np.maximum(z, 1e-3)) ** 2)
@@ -58,3 +57,26 @@ def view_weights(
     if confidence is not None:
         out = out * (confidence.astype(np.float32) + 1.0) / 3.0
     return np.where(depth > 0, out, 0).astype(np.float32)
+
+
+def cell_depths(depth: np.ndarray, frame, x, y) -> np.ndarray:
+    """(h, w) float32 depth seen at a feature map's cell centres (0 where unknown).
+
+    Cell centres are colour-image pixels; each is mapped to the depth image through the two
+    cameras' intrinsics and rotation (the colour-depth baseline is ignored: a few cm at most),
+    then read with nearest-neighbour lookup, never interpolated.
+    """
+    xs = np.asarray(x.detach().cpu() if hasattr(x, "detach") else x, dtype=np.float64)
+    ys = np.asarray(y.detach().cpu() if hasattr(y, "detach") else y, dtype=np.float64)
+    X, Y = np.meshgrid(xs, ys)
+    rays_c = np.stack([X, Y, np.ones_like(X)], -1) @ np.linalg.inv(frame.K_color).T
+    R_dc = np.linalg.inv(frame.T_color_depth)[:3, :3]
+    rays_d = rays_c @ R_dc.T
+    pix = rays_d @ frame.K_depth.T
+    u = np.rint(pix[..., 0] / pix[..., 2]).astype(np.int64)
+    v = np.rint(pix[..., 1] / pix[..., 2]).astype(np.int64)
+    h, w = depth.shape
+    ok = (u >= 0) & (u < w) & (v >= 0) & (v < h) & (pix[..., 2] > 0)
+    out = np.zeros(X.shape, dtype=np.float32)
+    out[ok] = depth[v[ok], u[ok]]
+    return out

@@ -1,0 +1,110 @@
+"""The processing pipeline: capture -> encoder + segmenter -> multichannel fusion -> scene.
+
+The CLI and the server call this; it only composes the stages.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+from tqdm import tqdm
+
+from insitu.capture.frame import Frame
+from insitu.fusion import COLOR, ChannelSpec, FusionConfig, Volume
+from insitu.models.base import Encoder
+from insitu.models.segment import Segmenter
+from insitu.scene.build import SceneConfig, build_scene
+from insitu.scene.scene import FEATURE, SEMANTIC, Scene
+
+ProgressFn = Callable[[float, str], None]
+"""``progress(fraction in [0, 1], stage name)``."""
+
+
+@dataclass
+class Timings:
+    encode_s: float = 0.0
+    fuse_s: float = 0.0
+    scene_s: float = 0.0
+    frames: int = 0
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {
+            "encode_s": round(self.encode_s, 3),
+            "fuse_s": round(self.fuse_s, 3),
+            "scene_s": round(self.scene_s, 3),
+            "frames": self.frames,
+            "fuse_ms_per_frame": round(1000 * self.fuse_s / max(1, self.frames), 2),
+            "encode_ms_per_frame": round(1000 * self.encode_s / max(1, self.frames), 2),
+        }
+
+
+def semantic_volume(
+    config: FusionConfig, encoder: Encoder, segmenter: Segmenter, *, device=None
+) -> Volume:
+    """An empty volume with colour, feature (D) and class-probability (C) channels."""
+    channels = (
+        COLOR,
+        ChannelSpec(FEATURE, encoder.dim, pooled=True),
+        ChannelSpec(SEMANTIC, len(segmenter.vocabulary), pooled=True),
+    )
+    return Volume(config, channels=channels, device=device)
+
+
+def fuse_semantic(
+    frames: Iterable[Frame],
+    volume: Volume,
+    encoder: Encoder,
+    segmenter: Segmenter,
+    *,
+    total: int | None = None,
+    progress: bool = True,
+    on_progress: ProgressFn | None = None,
+    timings: Timings | None = None,
+) -> Timings:
+    """Encode each frame and integrate geometry, colour, features and class probabilities."""
+    t = timings or Timings()
+    bar = tqdm(frames, total=total, desc="fuse", unit="frame", disable=not progress)
+    for i, frame in enumerate(bar):
+        t0 = time.perf_counter()
+        fmap = encoder.encode_image_dense(frame.rgb)
+        probs = segmenter.segment(frame.rgb, fmap)
+        t1 = time.perf_counter()
+        volume.integrate(frame, maps={FEATURE: fmap, SEMANTIC: probs})
+        t.encode_s += t1 - t0
+        t.fuse_s += time.perf_counter() - t1
+        t.frames += 1
+        if on_progress is not None and total:
+            on_progress(0.9 * (i + 1) / total, "fuse")
+    bar.close()
+    return t
+
+
+def process_frames(
+    frames: Iterable[Frame],
+    encoder: Encoder,
+    segmenter: Segmenter,
+    *,
+    fusion: FusionConfig | None = None,
+    scene: SceneConfig | None = None,
+    device=None,
+    total: int | None = None,
+    progress: bool = True,
+    on_progress: ProgressFn | None = None,
+) -> tuple[Scene, Volume, Timings]:
+    """Everything from frames to a scene with objects."""
+    vol = semantic_volume(fusion or FusionConfig(), encoder, segmenter, device=device)
+    timings = fuse_semantic(
+        frames, vol, encoder, segmenter, total=total, progress=progress, on_progress=on_progress
+    )
+    if on_progress is not None:
+        on_progress(0.9, "scene")
+    t0 = time.perf_counter()
+    sc = build_scene(vol, segmenter.vocabulary, encoder_name=encoder.name, config=scene)
+    timings.scene_s = time.perf_counter() - t0
+    sc.meta["timings"] = timings.to_dict()
+    if on_progress is not None:
+        on_progress(1.0, "done")
+    return sc, vol, timings

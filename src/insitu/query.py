@@ -1,0 +1,181 @@
+"""Natural-language search over a scene: per-vertex relevance and ranked objects.
+
+Method (the paper's, with its reference code's bugs fixed): the query is embedded with a prompt
+template and compared with every vertex's fused feature relative to negatives, the scene's own
+class names, by CLIP-Surgery "feature surgery". Surgery subtracts from each vertex/text
+similarity the part every text shares: with class weights ``w`` from the scene's global
+feature (the analogue of CLIP's class token; the reference took vertex 0 instead),
+
+    sim_q(v) = f_v . (w_q t_q - mean_k w_k t_k)
+
+which is one matrix-vector product per query (the reference built a V x T x D tensor, which
+is why it ran out of memory at 2 cm). The query's own text is never one of the negatives and
+nothing carries over from one query to the next. The heat map is ``sim_q`` min-max normalised
+over the vertices, drawn in the turbo colour map with alpha 0.5 * relevance (as the paper).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from insitu.errors import ConfigError, InsituError
+from insitu.models.base import Encoder
+from insitu.scene.scene import Scene
+
+
+@dataclass(frozen=True)
+class QueryConfig:
+    template: str = "a photo of {}"
+    """Prompt template for the query and the negatives (the paper's single template)."""
+    surgery: bool = True
+    """Subtract the redundant similarity shared by all texts (CLIP Surgery)."""
+    top_k: int = 10
+    """Objects returned."""
+    include_stuff: bool = False
+    """Rank background objects (walls, floor) too."""
+
+    def __post_init__(self) -> None:
+        if "{}" not in self.template:
+            raise ConfigError(f"template must contain '{{}}', got {self.template!r}")
+
+
+@dataclass
+class RankedObject:
+    key: str
+    label: str
+    class_name: str
+    score: float
+    """Mean raw surgery similarity over the object's vertices."""
+    relevance: float
+    """The same on the heat map's [0, 1] scale."""
+
+    def to_dict(self) -> dict:
+        return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
+
+
+@dataclass
+class QueryResult:
+    text: str
+    relevance: np.ndarray
+    """(V,) float32 in [0, 1] per mesh vertex."""
+    objects: list[RankedObject]
+    negatives: list[str]
+
+    def heat_colors(self, base_rgb: np.ndarray) -> np.ndarray:
+        """(V, 3) uint8: the mesh colours blended with turbo(relevance), alpha 0.5 r."""
+        r = self.relevance[:, None]
+        alpha = 0.5 * r
+        out = (1 - alpha) * base_rgb.astype(np.float32) + alpha * turbo(self.relevance) * 255
+        return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+    def to_dict(self) -> dict:
+        return {
+            "text": self.text,
+            "negatives": self.negatives,
+            "objects": [o.to_dict() for o in self.objects],
+        }
+
+
+class SceneSearch:
+    """Search one scene; holds the fp32 vertex features and a text-embedding cache.
+
+    Example:
+        >>> search = SceneSearch(scene, encoder)
+        >>> result = search("things that might be dangerous to babies")
+        >>> result.objects[0].key
+        'knife:0'
+    """
+
+    def __init__(self, scene: Scene, encoder: Encoder, config: QueryConfig | None = None) -> None:
+        if encoder.name != scene.encoder_name:
+            raise InsituError(
+                f"scene was fused with encoder {scene.encoder_name!r}; cannot search it with "
+                f"{encoder.name!r} (different embedding spaces)"
+            )
+        self.scene = scene
+        self.encoder = encoder
+        self.config = config or QueryConfig()
+        self.features = torch.from_numpy(np.asarray(scene.vertex_features, dtype=np.float32))
+        self.has_feature = self.features.abs().sum(1) > 0
+        g = self.features[self.has_feature].mean(0)
+        self.global_feature = g / g.norm().clamp(min=1e-12)
+        self.vertex_object = np.asarray(scene.vertex_object)
+        self._text_cache: dict[str, torch.Tensor] = {}
+        self.negatives = scene.class_names_present()
+
+    def embed(self, texts: list[str]) -> torch.Tensor:
+        """(N, D) prompt embeddings, cached per text."""
+        missing = [t for t in dict.fromkeys(texts) if t not in self._text_cache]
+        if missing:
+            emb = self.encoder.encode_text([self.config.template.format(t) for t in missing])
+            for t, e in zip(missing, emb.float(), strict=True):
+                self._text_cache[t] = e
+        return torch.stack([self._text_cache[t] for t in texts])
+
+    def __call__(self, text: str) -> QueryResult:
+        text = text.strip()
+        if not text:
+            raise ConfigError("query text is empty")
+        negatives = [n for n in self.negatives if n.lower() != text.lower()]
+        T = self.embed([text, *negatives])  # (1 + K, D)
+        if self.config.surgery and len(negatives) > 0:
+            w = torch.softmax(2 * (T @ self.global_feature), dim=0)
+            w = w / w.mean()
+            Tw = w[:, None] * T
+            direction = Tw[0] - Tw.mean(0)
+        else:
+            direction = T[0]
+        sim = self.features @ direction  # (V,)
+        sim = torch.where(self.has_feature, sim, torch.full_like(sim, float("nan")))
+        relevance = _minmax(sim.numpy())
+        objects = self._rank(sim.numpy(), relevance)
+        return QueryResult(text, relevance, objects, negatives)
+
+    def _rank(self, sim: np.ndarray, relevance: np.ndarray) -> list[RankedObject]:
+        ok = np.isfinite(sim)
+        n_obj = len(self.scene.objects) + 1
+        sums = np.bincount(self.vertex_object[ok], weights=sim[ok], minlength=n_obj)
+        rsum = np.bincount(self.vertex_object[ok], weights=relevance[ok], minlength=n_obj)
+        counts = np.bincount(self.vertex_object[ok], minlength=n_obj)
+        ranked = []
+        for o in self.scene.objects:
+            if counts[o.object_id] == 0 or (o.stuff and not self.config.include_stuff):
+                continue
+            ranked.append(
+                RankedObject(
+                    key=o.key,
+                    label=o.label,
+                    class_name=o.class_name,
+                    score=float(sums[o.object_id] / counts[o.object_id]),
+                    relevance=float(rsum[o.object_id] / counts[o.object_id]),
+                )
+            )
+        ranked.sort(key=lambda r: r.score, reverse=True)
+        return ranked[: self.config.top_k]
+
+
+def _minmax(x: np.ndarray) -> np.ndarray:
+    ok = np.isfinite(x)
+    if not ok.any():
+        return np.zeros(len(x), dtype=np.float32)
+    lo, hi = float(x[ok].min()), float(x[ok].max())
+    out = (x - lo) / max(hi - lo, 1e-12)
+    return np.where(ok, out, 0).astype(np.float32)
+
+
+def turbo(x: np.ndarray) -> np.ndarray:
+    """Google's turbo colour map, (N,) in [0, 1] -> (N, 3) RGB in [0, 1] (polynomial fit)."""
+    x = np.clip(np.asarray(x, dtype=np.float64), 0, 1)
+    r = 0.13572138 + x * (
+        4.61539260 + x * (-42.66032258 + x * (132.13108234 + x * (-152.94239396 + x * 59.28637943)))
+    )
+    g = 0.09140261 + x * (
+        2.19418839 + x * (4.84296658 + x * (-14.18503333 + x * (4.27729857 + x * 2.82956604)))
+    )
+    b = 0.10667330 + x * (
+        12.64194608 + x * (-60.58204836 + x * (110.36276771 + x * (-89.90310912 + x * 27.34824973)))
+    )
+    return np.clip(np.stack([r, g, b], axis=-1), 0, 1)

@@ -1,0 +1,236 @@
+"""From a fused volume to a :class:`Scene`: surface voxels, objects, per-vertex attributes."""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+import cc3d
+import numpy as np
+import torch
+
+from insitu.errors import ConfigError
+from insitu.models.vocabulary import Vocabulary
+from insitu.scene.mesh import extract_mesh
+from insitu.scene.scene import FEATURE, SEMANTIC, Scene, SceneObject
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """How a volume becomes a scene."""
+
+    min_object_voxels: int = 3
+    """Connected components smaller than this are dropped (the paper: 3)."""
+    min_object_faces: int = 10
+    """Objects whose mesh has fewer faces are dropped (the paper: 10)."""
+    surface_band_voxels: float = 1.0
+    """Observed voxels within this many voxels of the surface are surface voxels."""
+    min_mesh_weight: float = 0.0
+    """Voxels with at most this weight count as unobserved when meshing."""
+
+    def __post_init__(self) -> None:
+        if self.min_object_voxels < 1:
+            raise ConfigError(f"min_object_voxels must be >= 1, got {self.min_object_voxels}")
+        if not 0 < self.surface_band_voxels <= 5:
+            raise ConfigError(
+                f"surface_band_voxels must be in (0, 5], got {self.surface_band_voxels}"
+            )
+
+
+def build_scene(
+    volume, vocabulary: Vocabulary, *, encoder_name: str, config: SceneConfig | None = None
+) -> Scene:
+    """Mesh, surface voxels, objects and per-vertex arrays of a fused volume.
+
+    The volume must have ``feature`` and ``semantic`` channels (see ``insitu.pipeline``).
+    """
+    cfg = config or SceneConfig()
+    for ch in (FEATURE, SEMANTIC):
+        if ch not in volume.channels:
+            raise ConfigError(f"volume has no {ch!r} channel (fuse with an encoder first)")
+    if volume.channels[SEMANTIC].spec.width != len(vocabulary):
+        raise ConfigError(
+            f"volume's semantic channel has {volume.channels[SEMANTIC].spec.width} classes, "
+            f"the vocabulary {len(vocabulary)}"
+        )
+    vs = volume.config.voxel_size_m
+    band = cfg.surface_band_voxels / volume.config.trunc_voxels
+    tsdf = volume.tsdf().reshape(-1)
+    observed = volume.weight.reshape(-1) > 0
+    flat = torch.nonzero(observed & (tsdf.abs() < band), as_tuple=True)[0]
+    coords = volume.voxel_coords().reshape(-1, 3)[flat].cpu().numpy().astype(np.int32)
+    feats, _ = volume.channels[FEATURE].mean(flat)
+    feats = torch.nn.functional.normalize(feats, dim=1)
+    probs, pw = volume.channels[SEMANTIC].mean(flat)
+    probs = probs / probs.sum(1, keepdim=True).clamp(min=1e-12)
+    voxel_class = torch.where(pw > 0, probs.argmax(1), torch.full_like(pw, -1, dtype=torch.int64))
+    if "color" in volume.channels:
+        col, _ = volume.channels["color"].mean(flat)
+        voxel_color = col.clamp(0, 255).round().to(torch.uint8).cpu().numpy()
+    else:
+        voxel_color = np.full((len(flat), 3), 200, np.uint8)
+    voxel_class = voxel_class.cpu().numpy().astype(np.int16)
+    probs_np = probs.cpu().numpy()
+    voxel_object, objects = _objects(
+        coords, voxel_class, probs_np, voxel_color, vocabulary, vs, cfg
+    )
+
+    mesh = extract_mesh(volume, min_weight=cfg.min_mesh_weight)
+    vertex_index = _nearest_surface_voxel(mesh.vertices / vs, coords)
+    has = vertex_index >= 0
+    vertex_class = np.where(has, voxel_class[np.maximum(vertex_index, 0)], -1).astype(np.int16)
+    vertex_object = np.where(has, voxel_object[np.maximum(vertex_index, 0)], 0).astype(np.int32)
+    vertex_features = _trilinear_features(volume, mesh.vertices / vs)
+    face_object = _face_objects(mesh.faces, vertex_object)
+    voxel_object, vertex_object, face_object, objects = _drop_small_meshes(
+        voxel_object, vertex_object, face_object, objects, cfg.min_object_faces
+    )
+    return Scene(
+        mesh=mesh,
+        voxel_size_m=vs,
+        voxel_coords=coords,
+        voxel_features=feats.cpu().numpy().astype(np.float16),
+        voxel_probs=probs_np.astype(np.float16),
+        voxel_class=voxel_class,
+        voxel_object=voxel_object,
+        voxel_color=voxel_color,
+        vertex_features=vertex_features,
+        vertex_class=vertex_class,
+        vertex_object=vertex_object,
+        face_object=face_object,
+        objects=objects,
+        vocabulary=vocabulary,
+        encoder_name=encoder_name,
+    )
+
+
+def _objects(coords, voxel_class, probs, colors, vocab: Vocabulary, vs: float, cfg: SceneConfig):
+    """26-connected components of same-class surface voxels; stuff classes one object each."""
+    n = len(coords)
+    voxel_object = np.zeros(n, dtype=np.int32)
+    labelled = voxel_class >= 0
+    if not labelled.any():
+        return voxel_object, []
+    lo = coords.min(0)
+    shape = tuple(coords.max(0) - lo + 1)
+    grid = np.zeros(shape, dtype=np.uint32)
+    idx = coords[labelled] - lo
+    grid[idx[:, 0], idx[:, 1], idx[:, 2]] = voxel_class[labelled].astype(np.uint32) + 1
+    comp_grid = cc3d.connected_components(grid, connectivity=26)
+    comp = np.zeros(n, dtype=np.int64)
+    comp[labelled] = comp_grid[idx[:, 0], idx[:, 1], idx[:, 2]]
+    del grid, comp_grid
+    # Group voxels: a stuff class is one group; a thing class one group per component.
+    group_key = np.where(
+        np.asarray(vocab.stuff)[np.maximum(voxel_class, 0)],
+        -(voxel_class.astype(np.int64) + 1),  # negative: per stuff class
+        comp,
+    )
+    group_key[~labelled] = 0
+    keys, inverse, counts = np.unique(group_key, return_inverse=True, return_counts=True)
+    order = np.argsort(inverse, kind="stable")
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    objects: list[SceneObject] = []
+    per_class = Counter()
+    # Largest first, so ids and keys follow size within a class.
+    for g in np.argsort(-counts, kind="stable"):
+        if keys[g] == 0 or counts[g] < cfg.min_object_voxels:
+            continue
+        members = order[bounds[g] : bounds[g + 1]]
+        cls = int(voxel_class[members[0]])
+        name = vocab.names[cls]
+        oid = len(objects) + 1
+        voxel_object[members] = oid
+        pts = coords[members].astype(np.float64) * vs
+        objects.append(
+            SceneObject(
+                key=f"{name}:{per_class[name]}",
+                object_id=oid,
+                class_index=cls,
+                class_name=name,
+                stuff=bool(vocab.stuff[cls]),
+                n_voxels=len(members),
+                bbox_min=pts.min(0),
+                bbox_max=pts.max(0),
+                centroid=pts.mean(0),
+                mean_color=colors[members].mean(0),
+                score=float(probs[members, cls].mean()),
+            )
+        )
+        per_class[name] += 1
+    return voxel_object, objects
+
+
+def _corner_coords(p: np.ndarray) -> np.ndarray:
+    """(V, 8, 3) integer voxel corners around continuous voxel-unit positions (V, 3)."""
+    base = np.floor(p).astype(np.int64)
+    offs = np.array(list(np.ndindex(2, 2, 2)))
+    return base[:, None, :] + offs[None]
+
+
+def _nearest_surface_voxel(p: np.ndarray, coords: np.ndarray) -> np.ndarray:
+    """(V,) index into ``coords`` of the nearest surface voxel among each point's 8 corners."""
+    if len(coords) == 0 or len(p) == 0:
+        return np.full(len(p), -1, dtype=np.int64)
+    corners = _corner_coords(p)
+    lo = coords.min(0).astype(np.int64) - 1
+    dims = coords.max(0).astype(np.int64) - lo + 2
+
+    def pack(c):
+        c = c - lo
+        return (c[..., 0] * dims[1] + c[..., 1]) * dims[2] + c[..., 2]
+
+    keys = pack(coords.astype(np.int64))
+    order = np.argsort(keys)
+    sk = keys[order]
+    q = pack(np.clip(corners, lo, lo + dims - 1))
+    pos = np.clip(np.searchsorted(sk, q), 0, len(sk) - 1)
+    found = sk[pos] == q
+    cand = np.where(found, order[pos], -1)
+    dist = np.linalg.norm(corners - p[:, None, :], axis=2)
+    dist[~found] = np.inf
+    best = dist.argmin(1)
+    out = cand[np.arange(len(p)), best]
+    out[~np.isfinite(dist.min(1))] = -1
+    return out
+
+
+def _trilinear_features(volume, p: np.ndarray, chunk: int = 20_000) -> np.ndarray:
+    """(V, D) float16 unit features, trilinear over each vertex's sampled corner voxels."""
+    ch = volume.channels[FEATURE]
+    D = ch.spec.width
+    out = np.zeros((len(p), D), dtype=np.float16)
+    for s in range(0, len(p), chunk):
+        q = p[s : s + chunk]
+        corners = _corner_coords(q)
+        frac = q - np.floor(q)
+        offs = np.array(list(np.ndindex(2, 2, 2)))
+        w = np.prod(np.where(offs[None] == 1, frac[:, None, :], 1 - frac[:, None, :]), axis=2)
+        flat = volume.flat_index(torch.from_numpy(corners.reshape(-1, 3)))
+        mean, mw = ch.mean(flat.clamp(min=0))
+        ok = ((flat >= 0) & (mw > 0)).reshape(-1, 8).cpu().numpy()
+        wt = torch.from_numpy((w * ok).astype(np.float32))
+        f = (mean.reshape(-1, 8, D).cpu() * wt[..., None]).sum(1)
+        out[s : s + chunk] = torch.nn.functional.normalize(f, dim=1).numpy().astype(np.float16)
+    return out
+
+
+def _face_objects(faces: np.ndarray, vertex_object: np.ndarray) -> np.ndarray:
+    """Object of each face: the id at least two of its vertices share, else its first's."""
+    v = vertex_object[faces]
+    out = np.where(v[:, 1] == v[:, 2], v[:, 1], v[:, 0])
+    return out.astype(np.int32)
+
+
+def _drop_small_meshes(voxel_object, vertex_object, face_object, objects, min_faces):
+    """Drop objects with fewer than ``min_faces`` faces and renumber ids 1..K."""
+    faces_per = np.bincount(face_object, minlength=len(objects) + 1)
+    keep = [o for o in objects if faces_per[o.object_id] >= min_faces]
+    remap = np.zeros(len(objects) + 1, dtype=np.int32)
+    per_class = Counter()
+    for new_id, o in enumerate(keep, 1):
+        remap[o.object_id] = new_id
+        o.object_id = new_id
+        o.key = f"{o.class_name}:{per_class[o.class_name]}"
+        per_class[o.class_name] += 1
+    return remap[voxel_object], remap[vertex_object], remap[face_object], keep

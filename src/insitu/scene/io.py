@@ -1,0 +1,99 @@
+"""Scene files: mesh (PLY + GLB), memory-mappable ``.npy`` arrays, objects JSON. No pickle."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from insitu import __version__
+from insitu.errors import InsituError
+from insitu.models.vocabulary import Vocabulary
+from insitu.scene.mesh import Mesh
+from insitu.scene.scene import Scene, SceneObject
+
+FORMAT = "insitu-scene"
+FORMAT_VERSION = 1
+ARRAYS = (
+    "voxel_coords",
+    "voxel_features",
+    "voxel_probs",
+    "voxel_class",
+    "voxel_object",
+    "voxel_color",
+    "vertex_features",
+    "vertex_class",
+    "vertex_object",
+    "face_object",
+)
+
+
+def save_scene(scene: Scene, folder: str | Path) -> Path:
+    """Write the scene into ``folder`` (which the store makes atomic by renaming)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    scene.mesh.save(folder / "mesh.ply")
+    scene.mesh.save(folder / "mesh.glb")
+    np.save(folder / "mesh_vertices.npy", scene.mesh.vertices)
+    np.save(folder / "mesh_faces.npy", scene.mesh.faces)
+    np.save(folder / "mesh_colors.npy", scene.mesh.colors)
+    for name in ARRAYS:
+        np.save(folder / f"{name}.npy", getattr(scene, name))
+    (folder / "objects.json").write_text(json.dumps([o.to_dict() for o in scene.objects], indent=1))
+    header = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "software": f"insitu {__version__}",
+        "encoder": scene.encoder_name,
+        "feature_dim": scene.feature_dim,
+        "voxel_size_m": scene.voxel_size_m,
+        "vocabulary": list(scene.vocabulary.names),
+        "stuff": list(scene.vocabulary.stuff),
+        "counts": {
+            "surface_voxels": len(scene.voxel_coords),
+            "vertices": scene.mesh.n_vertices,
+            "faces": scene.mesh.n_faces,
+            "objects": len(scene.objects),
+        },
+        "meta": scene.meta,
+    }
+    (folder / "scene.json").write_text(json.dumps(header, indent=2))
+    return folder
+
+
+def load_scene(folder: str | Path, *, mmap: bool = True) -> Scene:
+    """Read a scene written by :func:`save_scene`; arrays are memory-mapped by default."""
+    folder = Path(folder)
+    hpath = folder / "scene.json"
+    if not hpath.is_file():
+        raise InsituError(f"{hpath}: file is missing (not a scene folder?)")
+    try:
+        header = json.loads(hpath.read_text())
+        objects = [
+            SceneObject.from_dict(d) for d in json.loads((folder / "objects.json").read_text())
+        ]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise InsituError(f"{folder}: unreadable scene metadata ({exc})") from None
+    if header.get("format") != FORMAT:
+        raise InsituError(f"{hpath}: not an insitu scene")
+    mode = "r" if mmap else None
+
+    def arr(name: str) -> np.ndarray:
+        p = folder / f"{name}.npy"
+        try:
+            return np.load(p, mmap_mode=mode, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise InsituError(f"{p}: unreadable array ({exc})") from None
+
+    mesh = Mesh(arr("mesh_vertices"), arr("mesh_faces"), arr("mesh_colors"))
+    vocab = Vocabulary(tuple(header["vocabulary"]), tuple(header["stuff"]))
+    return Scene(
+        mesh=mesh,
+        voxel_size_m=float(header["voxel_size_m"]),
+        **{name: arr(name) for name in ARRAYS},
+        objects=objects,
+        vocabulary=vocab,
+        encoder_name=header["encoder"],
+        meta=header.get("meta", {}),
+    )

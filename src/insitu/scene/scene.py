@@ -1,0 +1,166 @@
+"""The scene record: mesh, per-vertex and per-surface-voxel arrays, objects."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from insitu.models.vocabulary import Vocabulary
+from insitu.scene.mesh import Mesh
+
+FEATURE = "feature"
+"""Volume channel of fused vision-language features (D = the encoder's dim)."""
+SEMANTIC = "semantic"
+"""Volume channel of fused class probabilities (C = the vocabulary size)."""
+
+
+@dataclass(eq=False)
+class SceneObject:
+    """One object: a connected set of surface voxels of one class (or all of a stuff class).
+
+    Attributes:
+        key: stable identifier, ``"<class>:<n>"`` (e.g. ``"chair:3"``).
+        object_id: 1-based id used in the per-voxel / per-vertex / per-face object arrays.
+        class_index: index into the scene's vocabulary.
+        class_name: the class name.
+        stuff: background class (wall, floor, ...): one object holds all its voxels.
+        n_voxels: number of surface voxels.
+        bbox_min, bbox_max: (3,) world-space bounds in metres.
+        centroid: (3,) mean voxel position in metres.
+        mean_color: (3,) mean RGB (0-255).
+        score: mean probability of the class over the object's voxels.
+        name: personal name given by the user (None until renamed).
+    """
+
+    key: str
+    object_id: int
+    class_index: int
+    class_name: str
+    stuff: bool
+    n_voxels: int
+    bbox_min: np.ndarray
+    bbox_max: np.ndarray
+    centroid: np.ndarray
+    mean_color: np.ndarray
+    score: float
+    name: str | None = None
+
+    @property
+    def size_m(self) -> np.ndarray:
+        return self.bbox_max - self.bbox_min
+
+    @property
+    def label(self) -> str:
+        return self.name or self.key
+
+    def to_dict(self) -> dict:
+        return {
+            "key": self.key,
+            "object_id": self.object_id,
+            "class_index": self.class_index,
+            "class_name": self.class_name,
+            "stuff": self.stuff,
+            "name": self.name,
+            "n_voxels": self.n_voxels,
+            "bbox_min": [round(float(v), 5) for v in self.bbox_min],
+            "bbox_max": [round(float(v), 5) for v in self.bbox_max],
+            "centroid": [round(float(v), 5) for v in self.centroid],
+            "size_m": [round(float(v), 5) for v in self.size_m],
+            "mean_color": [round(float(v), 1) for v in self.mean_color],
+            "score": round(float(self.score), 5),
+        }
+
+    @staticmethod
+    def from_dict(d: dict) -> SceneObject:
+        return SceneObject(
+            key=d["key"],
+            object_id=int(d["object_id"]),
+            class_index=int(d["class_index"]),
+            class_name=d["class_name"],
+            stuff=bool(d["stuff"]),
+            n_voxels=int(d["n_voxels"]),
+            bbox_min=np.array(d["bbox_min"]),
+            bbox_max=np.array(d["bbox_max"]),
+            centroid=np.array(d["centroid"]),
+            mean_color=np.array(d["mean_color"]),
+            score=float(d["score"]),
+            name=d.get("name"),
+        )
+
+
+@dataclass(eq=False)
+class Scene:
+    """A processed capture.
+
+    Surface voxels are the observed voxels within one voxel of the fused surface; they carry
+    fp16 features and class probabilities (computed in fp32) and are what objects, search and
+    in-situ learning work on. Vertices get features by trilinear interpolation, class and
+    object by the nearest surface voxel.
+
+    Attributes:
+        mesh: the triangle mesh (world metres, vertex colours).
+        voxel_coords: (N, 3) int32 integer voxel coordinates (centre = coords * voxel_size_m).
+        voxel_features: (N, D) float16 unit features (zero rows where never sampled).
+        voxel_probs: (N, C) float16 class probabilities.
+        voxel_class: (N,) int16 argmax class (-1 where never sampled).
+        voxel_object: (N,) int32 object id (0 = none).
+        voxel_color: (N, 3) uint8.
+        vertex_features: (V, D) float16; vertex_class (V,) int16; vertex_object (V,) int32.
+        face_object: (F,) int32 object id of each face (0 = none).
+        objects: object records, by object id order.
+        vocabulary: the classes of ``voxel_probs``.
+        encoder_name: the embedding space of the features (queries must match it).
+    """
+
+    mesh: Mesh
+    voxel_size_m: float
+    voxel_coords: np.ndarray
+    voxel_features: np.ndarray
+    voxel_probs: np.ndarray
+    voxel_class: np.ndarray
+    voxel_object: np.ndarray
+    voxel_color: np.ndarray
+    vertex_features: np.ndarray
+    vertex_class: np.ndarray
+    vertex_object: np.ndarray
+    face_object: np.ndarray
+    objects: list[SceneObject]
+    vocabulary: Vocabulary
+    encoder_name: str
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def feature_dim(self) -> int:
+        return int(self.voxel_features.shape[1])
+
+    def object(self, key: str) -> SceneObject:
+        from insitu.errors import NotFound
+
+        for o in self.objects:
+            if o.key == key:
+                return o
+        raise NotFound(f"no object {key!r} in this scene")
+
+    def objects_where(
+        self, *, class_name: str | None = None, things_only: bool = False, min_voxels: int = 0
+    ) -> list[SceneObject]:
+        """Inventory filter."""
+        return [
+            o
+            for o in self.objects
+            if (class_name is None or o.class_name == class_name)
+            and not (things_only and o.stuff)
+            and o.n_voxels >= min_voxels
+        ]
+
+    def object_mesh(self, key: str) -> Mesh:
+        """The faces of one object as a standalone mesh."""
+        obj = self.object(key)
+        faces = self.mesh.faces[self.face_object == obj.object_id]
+        used, inverse = np.unique(faces, return_inverse=True)
+        return Mesh(self.mesh.vertices[used], inverse.reshape(-1, 3), self.mesh.colors[used])
+
+    def class_names_present(self) -> list[str]:
+        """Distinct class names of the scene's objects (the paper's query negatives)."""
+        return sorted({o.class_name for o in self.objects})

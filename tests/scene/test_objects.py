@@ -1,0 +1,73 @@
+"""Objects and search on a synthetic room with the oracle encoder: exact expectations."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from insitu.evaluation.segmentation import segmentation_metrics
+from insitu.query import SceneSearch
+from insitu.scene.io import load_scene, save_scene
+
+
+def test_every_gt_object_is_found(oracle_scene):
+    m = segmentation_metrics(oracle_scene["scene"], oracle_scene["room"])
+    assert m["gt_objects_seen"] >= 6
+    # Objects of at least 50 surface voxels (about 0.05 m^2 at 3 cm): all found, IoU >= 0.7.
+    low = {k: v for k, v in m["per_instance"].items() if v["gt_voxels"] >= 50 and v["iou"] < 0.7}
+    assert not low, low
+
+
+def test_object_records(oracle_scene):
+    scene = oracle_scene["scene"]
+    keys = [o.key for o in scene.objects]
+    assert len(keys) == len(set(keys))
+    for o in scene.objects:
+        assert o.key.startswith(o.class_name + ":")
+        assert np.all(o.bbox_min - 1e-9 <= o.centroid) and np.all(o.centroid <= o.bbox_max + 1e-9)
+        assert (scene.voxel_object == o.object_id).sum() == o.n_voxels
+        assert (scene.face_object == o.object_id).sum() >= 10
+    stuff = [o.class_name for o in scene.objects if o.stuff]
+    assert len(stuff) == len(set(stuff))  # one object per background class
+    assert "floor" in stuff
+
+
+def test_query_for_each_class_ranks_that_class_first(oracle_scene):
+    scene = oracle_scene["scene"]
+    search = SceneSearch(scene, oracle_scene["encoder"])
+    classes = {o.class_name for o in scene.objects if not o.stuff}
+    assert len(classes) >= 3
+    for cls in classes:
+        res = search(cls)
+        assert res.objects[0].class_name == cls, (cls, [o.key for o in res.objects[:3]])
+        assert cls not in res.negatives
+        assert res.relevance.min() >= 0 and res.relevance.max() <= 1
+
+
+def test_queries_do_not_accumulate(oracle_scene):
+    search = SceneSearch(oracle_scene["scene"], oracle_scene["encoder"])
+    a = search("chair")
+    search("cup")
+    b = search("chair")
+    np.testing.assert_array_equal(a.relevance, b.relevance)
+    assert a.negatives == b.negatives
+
+
+def test_save_load_gives_identical_queries(oracle_scene, tmp_path):
+    scene = oracle_scene["scene"]
+    save_scene(scene, tmp_path / "s")
+    back = load_scene(tmp_path / "s")
+    assert [o.to_dict() for o in back.objects] == [o.to_dict() for o in scene.objects]
+    enc = oracle_scene["encoder"]
+    for text in ("chair", "table"):
+        np.testing.assert_array_equal(
+            SceneSearch(back, enc)(text).relevance, SceneSearch(scene, enc)(text).relevance
+        )
+
+
+def test_object_mesh_export(oracle_scene, tmp_path):
+    scene = oracle_scene["scene"]
+    obj = next(o for o in scene.objects if not o.stuff)
+    m = scene.object_mesh(obj.key)
+    assert m.n_faces == int((scene.face_object == obj.object_id).sum())
+    m.save(tmp_path / "o.glb")
+    assert np.all(m.vertices >= obj.bbox_min - 2 * scene.voxel_size_m)
