@@ -36,6 +36,10 @@ class QueryConfig:
     """Objects returned."""
     include_stuff: bool = False
     """Rank background objects (walls, floor) too."""
+    prior_vertices: int = 20
+    """An object's score is its mean vertex similarity shrunk towards the scene's mean as if
+    it had this many more vertices at that mean: a 7-vertex fragment needs far stronger
+    evidence than a 700-vertex chair to rank first."""
 
     def __post_init__(self) -> None:
         if "{}" not in self.template:
@@ -48,7 +52,7 @@ class RankedObject:
     label: str
     class_name: str
     score: float
-    """Mean raw surgery similarity over the object's vertices."""
+    """Mean raw surgery similarity over the object's vertices (shrunk by the size prior)."""
     relevance: float
     """The same on the heat map's [0, 1] scale."""
 
@@ -140,17 +144,20 @@ class SceneSearch:
         sums = np.bincount(self.vertex_object[ok], weights=sim[ok], minlength=n_obj)
         rsum = np.bincount(self.vertex_object[ok], weights=relevance[ok], minlength=n_obj)
         counts = np.bincount(self.vertex_object[ok], minlength=n_obj)
+        m = self.config.prior_vertices
+        mu, mu_r = float(sim[ok].mean()), float(relevance[ok].mean())
         ranked = []
         for o in self.scene.objects:
-            if counts[o.object_id] == 0 or (o.stuff and not self.config.include_stuff):
+            n = counts[o.object_id]
+            if n == 0 or (o.stuff and not self.config.include_stuff):
                 continue
             ranked.append(
                 RankedObject(
                     key=o.key,
                     label=o.label,
                     class_name=o.class_name,
-                    score=float(sums[o.object_id] / counts[o.object_id]),
-                    relevance=float(rsum[o.object_id] / counts[o.object_id]),
+                    score=float((sums[o.object_id] + m * mu) / (n + m)),
+                    relevance=float((rsum[o.object_id] + m * mu_r) / (n + m)),
                 )
             )
         ranked.sort(key=lambda r: r.score, reverse=True)

@@ -71,3 +71,14 @@ def test_object_mesh_export(oracle_scene, tmp_path):
     assert m.n_faces == int((scene.face_object == obj.object_id).sum())
     m.save(tmp_path / "o.glb")
     assert np.all(m.vertices >= obj.bbox_min - 2 * scene.voxel_size_m)
+
+
+def test_evaluation_reports_segmentation_and_query(oracle_scene, tmp_path):
+    from insitu.evaluation import evaluate
+
+    save_scene(oracle_scene["scene"], tmp_path / "s")
+    report = evaluate(oracle_scene["capture"], tmp_path / "s", encoder=oracle_scene["encoder"])
+    seg, q = report.sections["segmentation"], report.sections["query"]
+    assert seg["available"] and seg["mean_iou"] > 0.7
+    assert q["available"] and q["top1_accuracy"] == 1.0 and q["mean_precision@top"] > 0.8
+    assert report.sections["reconstruction"]["accuracy_mm"] < 30

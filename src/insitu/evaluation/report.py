@@ -7,8 +7,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from insitu.capture import CaptureOptions, open_capture
+from insitu.errors import InsituError
+from insitu.evaluation.querying import query_metrics
 from insitu.evaluation.reconstruction import reconstruction_metrics
+from insitu.evaluation.segmentation import segmentation_metrics
 from insitu.fusion import load_volume
+from insitu.models.registry import load_encoder
+from insitu.scene.io import load_scene
 from insitu.scene.mesh import extract_mesh
 from insitu.synth import load_ground_truth
 
@@ -37,18 +42,49 @@ class EvalReport:
 
 
 def evaluate(
-    capture: str | Path, scene_dir: str | Path, *, options: CaptureOptions | None = None
+    capture: str | Path,
+    scene_dir: str | Path,
+    *,
+    options: CaptureOptions | None = None,
+    encoder=None,
 ) -> EvalReport:
-    """Evaluate the scene in ``scene_dir`` (``insitu fuse`` output) against ``capture``'s GT."""
+    """Evaluate a scene folder against ``capture``'s ``ground_truth.json``.
+
+    ``scene_dir`` is either ``insitu fuse`` output (a volume: reconstruction only) or a
+    processed scene (``scene.json``: also segmentation, and search when ``encoder`` is given
+    or the scene's encoder can be loaded).
+    """
     gt = load_ground_truth(capture)
     reader = open_capture(capture, options)
-    vol = load_volume(scene_dir)
-    mesh = extract_mesh(vol)
+    scene_dir = Path(scene_dir)
     report = EvalReport()
-    report.sections["reconstruction"] = reconstruction_metrics(
-        mesh, gt.room, reader, voxel_m=vol.config.voxel_size_m
-    )
-    report.sections["segmentation"] = dict(NOT_AVAILABLE)
-    report.sections["query"] = dict(NOT_AVAILABLE)
+    scene = None
+    if (scene_dir / "scene.json").is_file():
+        scene = load_scene(scene_dir)
+        mesh = scene.mesh
+        voxel = scene.voxel_size_m
+    else:
+        vol = load_volume(scene_dir)
+        mesh, voxel = extract_mesh(vol), vol.config.voxel_size_m
+    report.sections["reconstruction"] = reconstruction_metrics(mesh, gt.room, reader, voxel_m=voxel)
+    if scene is None:
+        report.sections["segmentation"] = dict(
+            NOT_AVAILABLE, reason="no objects: fused volume only"
+        )
+        report.sections["query"] = dict(NOT_AVAILABLE, reason="no features: fused volume only")
+    else:
+        seg = segmentation_metrics(scene, gt.room)
+        seg.pop("per_instance", None)
+        report.sections["segmentation"] = seg
+        if encoder is None:
+            try:
+                encoder = load_encoder(scene.encoder_name)
+            except InsituError as exc:
+                encoder = None
+                report.sections["query"] = dict(NOT_AVAILABLE, reason=str(exc))
+        if encoder is not None:
+            q = query_metrics(scene, gt.room, encoder)
+            q.pop("per_class", None)
+            report.sections["query"] = q
     report.sections["reidentification"] = dict(NOT_AVAILABLE)
     return report
