@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from importlib import import_module
 
@@ -20,6 +21,7 @@ COMMAND_MODULES = [
     "insitu.cli.model_cmds",
     "insitu.cli.fuse_cmd",
     "insitu.cli.demo_cmds",
+    "insitu.cli.space_cmds",
 ]
 
 
@@ -54,6 +56,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into `head` and the like
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - silence the interpreter's flush
+        return 0
 
 
 if __name__ == "__main__":

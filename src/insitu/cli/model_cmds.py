@@ -107,7 +107,8 @@ def run_encode(args: argparse.Namespace) -> int:
         raise ConfigError("insitu encode fills the cache: --no-cache makes it a no-op")
     reader = open_from_args(args)
     encoder = encoder_from_args(args)
-    assert isinstance(encoder, CachedEncoder)
+    if not isinstance(encoder, CachedEncoder):  # encoder_from_args caches unless --no-cache
+        raise ConfigError("insitu encode needs a feature cache")
     start = time.perf_counter()
     frames = 0
     for frame in tqdm(reader, total=len(reader), unit="frame", desc=f"encode {encoder.name}"):

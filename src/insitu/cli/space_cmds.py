@@ -1,0 +1,156 @@
+"""``insitu process``, ``query``, ``objects``, ``spaces``: working with stored spaces."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from insitu.cli.common import add_capture_arguments, capture_options
+from insitu.cli.fuse_cmd import add_fusion_arguments, fusion_config
+from insitu.query import QueryConfig
+from insitu.spaces import DEFAULT_ENCODER, ProcessOptions, open_scene, process_capture, search
+from insitu.store import Store
+
+
+def add_data_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--data",
+        type=Path,
+        help="data directory (default: $INSITU_DATA, else the user data folder)",
+    )
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "process", help="fuse a capture with features and objects into a new version of a space"
+    )
+    add_capture_arguments(p)
+    add_fusion_arguments(p)
+    add_data_argument(p)
+    p.add_argument("--space", required=True, help="space name (created if missing)")
+    p.add_argument(
+        "--encoder",
+        default=DEFAULT_ENCODER,
+        help=f"encoder spec (default {DEFAULT_ENCODER}; see `insitu models`)",
+    )
+    p.add_argument("--vocabulary", help="class list file (default: the 133 COCO-panoptic classes)")
+    p.add_argument("--cache", help="feature-map cache folder (default: the user cache folder)")
+    p.add_argument(
+        "--weights",
+        choices=("uniform", "quality"),
+        default="quality",
+        help="per-view weights (default quality)",
+    )
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run_process)
+
+    q = sub.add_parser("query", help="natural-language search of a space; writes the heat-map mesh")
+    add_data_argument(q)
+    q.add_argument("space")
+    q.add_argument("text")
+    q.add_argument("--version", default="latest", help="version (default latest)")
+    q.add_argument("--top", type=int, default=10, help="objects to list (default 10)")
+    q.add_argument("--template", default="a photo of {}", help="prompt template")
+    q.add_argument(
+        "--out", type=Path, help="heat-map mesh path, .glb or .ply (default ./query.glb)"
+    )
+    q.add_argument("--json", action="store_true", help="print JSON")
+    q.set_defaults(func=run_query)
+
+    o = sub.add_parser("objects", help="list the objects of a space's version")
+    add_data_argument(o)
+    o.add_argument("space")
+    o.add_argument("--version", default="latest")
+    o.add_argument("--class", dest="class_name", help="only this class")
+    o.add_argument("--things", action="store_true", help="leave out walls, floor, ceiling, ...")
+    o.add_argument(
+        "--export", type=Path, metavar="DIR", help="write each object's mesh (GLB) into DIR"
+    )
+    o.add_argument("--json", action="store_true")
+    o.set_defaults(func=run_objects)
+
+    s = sub.add_parser("spaces", help="list spaces and their versions")
+    add_data_argument(s)
+    s.set_defaults(func=run_spaces)
+
+
+def run_process(args: argparse.Namespace) -> int:
+    cfg = fusion_config(args)
+    from dataclasses import replace
+
+    opts = ProcessOptions(
+        encoder=args.encoder,
+        capture=capture_options(args),
+        fusion=replace(cfg, weight_mode=args.weights),
+        vocabulary_file=args.vocabulary,
+        device=args.device,
+        cache_dir=args.cache,
+    )
+    store = Store(args.data)
+    v = process_capture(store, args.space, args.capture, opts, progress=not args.no_progress)
+    m = v.manifest
+    t, c = m["timings"], m["counts"]
+    print(
+        f"{args.space}/{v.name}: {m['capture']['frames_used']} frames "
+        f"({m['capture']['frames_skipped']} skipped), {c['objects']} objects, "
+        f"{c['vertices']:,} vertices; encode {t['encode_ms_per_frame']:.0f} ms/frame, "
+        f"fuse {t['fuse_ms_per_frame']:.1f} ms/frame, scene {t['scene_s']:.1f} s, "
+        f"total {t['total_s']:.1f} s -> {v.path}"
+    )
+    return 0
+
+
+def run_query(args: argparse.Namespace) -> int:
+    store = Store(args.data)
+    v, scene, res = search(
+        store,
+        args.space,
+        args.text,
+        version=args.version,
+        config=QueryConfig(template=args.template, top_k=args.top),
+    )
+    out = args.out or Path("query.glb")
+    scene.mesh.save(out, colors=res.heat_colors(scene.mesh.colors))
+    if args.json:
+        print(json.dumps(res.to_dict() | {"version": v.name, "mesh": str(out)}, indent=2))
+        return 0
+    print(f'{args.space}/{v.name}: "{res.text}" (negatives: {len(res.negatives)} scene classes)')
+    for i, o in enumerate(res.objects, 1):
+        print(
+            f"{i:>3}. {o.label:<28} {o.class_name:<18} score {o.score:+.3f}  relevance {o.relevance:.2f}"
+        )
+    print(f"heat map -> {out}")
+    return 0
+
+
+def run_objects(args: argparse.Namespace) -> int:
+    store = Store(args.data)
+    v, scene = open_scene(store, args.space, args.version)
+    objs = scene.objects_where(class_name=args.class_name, things_only=args.things)
+    if args.export:
+        args.export.mkdir(parents=True, exist_ok=True)
+        for o in objs:
+            scene.object_mesh(o.key).save(args.export / f"{o.key.replace(':', '_')}.glb")
+    if args.json:
+        print(json.dumps([o.to_dict() for o in objs], indent=2))
+        return 0
+    print(f"{args.space}/{v.name}: {len(objs)} objects")
+    for o in objs:
+        size = "x".join(f"{s:.2f}" for s in o.size_m)
+        print(
+            f"  {o.label:<28} {o.class_name:<18} {o.n_voxels:>7} voxels  {size} m  score {o.score:.2f}"
+        )
+    return 0
+
+
+def run_spaces(args: argparse.Namespace) -> int:
+    store = Store(args.data)
+    spaces = store.list_spaces()
+    print(f"data: {store.data_dir}")
+    for s in spaces:
+        versions = store.list_versions(s.name)
+        print(f"  {s.name}: {', '.join(v.name for v in versions) or 'no versions'}")
+    if not spaces:
+        print("  no spaces yet (insitu process CAPTURE --space NAME)")
+    return 0

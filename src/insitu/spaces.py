@@ -1,0 +1,148 @@
+"""Operations on spaces, shared by the CLI and the server: process a capture into a new
+version, open a version's scene, search it.
+
+They compose the library (capture, models, pipeline, scene, query) with the store; they hold
+no state of their own.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+from insitu import __version__
+from insitu.capture import CaptureOptions, open_capture
+from insitu.errors import ConfigError
+from insitu.fusion import FusionConfig, save_volume
+from insitu.models.registry import load_encoder
+from insitu.models.segment import ZeroShotSegmenter
+from insitu.models.vocabulary import Vocabulary, coco_panoptic
+from insitu.pipeline import ProgressFn, process_frames
+from insitu.query import QueryConfig, SceneSearch
+from insitu.scene.build import SceneConfig
+from insitu.scene.io import load_scene, save_scene
+from insitu.scene.scene import Scene
+from insitu.store import Store, Version
+
+DEFAULT_ENCODER = "bridge"
+
+
+@dataclass(frozen=True)
+class ProcessOptions:
+    """Everything that decides how a capture becomes a version."""
+
+    encoder: str = DEFAULT_ENCODER
+    """Encoder spec (``bridge``, ``bridge:lite0``, ``openclip:MODEL/PRETRAINED``)."""
+    capture: CaptureOptions = CaptureOptions()
+    fusion: FusionConfig = FusionConfig()
+    scene: SceneConfig = SceneConfig()
+    vocabulary_file: str | None = None
+    """Class list file (default: the 133 COCO-panoptic classes)."""
+    device: str | None = None
+    cache_dir: str | None = None
+    """Feature-map cache (re-processing a capture then costs no re-encoding)."""
+    save_volume: bool = True
+    """Keep the fused volume in the version (needed to re-extract, larger on disk)."""
+
+
+def load_vocabulary(path: str | None) -> Vocabulary:
+    return coco_panoptic() if path is None else Vocabulary.from_file(path)
+
+
+def process_capture(
+    store: Store,
+    space: str,
+    capture: str | Path,
+    options: ProcessOptions | None = None,
+    *,
+    encoder=None,
+    progress: bool = True,
+    on_progress: ProgressFn | None = None,
+) -> Version:
+    """Process ``capture`` into the next version of ``space`` (created if missing).
+
+    ``encoder`` overrides ``options.encoder`` with an already built encoder (tests, servers
+    that keep one loaded).
+    """
+    opts = options or ProcessOptions()
+    t0 = time.perf_counter()
+    reader = open_capture(capture, opts.capture)
+    if encoder is None:
+        encoder = load_encoder(opts.encoder, device=opts.device, cache_dir=opts.cache_dir)
+    vocab = load_vocabulary(opts.vocabulary_file)
+    segmenter = ZeroShotSegmenter(encoder, vocab)
+    scene, volume, timings = process_frames(
+        reader,
+        encoder,
+        segmenter,
+        fusion=opts.fusion,
+        scene=opts.scene,
+        device=opts.device,
+        total=len(reader),
+        progress=progress,
+        on_progress=on_progress,
+    )
+    if not any(s.name == space for s in store.list_spaces()):
+        store.create_space(space)
+    with store.new_version(space, capture_name=Path(capture).name) as draft:
+        t1 = time.perf_counter()
+        save_scene(scene, draft.path)
+        if opts.save_volume:
+            save_volume(volume, draft.path / "volume")
+        draft.manifest = {
+            "encoder": encoder.name,
+            "feature_dim": encoder.dim,
+            "vocabulary": list(vocab.names),
+            "voxel_size_m": opts.fusion.voxel_size_m,
+            "fusion": opts.fusion.to_dict(),
+            "capture": {
+                "path": str(capture),
+                "format": reader.format_name,
+                "frames_used": timings.frames,
+                "frames_skipped": reader.skipped.count,
+            },
+            "timings": timings.to_dict()
+            | {
+                "save_s": round(time.perf_counter() - t1, 3),
+                "total_s": round(time.perf_counter() - t0, 3),
+            },
+            "counts": {
+                "surface_voxels": len(scene.voxel_coords),
+                "vertices": scene.mesh.n_vertices,
+                "faces": scene.mesh.n_faces,
+                "objects": len(scene.objects),
+            },
+            "software": f"insitu {__version__}",
+        }
+    return draft.version
+
+
+def open_scene(store: Store, space: str, version: str | int = "latest") -> tuple[Version, Scene]:
+    """A version's scene (arrays memory-mapped)."""
+    v = store.get_version(space, version)
+    return v, load_scene(v.path)
+
+
+@lru_cache(maxsize=4)
+def cached_encoder(spec: str, device: str | None = None):
+    """One loaded encoder per spec per process (models take seconds to load)."""
+    return load_encoder(spec, device=device)
+
+
+def search(
+    store: Store,
+    space: str,
+    text: str,
+    *,
+    version: str | int = "latest",
+    encoder=None,
+    config: QueryConfig | None = None,
+):
+    """Search a version; returns (version, scene, QueryResult)."""
+    v, scene = open_scene(store, space, version)
+    enc = encoder or cached_encoder(scene.encoder_name)
+    if enc.name != scene.encoder_name:
+        raise ConfigError(f"version {v.name} was made with encoder {scene.encoder_name!r}")
+    return v, scene, SceneSearch(scene, enc, config)(text)

@@ -1,0 +1,80 @@
+"""Processing captures into stored versions, searching them, atomicity of versions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from insitu.fusion import FusionConfig
+from insitu.spaces import ProcessOptions, open_scene, process_capture, search
+from insitu.store import Store
+from insitu.synth import CLASS_NAMES, make_room, write_capture
+from insitu.synth.oracle import OracleEncoder
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    root = tmp_path_factory.mktemp("spaces")
+    cap = write_capture(
+        make_room(4, n_objects=6), root / "cap", n_frames=16, width=160, height=120, seed=4
+    )
+    vocab = root / "classes.txt"
+    vocab.write_text(
+        "\n".join(
+            n + (" [stuff]" if n in ("floor", "wall", "ceiling") else "") for n in CLASS_NAMES
+        )
+    )
+    opts = ProcessOptions(fusion=FusionConfig(voxel_size_m=0.05), vocabulary_file=str(vocab))
+    return cap, OracleEncoder(cap, dim=16), opts
+
+
+def test_process_creates_versions_in_order(synthetic, tmp_path):
+    cap, enc, opts = synthetic
+    store = Store(tmp_path / "data")
+    v0 = process_capture(store, "home", cap, opts, encoder=enc, progress=False)
+    v1 = process_capture(store, "home", cap, opts, encoder=enc, progress=False)
+    assert (v0.name, v1.name) == ("v000", "v001")
+    assert v0.manifest["encoder"] == enc.name
+    assert v0.manifest["capture"]["frames_used"] == 16
+    _, scene = open_scene(store, "home", "v000")
+    assert isinstance(scene.vertex_features, np.memmap)  # memory-mapped, not read whole
+    listed = store.list_objects("home", "v000")
+    assert sorted(o["key"] for o in listed) == sorted(o.key for o in scene.objects)
+
+
+def test_search_a_stored_version(synthetic, tmp_path):
+    cap, enc, opts = synthetic
+    store = Store(tmp_path / "data")
+    process_capture(store, "home", cap, opts, encoder=enc, progress=False)
+    _, scene, res = search(store, "home", "chair", encoder=enc)
+    assert len(res.relevance) == scene.mesh.n_vertices
+    if any(o.class_name == "chair" for o in scene.objects):
+        assert res.objects[0].class_name == "chair"
+
+
+def test_a_crash_while_writing_leaves_no_version(synthetic, tmp_path, monkeypatch):
+    cap, enc, opts = synthetic
+    store = Store(tmp_path / "data")
+    process_capture(store, "home", cap, opts, encoder=enc, progress=False)
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr("insitu.spaces.save_volume", boom)
+    with pytest.raises(OSError, match="disk full"):
+        process_capture(store, "home", cap, opts, encoder=enc, progress=False)
+    assert [v.name for v in store.list_versions("home")] == ["v000"]
+    assert sorted(
+        p.name for p in (tmp_path / "data" / "home").iterdir() if p.name.startswith("v")
+    ) == ["v000"]
+    open_scene(store, "home", "v000")  # the earlier version is intact
+
+
+def test_encoder_mismatch_is_refused(synthetic, tmp_path):
+    cap, enc, opts = synthetic
+    store = Store(tmp_path / "data")
+    process_capture(store, "home", cap, opts, encoder=enc, progress=False)
+    other = OracleEncoder(cap, dim=16)
+    other.name = "another-space"
+    with pytest.raises(Exception, match="encoder"):
+        search(store, "home", "chair", encoder=other)
