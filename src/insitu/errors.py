@@ -26,3 +26,8 @@ class ConfigError(InsituError, ValueError):
 
 class NotFound(InsituError, LookupError):
     """A named thing (space, version, object, file) does not exist."""
+
+
+class Conflict(InsituError):
+    """The request clashes with the current state: a space that already exists, a label that
+    is already undone, an update to a job that has already finished."""

@@ -8,7 +8,7 @@ no state of their own.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 
@@ -35,9 +35,9 @@ class ProcessOptions:
 
     encoder: str = DEFAULT_ENCODER
     """Encoder spec (``bridge``, ``bridge:lite0``, ``openclip:MODEL/PRETRAINED``)."""
-    capture: CaptureOptions = CaptureOptions()
-    fusion: FusionConfig = FusionConfig()
-    scene: SceneConfig = SceneConfig()
+    capture: CaptureOptions = field(default_factory=CaptureOptions)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
     vocabulary_file: str | None = None
     """Class list file (default: the 133 COCO-panoptic classes)."""
     device: str | None = None

@@ -266,7 +266,9 @@ class TestViewWeights:
         assert w_slant[inner].mean() < 0.5 * w_flat[inner].mean()
         np.testing.assert_allclose(w_far[inner], cos[inner] / 9, atol=1e-3)
         conf = np.full((48, 64), 1, np.uint8)
-        w_conf = view_weights(np.full((48, 64), 1.0, np.float32), K, mode="quality", confidence=conf)
+        w_conf = view_weights(
+            np.full((48, 64), 1.0, np.float32), K, mode="quality", confidence=conf
+        )
         np.testing.assert_allclose(w_conf[inner], cos[inner] * 2 / 3, atol=1e-3)
 
     def test_quality_weights_agree_across_backends(self):

@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:  # output piped into `head` and the like
-        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - silence the interpreter's flush
+        sys.stdout = open(os.devnull, "w")
         return 0
 
 

@@ -8,7 +8,12 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import torch
 
-from insitu.errors import ShapeError
+from insitu.errors import NotFound, ShapeError
+
+
+class WeightsNotFound(NotFound):
+    """An encoder's weights are not on this machine; the message says where they were looked
+    for and how to provide them."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -34,7 +39,9 @@ class FeatureMap:
 
     def __post_init__(self) -> None:
         if self.features.ndim != 3:
-            raise ShapeError(f"FeatureMap.features: expected (h, w, D), got {tuple(self.features.shape)}")
+            raise ShapeError(
+                f"FeatureMap.features: expected (h, w, D), got {tuple(self.features.shape)}"
+            )
         h, w, _ = self.features.shape
         if tuple(self.x.shape) != (w,) or tuple(self.y.shape) != (h,):
             raise ShapeError(
