@@ -8,6 +8,9 @@ and time-of-flight sensors) and when the device says its confidence is low.
 
 from __future__ import annotations
 
+import math
+
+import numba as nb
 import numpy as np
 
 from insitu.errors import ConfigError
@@ -28,35 +31,55 @@ def view_weights(
         raise ConfigError(f"weight mode must be one of {WEIGHT_MODES}, got {mode!r}")
     if mode == "uniform":
         return np.zeros((0, 0), dtype=np.float32)
+    conf = np.zeros((0, 0), np.uint8) if confidence is None else np.ascontiguousarray(confidence, np.uint8)
+    out = np.empty(depth.shape, dtype=np.float32)
+    _quality_weights(np.ascontiguousarray(depth, np.float32), float(K[0, 0]), float(K[1, 1]),
+                     float(K[0, 2]), float(K[1, 2]), conf, out)
+    return out
+
+
+@nb.njit(parallel=True, cache=True, error_model="numpy")
+def _quality_weights(depth, fx, fy, cx, cy, conf, out):
+    """cos(incidence) x min(1, (1 m / z)^2) x (confidence + 1) / 3, per pixel.
+
+    The normal comes from central differences of the back-projected neighbours; where a
+    neighbour is missing or across a depth edge (> 10 % jump) no normal is trusted and the
+    angle term is 1.
+    """
     h, w = depth.shape
-    u = (np.arange(w, dtype=np.float32) - K[0, 2]) / K[0, 0]
-    v = (np.arange(h, dtype=np.float32) - K[1, 2]) / K[1, 1]
-    rays = np.stack(np.broadcast_arrays(u[None, :], v[:, None], np.ones((1, 1), np.float32)), -1)
-    pts = rays * depth[..., None]
-    # Central differences; invalid neighbours give no normal (weight falls back to 1).
-    dx = np.zeros_like(pts)
-    dy = np.zeros_like(pts)
-    dx[:, 1:-1] = pts[:, 2:] - pts[:, :-2]
-    dy[1:-1] = pts[2:] - pts[:-2]
-    n = np.cross(dx, dy)
-    norm = np.linalg.norm(n, axis=-1)
-    ray_norm = np.linalg.norm(rays, axis=-1)
-    cos = np.abs(np.einsum("hwc,hwc->hw", n, rays)) / np.maximum(norm * ray_norm, 1e-12)
-    valid_n = norm > 0
-    valid_n[:, [0, -1]] = False
-    valid_n[[0, -1], :] = False
-    # A neighbour across a depth edge makes a bogus normal: trust only smooth neighbourhoods.
-    z = depth
-    smooth = np.ones_like(valid_n)
-    smooth[1:-1, 1:-1] = (np.abs(z[1:-1, 2:] - z[1:-1, :-2]) < 0.1 * z[1:-1, 1:-1]) & (
-        np.abs(z[2:, 1:-1] - z[:-2, 1:-1]) < 0.1 * z[1:-1, 1:-1]
-    )
-    w_angle = np.where(valid_n & smooth, np.maximum(cos, _MIN_COS), 1.0)
-    w_depth = np.minimum(1.0, (_REF_DEPTH_M / np.maximum(z, 1e-3)) ** 2)
-    out = w_angle * w_depth
-    if confidence is not None:
-        out = out * (confidence.astype(np.float32) + 1.0) / 3.0
-    return np.where(depth > 0, out, 0).astype(np.float32)
+    has_conf = conf.shape[0] > 0
+    for v in nb.prange(h):
+        for u in range(w):
+            z = depth[v, u]
+            if z <= 0.0:
+                out[v, u] = 0.0
+                continue
+            w_angle = 1.0
+            if 0 < u < w - 1 and 0 < v < h - 1:
+                zl, zr, zu, zd = depth[v, u - 1], depth[v, u + 1], depth[v - 1, u], depth[v + 1, u]
+                smooth = (
+                    zl > 0 and zr > 0 and zu > 0 and zd > 0
+                    and abs(zr - zl) < 0.1 * z and abs(zd - zu) < 0.1 * z
+                )
+                if smooth:
+                    # Back-projected neighbours: p = ((u - cx) / fx * z, (v - cy) / fy * z, z).
+                    ax = (u + 1 - cx) / fx * zr - (u - 1 - cx) / fx * zl
+                    ay = (v - cy) / fy * (zr - zl)
+                    az = zr - zl
+                    bx = (u - cx) / fx * (zd - zu)
+                    by = (v + 1 - cy) / fy * zd - (v - 1 - cy) / fy * zu
+                    bz = zd - zu
+                    nx = ay * bz - az * by
+                    ny = az * bx - ax * bz
+                    nz = ax * by - ay * bx
+                    rx = (u - cx) / fx
+                    ry = (v - cy) / fy
+                    nn = math.sqrt(nx * nx + ny * ny + nz * nz) * math.sqrt(rx * rx + ry * ry + 1.0)
+                    if nn > 0:
+                        w_angle = max(abs(nx * rx + ny * ry + nz) / nn, _MIN_COS)
+            wd = min(1.0, (_REF_DEPTH_M / max(z, 1e-3)) ** 2)
+            wc = (conf[v, u] + 1.0) / 3.0 if has_conf else 1.0
+            out[v, u] = w_angle * wd * wc
 
 
 def cell_depths(depth: np.ndarray, frame, x, y) -> np.ndarray:
