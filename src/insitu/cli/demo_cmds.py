@@ -6,11 +6,12 @@ import argparse
 import time
 from pathlib import Path
 
-from insitu.capture import CaptureOptions, open_capture
+from insitu.capture import CaptureOptions
 from insitu.cli.common import add_capture_arguments, capture_options
-from insitu.fusion import FusionConfig, save_volume
-from insitu.fusion.pipeline import fuse_frames
-from insitu.scene.mesh import extract_mesh
+from insitu.fusion import FusionConfig
+
+DEMO_SPACE = "demo"
+DEMO_QUERIES = ("a chair", "a cat", "a cup of coffee", "things that might be dangerous to babies")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -21,14 +22,24 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--out",
         type=Path,
         default=Path("insitu-demo"),
-        help="output folder (default ./insitu-demo)",
+        help="folder for the captures and meshes (default ./insitu-demo)",
+    )
+    p.add_argument(
+        "--data",
+        type=Path,
+        help="data directory of the demo space (default: $INSITU_DATA, else the user data folder)",
     )
     p.add_argument(
         "--capture", type=Path, help="run on this real capture instead of a synthetic room"
     )
+    p.add_argument(
+        "--encoder",
+        default="bridge:lite0",
+        help="encoder spec (default bridge:lite0, the fast offline one)",
+    )
     p.add_argument("--seed", type=int, default=7, help="seed of the synthetic room (default 7)")
     p.add_argument(
-        "--frames", type=int, default=60, help="frames per synthetic capture (default 60)"
+        "--frames", type=int, default=40, help="frames per synthetic capture (default 40)"
     )
     p.add_argument("--voxel", type=float, default=0.04, help="voxel size in metres (default 0.04)")
     p.add_argument("--max-frames", type=int, help="with --capture: use at most N frames")
@@ -38,43 +49,67 @@ def register(sub: argparse._SubParsersAction) -> None:
         "eval", help="metrics of a fused scene against a synthetic capture's ground truth"
     )
     add_capture_arguments(e)
-    e.add_argument("--scene", type=Path, required=True, help="folder written by `insitu fuse`")
+    e.add_argument(
+        "--scene",
+        type=Path,
+        required=True,
+        help="folder written by `insitu fuse`, or a version folder",
+    )
     e.add_argument("--json", type=Path, help="also write the metrics to this JSON file")
     e.set_defaults(func=run_eval)
 
 
 def run_demo(args: argparse.Namespace) -> int:
+    from insitu.spaces import ProcessOptions, process_capture, search
+    from insitu.store import Store
+
     t0 = time.perf_counter()
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     if args.capture is None:
-        day1 = _synthetic_captures(out, args.seed, args.frames)
-        options = CaptureOptions()
+        day1, day2 = _synthetic_captures(out, args.seed, args.frames)
+        captures, options = [day1, day2], CaptureOptions()
     else:
-        day1, options = args.capture, CaptureOptions(max_frames=args.max_frames)
-    reader = open_capture(day1, options)
-    print(
-        f"fusing {len(reader)} frames of {day1} ({reader.format_name}) at {args.voxel * 100:g} cm"
+        captures, options = [args.capture], CaptureOptions(max_frames=args.max_frames)
+    store = Store(args.data)
+    if any(s.name == DEMO_SPACE for s in store.list_spaces()):
+        store.delete_space(DEMO_SPACE)
+    opts = ProcessOptions(
+        encoder=args.encoder,
+        capture=options,
+        fusion=FusionConfig(voxel_size_m=args.voxel, weight_mode="quality"),
+        cache_dir=str(out / "feature-cache"),
     )
-    vol, stats = fuse_frames(reader, FusionConfig(voxel_size_m=args.voxel), total=len(reader))
-    mesh = extract_mesh(vol)
-    scene = out / "scene-day1"
-    save_volume(vol, scene)
-    mesh.save(scene / "mesh.ply")
-    mesh.save(scene / "mesh.glb")
-    print(
-        f"scene: {vol.n_blocks} blocks, {vol.observed_voxels():,} observed voxels, "
-        f"mesh {mesh.n_vertices:,} vertices / {mesh.n_faces:,} faces "
-        f"({stats.ms_per_frame:.1f} ms/frame) -> {scene}/mesh.ply, mesh.glb"
-    )
+    versions = []
+    for cap in captures:
+        print(
+            f"processing {cap} into space {DEMO_SPACE!r} ({args.encoder}, {args.voxel * 100:g} cm)"
+        )
+        v = process_capture(store, DEMO_SPACE, cap, opts)
+        t, c = v.manifest["timings"], v.manifest["counts"]
+        print(
+            f"  {DEMO_SPACE}/{v.name}: {c['objects']} objects, {c['vertices']:,} vertices; encode "
+            f"{t['encode_ms_per_frame']:.0f} ms/frame, fuse {t['fuse_ms_per_frame']:.1f} ms/frame, "
+            f"scene {t['scene_s']:.1f} s"
+        )
+        versions.append(v)
+    first = versions[0]
+    for name in ("mesh.ply", "mesh.glb"):
+        (out / name).write_bytes((first.path / name).read_bytes())
+    for text in DEMO_QUERIES:
+        _, _, res = search(store, DEMO_SPACE, text, version=first.name)
+        top = ", ".join(f"{o.key} ({o.relevance:.2f})" for o in res.objects[:3])
+        print(f'  query "{text}": {top}')
     if args.capture is None:
         from insitu.evaluation import evaluate
 
-        report = evaluate(day1, scene)
+        report = evaluate(captures[0], first.path)
         (out / "eval-day1.json").write_text(report.to_json())
-        print("evaluation against the ground truth:")
+        print("evaluation of day 1 against the ground truth:")
         print(report.table())
-    print(f"demo done in {time.perf_counter() - t0:.1f} s; outputs in {out}/")
+    print(
+        f"demo done in {time.perf_counter() - t0:.1f} s; meshes in {out}/, space {DEMO_SPACE!r} in {store.data_dir}"
+    )
     return 0
 
 
@@ -102,7 +137,7 @@ def _synthetic_captures(out: Path, seed: int, frames: int) -> Path:
         f"{sum(c.state == 'moved' for c in changes)}, removes {sum(c.state == 'removed' for c in changes)}, "
         f"adds {sum(c.state == 'added' for c in changes)} -> {out / 'captures'}/"
     )
-    return paths["day1"]
+    return paths["day1"], paths["day2"]
 
 
 def run_eval(args: argparse.Namespace) -> int:

@@ -6,6 +6,7 @@ from collections import Counter
 from dataclasses import dataclass
 
 import cc3d
+import numba as nb
 import numpy as np
 import torch
 
@@ -76,11 +77,14 @@ def build_scene(
     )
 
     mesh = extract_mesh(volume, min_weight=cfg.min_mesh_weight)
-    vertex_index = _nearest_surface_voxel(mesh.vertices / vs, coords)
+    corner_idx, corner_w, corner_d = _corner_table(mesh.vertices / vs, coords)
+    vertex_index = _nearest_corner(corner_idx, corner_d)
     has = vertex_index >= 0
     vertex_class = np.where(has, voxel_class[np.maximum(vertex_index, 0)], -1).astype(np.int16)
     vertex_object = np.where(has, voxel_object[np.maximum(vertex_index, 0)], 0).astype(np.int32)
-    vertex_features = _trilinear_features(volume, mesh.vertices / vs)
+    feats_np = feats.cpu().numpy().astype(np.float32)
+    vertex_features = np.empty((mesh.n_vertices, feats_np.shape[1]), dtype=np.float32)
+    _blend_rows(corner_idx, corner_w, feats_np, vertex_features)
     face_object = _face_objects(mesh.faces, vertex_object)
     voxel_object, vertex_object, face_object, objects = _drop_small_meshes(
         voxel_object, vertex_object, face_object, objects, cfg.min_object_faces
@@ -89,12 +93,12 @@ def build_scene(
         mesh=mesh,
         voxel_size_m=vs,
         voxel_coords=coords,
-        voxel_features=feats.cpu().numpy().astype(np.float16),
+        voxel_features=feats_np.astype(np.float16),
         voxel_probs=probs_np.astype(np.float16),
         voxel_class=voxel_class,
         voxel_object=voxel_object,
         voxel_color=voxel_color,
-        vertex_features=vertex_features,
+        vertex_features=vertex_features.astype(np.float16),
         vertex_class=vertex_class,
         vertex_object=vertex_object,
         face_object=face_object,
@@ -161,58 +165,65 @@ def _objects(coords, voxel_class, probs, colors, vocab: Vocabulary, vs: float, c
     return voxel_object, objects
 
 
-def _corner_coords(p: np.ndarray) -> np.ndarray:
-    """(V, 8, 3) integer voxel corners around continuous voxel-unit positions (V, 3)."""
+def _corner_table(p: np.ndarray, coords: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For continuous voxel-unit points (V, 3): the 8 integer voxel corners of each point's
+    cell as indices into ``coords`` (V, 8; -1 where a corner is not a surface voxel), their
+    trilinear weights (V, 8) and distances (V, 8)."""
     base = np.floor(p).astype(np.int64)
     offs = np.array(list(np.ndindex(2, 2, 2)))
-    return base[:, None, :] + offs[None]
-
-
-def _nearest_surface_voxel(p: np.ndarray, coords: np.ndarray) -> np.ndarray:
-    """(V,) index into ``coords`` of the nearest surface voxel among each point's 8 corners."""
-    if len(coords) == 0 or len(p) == 0:
-        return np.full(len(p), -1, dtype=np.int64)
-    corners = _corner_coords(p)
-    lo = coords.min(0).astype(np.int64) - 1
-    dims = coords.max(0).astype(np.int64) - lo + 2
-
-    def pack(c):
-        c = c - lo
-        return (c[..., 0] * dims[1] + c[..., 1]) * dims[2] + c[..., 2]
-
-    keys = pack(coords.astype(np.int64))
-    order = np.argsort(keys)
-    sk = keys[order]
-    q = pack(np.clip(corners, lo, lo + dims - 1))
-    pos = np.clip(np.searchsorted(sk, q), 0, len(sk) - 1)
-    found = sk[pos] == q
-    cand = np.where(found, order[pos], -1)
+    corners = base[:, None, :] + offs[None]
+    frac = p - base
+    w = np.prod(np.where(offs[None] == 1, frac[:, None, :], 1 - frac[:, None, :]), axis=2)
     dist = np.linalg.norm(corners - p[:, None, :], axis=2)
-    dist[~found] = np.inf
-    best = dist.argmin(1)
-    out = cand[np.arange(len(p)), best]
-    out[~np.isfinite(dist.min(1))] = -1
+    idx = np.full(corners.shape[:2], -1, dtype=np.int64)
+    if len(coords) and len(p):
+        lo = coords.min(0).astype(np.int64) - 1
+        dims = coords.max(0).astype(np.int64) - lo + 2
+
+        def pack(c):
+            c = np.clip(c - lo, 0, dims - 1)
+            return (c[..., 0] * dims[1] + c[..., 1]) * dims[2] + c[..., 2]
+
+        keys = pack(coords.astype(np.int64))
+        order = np.argsort(keys)
+        sk = keys[order]
+        inside = np.all((corners >= lo) & (corners < lo + dims), axis=2)
+        q = pack(corners)
+        pos = np.clip(np.searchsorted(sk, q), 0, len(sk) - 1)
+        found = (sk[pos] == q) & inside
+        idx = np.where(found, order[pos], -1)
+    return idx, w.astype(np.float32), dist
+
+
+def _nearest_corner(idx: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """(V,) index of the nearest surface-voxel corner (-1 when none)."""
+    d = np.where(idx >= 0, dist, np.inf)
+    best = d.argmin(1)
+    out = idx[np.arange(len(idx)), best]
+    out[~np.isfinite(d.min(1))] = -1
     return out
 
 
-def _trilinear_features(volume, p: np.ndarray, chunk: int = 20_000) -> np.ndarray:
-    """(V, D) float16 unit features, trilinear over each vertex's sampled corner voxels."""
-    ch = volume.channels[FEATURE]
-    D = ch.spec.width
-    out = np.zeros((len(p), D), dtype=np.float16)
-    for s in range(0, len(p), chunk):
-        q = p[s : s + chunk]
-        corners = _corner_coords(q)
-        frac = q - np.floor(q)
-        offs = np.array(list(np.ndindex(2, 2, 2)))
-        w = np.prod(np.where(offs[None] == 1, frac[:, None, :], 1 - frac[:, None, :]), axis=2)
-        flat = volume.flat_index(torch.from_numpy(corners.reshape(-1, 3)))
-        mean, mw = ch.mean(flat.clamp(min=0))
-        ok = ((flat >= 0) & (mw > 0)).reshape(-1, 8).cpu().numpy()
-        wt = torch.from_numpy((w * ok).astype(np.float32))
-        f = (mean.reshape(-1, 8, D).cpu() * wt[..., None]).sum(1)
-        out[s : s + chunk] = torch.nn.functional.normalize(f, dim=1).numpy().astype(np.float16)
-    return out
+@nb.njit(parallel=True, cache=True)
+def _blend_rows(idx, w, F, out):
+    """out[v] = normalize(sum_k w[v, k] * F[idx[v, k]]) over corners with idx >= 0 and a
+    non-zero feature."""
+    V, K = idx.shape
+    D = F.shape[1]
+    for v in nb.prange(V):
+        acc = np.zeros(D, dtype=np.float32)
+        for k in range(K):
+            j = idx[v, k]
+            if j < 0 or w[v, k] <= 0:
+                continue
+            for d in range(D):
+                acc[d] += w[v, k] * F[j, d]
+        n = 0.0
+        for d in range(D):
+            n += acc[d] * acc[d]
+        n = np.sqrt(n)
+        for d in range(D):
+            out[v, d] = acc[d] / n if n > 0 else 0.0
 
 
 def _face_objects(faces: np.ndarray, vertex_object: np.ndarray) -> np.ndarray:

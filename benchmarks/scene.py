@@ -1,0 +1,221 @@
+"""The multimodal scene on RedKitchen: fusion with features, post-processing, size, query latency.
+
+For each voxel size, in a fresh process (so peak RSS is that run's):
+- fusion time per frame with colour + D-dim features + C class probabilities (the encoder's
+  maps come from a warm feature cache, so encoding is reported separately);
+- post-processing: mesh + surface voxels + objects + per-vertex arrays + saving;
+- database size on disk against the dense fp32 grid the paper stores (bounding-box voxels x
+  (D + C) x 4 bytes), as a ratio;
+- query latency p50 / p95 over 50 different queries (text embedding included);
+- peak RSS.
+
+The first run fills the feature cache (reported as the encoder's ms/frame); later runs read it.
+Usage: ``python benchmarks/scene.py [--frames 1000] [--voxel 0.04 0.02] [--encoder bridge:lite0]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "7scenes-redkitchen"
+QUERIES = [
+    "a chair",
+    "a table",
+    "a refrigerator",
+    "a microwave",
+    "a kettle",
+    "a cup",
+    "a bottle",
+    "a sink",
+    "an oven",
+    "a toaster",
+    "a bowl",
+    "a plate",
+    "a knife",
+    "a spoon",
+    "a book",
+    "a laptop",
+    "a television",
+    "a clock",
+    "a vase",
+    "a plant",
+    "a window",
+    "a door",
+    "a wall",
+    "the floor",
+    "a cupboard",
+    "a drawer",
+    "a shelf",
+    "a lamp",
+    "a phone",
+    "a keyboard",
+    "things that might be dangerous to babies",
+    "something to drink from",
+    "where to sit",
+    "food",
+    "a coffee machine",
+    "a trash can",
+    "a towel",
+    "a box",
+    "a bag",
+    "a person",
+    "a dishwasher",
+    "a cutting board",
+    "a pan",
+    "a pot",
+    "fruit",
+    "a bin",
+    "a mug",
+    "a glass",
+    "a picture",
+    "a radiator",
+]
+
+
+def child(voxel: float, frames: int, encoder_spec: str, cache: str) -> dict:
+    import torch
+
+    from insitu.capture import CaptureOptions, open_capture
+    from insitu.fusion import FusionConfig
+    from insitu.models import ZeroShotSegmenter, coco_panoptic, load_encoder
+    from insitu.pipeline import process_frames
+    from insitu.query import SceneSearch
+    from insitu.scene.io import save_scene
+
+    torch.set_num_threads(2)
+    reader = open_capture(
+        DATA, CaptureOptions(max_frames=frames, color_intrinsics=(525, 525, 314, 238))
+    )
+    encoder = load_encoder(encoder_spec, cache_dir=cache)
+    segmenter = ZeroShotSegmenter(encoder, coco_panoptic())
+    t0 = time.perf_counter()
+    scene, volume, tm = process_frames(
+        reader,
+        encoder,
+        segmenter,
+        fusion=FusionConfig(voxel_size_m=voxel, weight_mode="quality"),
+        total=len(reader),
+        progress=False,
+    )
+    wall = time.perf_counter() - t0
+    out = Path(tempfile.mkdtemp())
+    t1 = time.perf_counter()
+    save_scene(scene, out)
+    save_s = time.perf_counter() - t1
+    size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    c = np.asarray(scene.voxel_coords)
+    bbox_voxels = int(np.prod(c.max(0) - c.min(0) + 1))
+    dense = bbox_voxels * (encoder.dim + len(segmenter.vocabulary)) * 4
+    search = SceneSearch(scene, encoder)
+    lat = []
+    for q in QUERIES:
+        t = time.perf_counter()
+        search(q)
+        lat.append(time.perf_counter() - t)
+    shutil.rmtree(out)
+    return {
+        "voxel": voxel,
+        "frames": tm.frames,
+        "wall_s": wall,
+        "encode_cached_ms": 1000 * tm.encode_s / tm.frames,
+        "fuse_ms": 1000 * tm.fuse_s / tm.frames,
+        "post_s": tm.scene_s + save_s,
+        "scene_s": tm.scene_s,
+        "save_s": save_s,
+        "db_mb": size / 2**20,
+        "dense_mb": dense / 2**20,
+        "bbox": (c.max(0) - c.min(0) + 1).tolist(),
+        "objects": len(scene.objects),
+        "vertices": scene.mesh.n_vertices,
+        "surface_voxels": len(c),
+        "query_p50_ms": 1000 * float(np.percentile(lat, 50)),
+        "query_p95_ms": 1000 * float(np.percentile(lat, 95)),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def warm_cache(frames: int, encoder_spec: str, cache: str) -> tuple[int, float]:
+    """Encode the frames not in the cache yet; returns (frames encoded, ms per frame)."""
+    from tqdm import tqdm
+
+    from insitu.capture import CaptureOptions, open_capture
+    from insitu.models import load_encoder
+
+    reader = open_capture(DATA, CaptureOptions(max_frames=frames))
+    enc = load_encoder(encoder_spec, cache_dir=cache)
+    todo = [
+        f
+        for f in (reader.frame(k) for k in range(len(reader)))
+        if f is not None and not enc.contains(f.rgb)
+    ]
+    t = time.perf_counter()
+    for f in tqdm(todo, desc="encoding (cache warm-up)", unit="frame"):
+        enc.encode_image_dense(f.rgb)
+    return len(todo), 1000 * (time.perf_counter() - t) / max(1, len(todo))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--frames", type=int, default=1000)
+    p.add_argument("--voxel", type=float, nargs="+", default=[0.04, 0.02])
+    p.add_argument("--encoder", default="bridge:lite0")
+    p.add_argument("--cache", default=None, help="feature cache (default: the user cache folder)")
+    p.add_argument("--child", type=float, help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.cache is None:
+        from insitu.models import default_cache_dir
+
+        args.cache = str(default_cache_dir())
+    if args.child is not None:
+        print(json.dumps(child(args.child, args.frames, args.encoder, args.cache)))
+        return
+    if not DATA.is_dir():
+        sys.exit(f"capture not found: {DATA}")
+    n, ms = warm_cache(args.frames, args.encoder, args.cache)
+    print(f"RedKitchen, {args.frames} frames, encoder {args.encoder}, 2 CPU threads")
+    print(
+        f"encoder: {ms:.0f} ms/frame for {n} frames not yet cached"
+        if n
+        else "encoder: all frames cached"
+    )
+    for voxel in args.voxel:
+        cmd = [
+            sys.executable,
+            __file__,
+            "--child",
+            str(voxel),
+            "--frames",
+            str(args.frames),
+            "--encoder",
+            args.encoder,
+            "--cache",
+            args.cache,
+        ]
+        r = json.loads(
+            subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.splitlines()[-1]
+        )
+        print(
+            f"{voxel * 100:g} cm: fusion with features {r['fuse_ms']:.1f} ms/frame (cached maps read "
+            f"{r['encode_cached_ms']:.1f} ms/frame); post-processing {r['post_s']:.1f} s "
+            f"(scene {r['scene_s']:.1f} s, save {r['save_s']:.1f} s); {r['objects']} objects, "
+            f"{r['vertices']:,} vertices, {r['surface_voxels']:,} surface voxels"
+        )
+        print(
+            f"    database {r['db_mb']:.0f} MB vs dense fp32 {r['dense_mb']:.0f} MB (grid "
+            f"{'x'.join(map(str, r['bbox']))}): ratio {r['db_mb'] / r['dense_mb']:.3f}; query p50 "
+            f"{r['query_p50_ms']:.1f} ms, p95 {r['query_p95_ms']:.1f} ms; peak RSS {r['peak_rss_mb']:.0f} MB"
+        )
+
+
+if __name__ == "__main__":
+    main()
