@@ -99,7 +99,7 @@ def child(voxel: float, frames: int, encoder_spec: str, cache: str) -> dict:
     encoder = load_encoder(encoder_spec, cache_dir=cache)
     segmenter = ZeroShotSegmenter(encoder, coco_panoptic())
     t0 = time.perf_counter()
-    scene, volume, tm = process_frames(
+    scene, _, tm = process_frames(
         reader,
         encoder,
         segmenter,
