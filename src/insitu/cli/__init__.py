@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "insitu.cli.fuse_cmd",
     "insitu.cli.demo_cmds",
     "insitu.cli.space_cmds",
+    "insitu.cli.serve_cmd",
 ]
 
 

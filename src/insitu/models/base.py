@@ -74,7 +74,13 @@ class FeatureMap:
 
 @runtime_checkable
 class Encoder(Protocol):
-    """A vision-language encoder: images and texts into one space of unit vectors."""
+    """A vision-language encoder: images and texts into one space of unit vectors.
+
+    Optional attributes that insitu reads when present (not part of the runtime check):
+    ``cache_key: str``, the name plus every option that changes the image features (tiled vs
+    dense, tile size, ...), which keys the feature cache; ``zero_shot_temperature: float``,
+    the softmax temperature that suits the space's cosine similarities (CLIP: 0.01).
+    """
 
     name: str
     """Identifies the embedding space (recorded in every scene; queries never mix spaces)."""

@@ -1,0 +1,100 @@
+"""The bridge encoder: a real, if closed-set, zero-shot vision-language space."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from insitu.errors import ConfigError
+from insitu.models.bridge import BridgeConfig, cell_centres, imagenet_categories
+
+skdata = pytest.importorskip("skimage.data")
+
+TEXTS = ["a cat", "a cup of coffee", "a rocket", "an astronaut"]
+
+
+def mean_feature(encoder, rgb: np.ndarray) -> torch.Tensor:
+    fm = encoder.encode_image_dense(rgb)
+    return F.normalize(fm.features.reshape(-1, fm.dim).mean(0), dim=0)
+
+
+class TestZeroShot:
+    @pytest.mark.parametrize(
+        ("photo", "text"), [("chelsea", "a cat"), ("coffee", "a cup of coffee")]
+    )
+    def test_photo_matches_its_text(self, lite0, photo, text):
+        sims = lite0.encode_text(TEXTS) @ mean_feature(lite0, getattr(skdata, photo)())
+        assert TEXTS[int(sims.argmax())] == text, dict(zip(TEXTS, sims.tolist(), strict=True))
+
+    def test_coffee_query_ranks_coffee_photo_first(self, lite0):
+        photos = [skdata.chelsea(), skdata.coffee(), skdata.rocket(), skdata.astronaut()]
+        feats = torch.stack([mean_feature(lite0, p) for p in photos])
+        query = lite0.encode_text(["a cup of coffee"])[0]
+        assert int((feats @ query).argmax()) == 1
+
+    def test_cat_cells_are_cat_classes(self, lite0):
+        logits = lite0.class_logits_dense(skdata.chelsea()).features
+        top = logits.mean((0, 1)).topk(3).indices.tolist()
+        names = [imagenet_categories()[i] for i in top]
+        assert any("cat" in n or n == "tabby" for n in names), names
+
+
+class TestTextEmbedder:
+    def test_matches_sentence_transformers_reference(self, lite0):
+        # Values from sentence-transformers' all-MiniLM-L6-v2 (encode, normalize_embeddings).
+        e = lite0.encode_text(["a cup of coffee", "espresso", "a rocket"])
+        ref = torch.tensor([-0.033568, 0.06589, 0.02798, 0.115837])
+        assert torch.allclose(e[0, :4], ref, atol=1e-5)
+        sims = e @ e.T
+        assert sims[0, 1] == pytest.approx(0.463351, abs=1e-5)
+        assert sims[0, 2] == pytest.approx(0.343725, abs=1e-5)
+
+    def test_long_and_empty_texts(self, lite0):
+        e = lite0.encode_text(["word " * 600, ""])
+        assert e.shape == (2, 384) and torch.isfinite(e).all()
+
+
+class TestCellCentres:
+    def test_matches_gradient_support(self):
+        """The analytic centres equal the centre of each cell's receptive field, measured."""
+        from efficientnet_lite_pytorch.utils import Conv2dDynamicSamePadding
+
+        convs = [
+            Conv2dDynamicSamePadding(1, 1, k, stride=s, bias=False)
+            for k, s in [(3, 2), (5, 2), (3, 1), (5, 2)]
+        ]
+        for c in convs:
+            torch.nn.init.constant_(c.weight, 1.0)
+        net = torch.nn.Sequential(*convs)
+        x = torch.zeros(1, 1, 1, 128, requires_grad=True)
+        # rows: 1 px; columns: 128 px -> 16 cells; receptive field 35 px
+        out = net(x)
+        centres = cell_centres(convs, 128, axis=1)
+        assert out.shape[-1] == len(centres) == 16
+        for j in range(2, 13):  # cells whose 35 px receptive field the border does not clip
+            (g,) = torch.autograd.grad(out[0, 0, 0, j], x, retain_graph=True)
+            support = g[0, 0, 0].nonzero().flatten().float()
+            assert float(support.min() + support.max()) / 2 == pytest.approx(float(centres[j]))
+
+
+class TestConfig:
+    @pytest.mark.parametrize(
+        "kwargs",
+        [
+            {"variant": "lite9"},
+            {"mode": "sparse"},
+            {"temperature": 0},
+            {"top_k": -1},
+            {"context_subtraction": 2},
+            {"class_template": "no braces"},
+        ],
+    )
+    def test_rejects(self, kwargs):
+        with pytest.raises(ConfigError):
+            BridgeConfig(**kwargs)
+
+    def test_cache_key_names_the_options(self, lite0):
+        assert lite0.name == "bridge:lite0"
+        assert lite0.cache_key.startswith("bridge:lite0?") and "mode=dense" in lite0.cache_key

@@ -1,0 +1,113 @@
+"""The feature cache: a second pass over the same frames does no model calls."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from encoder_fakes import FakeEncoder, random_rgb
+
+from insitu.models import CachedEncoder, FeatureCache, default_cache_dir, frame_hash
+from insitu.models.cache import encoder_key
+
+
+@pytest.fixture
+def frames() -> list[np.ndarray]:
+    return [random_rgb(48, 64, seed=s) for s in range(4)]
+
+
+class TestCachedEncoder:
+    def test_second_pass_does_no_model_calls(self, tmp_path, frames):
+        fake = FakeEncoder()
+        first = [CachedEncoder(fake, tmp_path).encode_image_dense(f) for f in frames]
+        assert fake.image_calls == 4
+        again = CachedEncoder(fake, tmp_path)  # a new process would build a new wrapper
+        second = [again.encode_image_dense(f) for f in frames]
+        assert fake.image_calls == 4
+        assert again.cache.stats.hits == 4 and again.cache.stats.misses == 0
+        for a, b in zip(first, second, strict=True):
+            assert torch.equal(a.features, b.features)  # identical, miss or hit
+            assert torch.equal(a.x, b.x) and torch.equal(a.y, b.y) and a.image_hw == b.image_hw
+
+    def test_values_are_fp16_of_the_model_output(self, tmp_path, frames):
+        fake = FakeEncoder()
+        ref = fake.encode_image_dense(frames[0]).features
+        got = CachedEncoder(fake, tmp_path).encode_image_dense(frames[0]).features
+        assert torch.allclose(got, ref, atol=1e-3) and got.dtype == torch.float32
+
+    def test_encoders_do_not_share_entries(self, tmp_path, frames):
+        a, b = FakeEncoder("fake-a"), FakeEncoder("fake-b")
+        CachedEncoder(a, tmp_path).encode_image_dense(frames[0])
+        CachedEncoder(b, tmp_path).encode_image_dense(frames[0])
+        assert a.image_calls == b.image_calls == 1
+        assert len(list(tmp_path.iterdir())) == 2
+
+    def test_changed_frame_is_re_encoded(self, tmp_path, frames):
+        fake = FakeEncoder()
+        enc = CachedEncoder(fake, tmp_path)
+        enc.encode_image_dense(frames[0])
+        edited = frames[0].copy()
+        edited[0, 0, 0] ^= 1
+        enc.encode_image_dense(edited)
+        assert fake.image_calls == 2
+
+    def test_corrupt_entry_is_recomputed(self, tmp_path, frames):
+        fake = FakeEncoder()
+        enc = CachedEncoder(fake, tmp_path)
+        enc.encode_image_dense(frames[0])
+        path = enc.cache._path(frame_hash(frames[0]))
+        path.write_bytes(b"not an npz")
+        enc.encode_image_dense(frames[0])
+        assert fake.image_calls == 2
+
+    def test_files_are_plain_npz(self, tmp_path, frames):
+        enc = CachedEncoder(FakeEncoder(), tmp_path)
+        enc.encode_image_dense(frames[0])
+        (path,) = tmp_path.glob("*/*/*.npz")
+        with np.load(path, allow_pickle=False) as z:
+            assert z["features"].dtype == np.float16 and z["features"].shape == (6, 8, 16)
+            assert z["x"].shape == (8,) and z["y"].shape == (6,) and list(z["image_hw"]) == [48, 64]
+        assert not list(tmp_path.glob("*/*/.*tmp*"))  # written atomically
+        assert (path.parent.parent / "encoder.json").is_file()
+
+    def test_texts_are_memoised(self, tmp_path):
+        fake = FakeEncoder()
+        enc = CachedEncoder(fake, tmp_path)
+        a = enc.encode_text(["a", "b"])
+        b = enc.encode_text(["b", "a"])
+        assert fake.text_calls == 1 and torch.equal(a[0], b[1])
+        assert enc.encode_text([]).shape == (0, 16)
+
+    def test_passes_extras_through(self, tmp_path):
+        fake = FakeEncoder()
+        fake.zero_shot_temperature = 0.2
+        enc = CachedEncoder(fake, tmp_path)
+        assert enc.zero_shot_temperature == 0.2 and enc.name == "fake" and enc.dim == 16
+
+
+def test_encoder_key_prefers_cache_key():
+    fake = FakeEncoder()
+    assert encoder_key(fake) == "fake"
+    fake.cache_key = "fake?mode=dense"
+    assert encoder_key(fake) == "fake?mode=dense"
+
+
+def test_frame_hash():
+    a = random_rgb(8, 8)
+    assert frame_hash(a) == frame_hash(a.copy())
+    assert frame_hash(a) != frame_hash(a.reshape(8, 8, 3)[:, ::-1].copy())
+    assert frame_hash(np.zeros((8, 16, 3), np.uint8)) != frame_hash(np.zeros((16, 8, 3), np.uint8))
+
+
+def test_default_cache_dir(monkeypatch, tmp_path):
+    monkeypatch.setenv("INSITU_CACHE", str(tmp_path))
+    assert default_cache_dir() == tmp_path
+    monkeypatch.delenv("INSITU_CACHE")
+    assert default_cache_dir().parts[-2:] == ("insitu", "features")
+
+
+def test_dimension_mismatch_is_a_miss(tmp_path, frames):
+    enc = CachedEncoder(FakeEncoder(), tmp_path)
+    enc.encode_image_dense(frames[0])
+    other = FeatureCache(tmp_path, "fake", dim=32)
+    assert other.get(frame_hash(frames[0])) is None
