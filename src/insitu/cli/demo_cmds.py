@@ -77,7 +77,7 @@ def run_demo(args: argparse.Namespace) -> int:
     opts = ProcessOptions(
         encoder=args.encoder,
         capture=options,
-        fusion=FusionConfig(voxel_size_m=args.voxel, weight_mode="quality"),
+        fusion=FusionConfig(voxel_size_m=args.voxel),
         cache_dir=str(out / "feature-cache"),
     )
     versions = []
