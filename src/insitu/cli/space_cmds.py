@@ -39,8 +39,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--weights",
         choices=("uniform", "quality"),
-        default="quality",
-        help="per-view weights (default quality)",
+        default="uniform",
+        help="per-view weights (default uniform, as the paper: quality weights did not help on "
+        "synthetic rooms, see benchmarks/view_weights.py)",
     )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run_process)
