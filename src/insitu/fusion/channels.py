@@ -58,6 +58,9 @@ class Channel:
     def mean(self, flat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Running means (M, C) and weights (M,) at flat voxel indices (0 where unsampled)."""
         rows = self.rows_for(flat)
+        if self.w.numel() == 0:  # nothing sampled yet
+            zeros = torch.zeros(len(flat), device=self.device)
+            return torch.zeros((len(flat), self.spec.width), device=self.device), zeros
         ok = rows >= 0
         r = rows.clamp(min=0)
         w = torch.where(ok, self.w[r], torch.zeros_like(self.w[r]))
