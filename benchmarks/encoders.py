@@ -6,9 +6,9 @@ Modes:
   tiles, each encoded at the model's input size), so the input size barely matters;
 - ``dense``: one pass with the default long side (448 px for both backends);
 - ``dense-native``: one pass at the frame's own resolution (long side 640 or 1024).
-Runs are interleaved round-robin (machine noise hits every variant alike); the median of the
-repeats is reported, after one warm-up call each. The tiled / dense ratio compares the same
-backend in the same run.
+Runs are interleaved round-robin (machine noise hits every variant alike); the minimum (the
+least disturbed by other load) and the median of the repeats are reported, after one warm-up
+call each. The tiled / dense ratios compare the same backend in the same run.
 
 OpenCLIP weights cannot be downloaded here, so its rows use a randomly initialised ViT-B-16:
 the same architecture, hence the same compute, as the real model.
@@ -225,21 +225,25 @@ def main() -> None:
                 text_ms[backend] = (time.perf_counter() - t0) * 1000
 
     print(
-        f"\n{'backend':32} {'mode':13} {'frame':9} {'cells':7} {'ms/frame':>9}  (median of {args.repeats})"
+        f"\n{'backend':32} {'mode':13} {'frame':9} {'cells':7} {'min ms':>9} {'median ms':>10}"
+        f"  ({args.repeats} runs; the min is the least disturbed by other load)"
     )
     med = {k: statistics.median(v) * 1000 for k, v in times.items()}
+    best = {k: min(v) * 1000 for k, v in times.items()}
     for (label, size), ms in med.items():
         backend, mode = label.rsplit(" ", 1)
-        print(f"{backend:32} {mode:13} {size:9} {cells[label, size]:7} {ms:9.1f}")
-    print("\ntiled / dense ratios (same backend, same run):")
+        print(
+            f"{backend:32} {mode:13} {size:9} {cells[label, size]:7} {best[label, size]:9.1f} {ms:10.1f}"
+        )
+    print("\ntiled / dense ratios of the min times (same backend, same run):")
     for label in encs:
         if not label.endswith(" tiled"):
             continue
         backend = label[: -len(" tiled")]
         for size in SIZES:
-            t = med[label, size]
-            d = med[f"{backend} dense", size]
-            n = med[f"{backend} dense-native", size]
+            t = best[label, size]
+            d = best[f"{backend} dense", size]
+            n = best[f"{backend} dense-native", size]
             print(
                 f"  {backend:32} {size:9} tiled/dense = {t / d:5.1f}   "
                 f"tiled/dense-native = {t / n:5.1f}"

@@ -6,7 +6,8 @@ For each voxel size, in a fresh process (so peak RSS is that run's):
 - post-processing: mesh + surface voxels + objects + per-vertex arrays + saving;
 - database size on disk against the dense fp32 grid the paper stores (bounding-box voxels x
   (D + C) x 4 bytes), as a ratio;
-- query latency p50 / p95 over 50 different queries (text embedding included);
+- query latency p50 / p95 over 50 different queries, with the text embedding (a new text)
+  and without (a text seen before: scoring every vertex and ranking objects only);
 - peak RSS.
 
 The first run fills the feature cache (reported as the encoder's ms/frame); later runs read it.
@@ -117,11 +118,16 @@ def child(voxel: float, frames: int, encoder_spec: str, cache: str) -> dict:
     bbox_voxels = int(np.prod(c.max(0) - c.min(0) + 1))
     dense = bbox_voxels * (encoder.dim + len(segmenter.vocabulary)) * 4
     search = SceneSearch(scene, encoder)
-    lat = []
-    for q in QUERIES:
+    search.embed(search.negatives)  # the scene's class names: embedded once per scene
+    lat, lat_warm = [], []
+    for q in QUERIES:  # first time each text: includes its embedding
         t = time.perf_counter()
         search(q)
         lat.append(time.perf_counter() - t)
+    for q in QUERIES:  # text embedding cached: the per-vertex scoring and ranking only
+        t = time.perf_counter()
+        search(q)
+        lat_warm.append(time.perf_counter() - t)
     shutil.rmtree(out)
     return {
         "voxel": voxel,
@@ -140,6 +146,8 @@ def child(voxel: float, frames: int, encoder_spec: str, cache: str) -> dict:
         "surface_voxels": len(c),
         "query_p50_ms": 1000 * float(np.percentile(lat, 50)),
         "query_p95_ms": 1000 * float(np.percentile(lat, 95)),
+        "query_warm_p50_ms": 1000 * float(np.percentile(lat_warm, 50)),
+        "query_warm_p95_ms": 1000 * float(np.percentile(lat_warm, 95)),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
 
@@ -212,8 +220,12 @@ def main() -> None:
         )
         print(
             f"    database {r['db_mb']:.0f} MB vs dense fp32 {r['dense_mb']:.0f} MB (grid "
-            f"{'x'.join(map(str, r['bbox']))}): ratio {r['db_mb'] / r['dense_mb']:.3f}; query p50 "
-            f"{r['query_p50_ms']:.1f} ms, p95 {r['query_p95_ms']:.1f} ms; peak RSS {r['peak_rss_mb']:.0f} MB"
+            f"{'x'.join(map(str, r['bbox']))}): ratio {r['db_mb'] / r['dense_mb']:.3f}; peak RSS {r['peak_rss_mb']:.0f} MB"
+        )
+        print(
+            f"    query p50 {r['query_p50_ms']:.1f} ms, p95 {r['query_p95_ms']:.1f} ms (new text, "
+            f"embedding included); text cached: p50 {r['query_warm_p50_ms']:.1f} ms, p95 "
+            f"{r['query_warm_p95_ms']:.1f} ms"
         )
 
 

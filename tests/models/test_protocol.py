@@ -19,7 +19,8 @@ def encoders(lite0, tiny_openclip_ckpt):
 
     tiled = BridgeEncoder.__new__(BridgeEncoder)
     tiled.__dict__.update(lite0.__dict__)  # share the loaded networks, change only the mode
-    tiled.config = BridgeConfig(variant="lite0", mode="tiled")
+    # 12 tiles instead of the paper's 35 keeps the test quick (the 5x7 grid is tested below)
+    tiled.config = BridgeConfig(variant="lite0", mode="tiled", tile_stride_px=256)
     spec = f"openclip:insitu-tiny@{tiny_openclip_ckpt}"
     return {
         "fake": FakeEncoder(),

@@ -16,7 +16,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Serve the data directory's spaces over HTTP. Every flag has an "
         "environment variable INSITU_<NAME> (e.g. INSITU_TOKEN, INSITU_CORS_ORIGINS); flags win.",
     )
-    p.add_argument("--data", type=Path, help="data directory (default: $INSITU_DATA, else the user data folder)")
+    p.add_argument(
+        "--data",
+        type=Path,
+        help="data directory (default: $INSITU_DATA, else the user data folder)",
+    )
     p.add_argument("--host", help="interface to bind (default 127.0.0.1; 0.0.0.0 = all, warned)")
     p.add_argument("--port", type=int, help="TCP port (default 3291)")
     p.add_argument("--token-file", type=Path, help="bearer token file (default DATA/.server/token)")

@@ -1,0 +1,261 @@
+"""Rigid registration of one version of a space to another: coarse candidates, trimmed ICP.
+
+Two scans of a space are usually in different world frames (every capture starts its own),
+so "moved" needs them in one frame. The paper aligned its scans by hand; here:
+
+1. Coarse: candidate rotations are the identity (scans relocalised in one frame, the common
+   case for AR devices) and the 24 rotations that map the principal axes of one cloud onto
+   the signed, permuted principal axes of the other, each with the centroids aligned. Each
+   candidate gets a few trimmed-ICP iterations on a small sample; the lowest residual wins.
+   If the identity already fits within ``good_residual_voxels`` the others are skipped.
+2. Fine: trimmed ICP (point-to-point, Kabsch on the ``trim`` fraction of closest pairs),
+   so objects that moved, appeared or vanished, and areas seen in only one scan, are
+   outliers rather than pulling the fit.
+
+The static frame is all surface voxels: walls and floor dominate them, which is what one
+wants (they do not move); furniture that moved is a few percent and falls in the trimmed
+tail. The residual is the RMS distance of the kept pairs, in metres: on voxel grids of
+the same size it cannot go much below ~0.4 voxel (both clouds are quantised).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from insitu.errors import ShapeError
+from insitu.scene.scene import Scene
+
+
+@dataclass(frozen=True)
+class Registration:
+    """``T_old_new`` maps points of the new version into the old version's frame.
+
+    Attributes:
+        T_old_new: (4, 4) rigid transform.
+        residual_m: RMS distance of the trimmed nearest-neighbour pairs after the fit.
+        inlier_fraction: fraction of new points within 2 voxels of an old point.
+        init: which coarse candidate won ("identity" or "pca:<n>").
+        iterations: fine ICP iterations run.
+    """
+
+    T_old_new: np.ndarray
+    residual_m: float
+    inlier_fraction: float
+    init: str
+    iterations: int
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) new-frame points -> old frame."""
+        return transform_points(self.T_old_new, points)
+
+    def inverse_apply(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) old-frame points -> new frame."""
+        return transform_points(invert(self.T_old_new), points)
+
+    def to_dict(self) -> dict:
+        R = self.T_old_new[:3, :3]
+        angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+        return {
+            "T_old_new": np.round(self.T_old_new, 6).tolist(),
+            "residual_m": round(self.residual_m, 5),
+            "inlier_fraction": round(self.inlier_fraction, 4),
+            "rotation_deg": round(angle, 3),
+            "translation_m": np.round(self.T_old_new[:3, 3], 5).tolist(),
+            "init": self.init,
+            "iterations": self.iterations,
+        }
+
+
+def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return np.asarray(p, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+
+
+def invert(T: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """(4, 4) rigid transform minimising ``sum |T src_i - dst_i|^2`` (no reflection)."""
+    cs, cd = src.mean(0), dst.mean(0)
+    H = (src - cs).T @ (dst - cd)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
+    R = Vt.T @ D @ U.T
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, cd - R @ cs
+    return T
+
+
+def estimate_normals(points: np.ndarray, tree: cKDTree, *, k: int = 10) -> np.ndarray:
+    """(N, 3) unit normals of ``points``: the smallest principal axis of each point's k
+    nearest neighbours among the points of ``tree``."""
+    _, j = tree.query(points, k=min(k, tree.n))
+    data = np.asarray(tree.data)
+    nb = data[j] - data[j].mean(1, keepdims=True)
+    _, V = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
+    return V[:, :, 0]
+
+
+def _point_to_plane_step(src: np.ndarray, dst: np.ndarray, nrm: np.ndarray) -> np.ndarray:
+    """(4, 4) small rigid motion minimising ``sum ((T src_i - dst_i) . n_i)^2`` (linearised)."""
+    A = np.hstack([np.cross(src, nrm), nrm])  # (n, 6): rotation (omega), translation
+    b = np.einsum("ij,ij->i", dst - src, nrm)
+    x, *_ = np.linalg.lstsq(A, b, rcond=None)
+    w, t = x[:3], x[3:]
+    theta = np.linalg.norm(w)
+    K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    R = np.eye(3) + K if theta < 1e-12 else _rodrigues(w / theta, theta)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def _rodrigues(axis: np.ndarray, theta: float) -> np.ndarray:
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * K @ K
+
+
+def trimmed_icp(
+    src: np.ndarray,
+    tree: cKDTree,
+    dst: np.ndarray,
+    T: np.ndarray,
+    *,
+    trim: float,
+    iters: int,
+    tol_m: float,
+    max_dist_m: float,
+    normals: np.ndarray | None = None,
+) -> tuple[np.ndarray, float, int]:
+    """Refine ``T`` (src -> dst frame); return (T, trimmed RMS residual, iterations).
+
+    Each step pairs every point with its nearest target point (pairs farther than
+    ``max_dist_m`` count as that far and are never fitted), keeps the ``trim`` fraction of
+    closest pairs and solves point-to-plane (with ``normals``) or point-to-point (Kabsch).
+    """
+    n_keep = max(3, int(trim * len(src)))
+    it = 0
+    while it < iters:
+        it += 1
+        moved = transform_points(T, src)
+        d, j = tree.query(moved, k=1, distance_upper_bound=max_dist_m)
+        keep = np.argpartition(d, n_keep - 1)[:n_keep]
+        keep = keep[np.isfinite(d[keep])]
+        if len(keep) < 6:
+            break
+        if normals is None:
+            step = kabsch(moved[keep], dst[j[keep]])
+        else:
+            step = _point_to_plane_step(moved[keep], dst[j[keep]], normals[j[keep]])
+        T = step @ T
+        angle = np.arccos(np.clip((np.trace(step[:3, :3]) - 1) / 2, -1, 1))
+        if np.linalg.norm(step[:3, 3]) < tol_m and angle < tol_m / 10.0:
+            break
+    d, _ = tree.query(transform_points(T, src), k=1, distance_upper_bound=max_dist_m)
+    d = np.minimum(d, max_dist_m)
+    rms = float(np.sqrt(np.mean(np.sort(d)[:n_keep] ** 2)))
+    return T, rms, it
+
+
+def _principal(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    c = p.mean(0)
+    _, V = np.linalg.eigh(np.cov((p - c).T))
+    return c, V[:, ::-1]  # columns by decreasing variance
+
+
+def _candidates(src: np.ndarray, dst: np.ndarray) -> list[tuple[str, np.ndarray]]:
+    cs, Vs = _principal(src)
+    cd, Vd = _principal(dst)
+    out = []
+    n = 0
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            M = Vd[:, list(perm)] * np.array(signs)
+            R = M @ Vs.T
+            if np.linalg.det(R) < 0:
+                continue
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R, cd - R @ cs
+            out.append((f"pca:{n}", T))
+            n += 1
+    return out
+
+
+def register_points(
+    new_points: np.ndarray,
+    old_points: np.ndarray,
+    *,
+    voxel_size_m: float,
+    trim: float = 0.8,
+    max_points: int = 20_000,
+    coarse_points: int = 2_000,
+    iters: int = 60,
+    good_residual_voxels: float = 1.0,
+    seed: int = 0,
+) -> Registration:
+    """Register ``new_points`` (N, 3) onto ``old_points`` (M, 3), metres.
+
+    Args:
+        voxel_size_m: the grid size (sets tolerances and the inlier radius).
+        trim: fraction of closest pairs each ICP step fits.
+        max_points, coarse_points: random subsample sizes (fine, coarse).
+        good_residual_voxels: accept the identity start without trying others when its
+            coarse residual is at most this many voxels.
+    """
+    for name, p in (("new_points", new_points), ("old_points", old_points)):
+        if p.ndim != 2 or p.shape[1] != 3 or len(p) < 10:
+            raise ShapeError(f"{name}: expected (N >= 10, 3), got {p.shape}")
+    rng = np.random.default_rng(seed)
+
+    def sample(p, n):
+        p = np.asarray(p, dtype=np.float64)
+        return p if len(p) <= n else p[rng.choice(len(p), n, replace=False)]
+
+    # All old points in the tree (a thinned target would inflate every distance); the moving
+    # side is subsampled.
+    src, dst = sample(new_points, max_points), np.asarray(old_points, dtype=np.float64)
+    tree = cKDTree(dst)
+    csrc = sample(src, coarse_points)
+    tol, vs = 0.01 * voxel_size_m, voxel_size_m
+    best = None
+    cands = [("identity", np.eye(4))]
+    for i, (name, T0) in enumerate(cands):
+        T, rms, _ = trimmed_icp(
+            csrc, tree, dst, T0, trim=trim, iters=15, tol_m=tol, max_dist_m=20 * vs
+        )
+        if best is None or rms < best[2]:
+            best = (name, T, rms)
+        if i == 0 and rms > good_residual_voxels * vs:
+            cands.extend(_candidates(src, sample(dst, max_points)))
+    name, T, _ = best
+    # Point-to-plane on the surfaces of the old version: walls and floor converge in a few
+    # steps, where point-to-point crawls along them.
+    used = np.unique(tree.query(transform_points(T, src), k=1, distance_upper_bound=20 * vs)[1])
+    used = used[used < len(dst)]
+    normals = np.zeros_like(dst)
+    normals[used] = estimate_normals(dst[used], tree) if len(used) else 0.0
+    T, rms, it = trimmed_icp(
+        src, tree, dst, T, trim=trim, iters=iters, tol_m=tol, max_dist_m=5 * vs, normals=normals
+    )
+    d, _ = tree.query(transform_points(T, src), k=1, distance_upper_bound=2 * vs)
+    inliers = float(np.mean(np.isfinite(d)))
+    return Registration(T, rms, inliers, name, it)
+
+
+def scene_points(scene: Scene) -> np.ndarray:
+    """(N, 3) surface voxel centres in metres."""
+    return np.asarray(scene.voxel_coords, dtype=np.float64) * scene.voxel_size_m
+
+
+def register_scenes(old: Scene, new: Scene, **kwargs) -> Registration:
+    """Register version ``new`` to version ``old`` on their surface voxels (see module doc);
+    ``kwargs`` go to :func:`register_points`."""
+    kwargs.setdefault("voxel_size_m", max(old.voxel_size_m, new.voxel_size_m))
+    return register_points(scene_points(new), scene_points(old), **kwargs)

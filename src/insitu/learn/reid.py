@@ -1,0 +1,231 @@
+"""Re-identification: classify the objects of a new version, with an open-set rule.
+
+Each object is classified from ``n_graphs`` random graphs of its voxels (16 by default):
+their softmax probabilities are averaged (the predicted class) and their embeddings (the
+network's last hidden layer) are averaged and normalised (the object's embedding).
+
+Open-set rule: an object is *known* when its embedding is close to the embedding of some
+training object, *unknown* ("new") otherwise. The softmax alone cannot say this: it spreads
+its mass over the classes it knows, whatever the input, and the null class is trained on
+everything the user did not personalise, so a never-seen object gets a confident null or a
+confident wrong class as often as not (the limitation the paper names). Distances in the
+embedding space do not have that problem (deep nearest-neighbour open-set detection, Sun et
+al. 2022), and their scale can be read off the training data:
+
+- ``d_in``: how far a fresh object-level draw of a training object lands from the nearest
+  bank entry (the bank = object-level draws of every training object): the resampling
+  spread of a known object. Its 99th percentile is the in-distribution distance.
+- ``d_between``: the smallest distance between draws of two *different* personalised
+  objects: how close two objects are that the model has learnt to tell apart.
+
+The threshold is their geometric mean, ``tau = sqrt(q99(d_in) * d_between)``: halfway, on
+a log scale, between "the same object drawn again" and "two objects the model separates".
+An object farther than ``tau`` from everything the model was trained on is new; one within
+``tau`` takes the class of its nearest training draw (which agrees with the averaged
+softmax in the ordinary case; both are reported). Cosine distance on unit embeddings.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from insitu.errors import ConfigError
+from insitu.learn.core import InsituModel
+from insitu.learn.data import GraphPool, GraphSampler, node_attributes, object_members
+from insitu.scene.scene import Scene
+
+N_GRAPHS = 16
+"""Graphs drawn per object at inference (their probabilities and embeddings averaged)."""
+IN_QUANTILE = 0.99
+"""Quantile of the resampling distances taken as the in-distribution distance."""
+
+
+@torch.no_grad()
+def object_outputs(
+    model: InsituModel,
+    pool: GraphPool,
+    *,
+    n_graphs: int = N_GRAPHS,
+    rounds: int = 1,
+    seed: int = 0,
+    batch: int = 512,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean probabilities (G, R, C) and unit mean embeddings (G, R, E) of each group, from
+    ``rounds`` independent object-level draws of ``n_graphs`` graphs each (on CPU)."""
+    net = model.net.eval()
+    dev = model.device
+    sampler = GraphSampler(pool, model.nodes, n_points=model.n_points, device=dev, seed=seed)
+    mask = model.labels.active_mask(dev)
+    gid = torch.arange(len(pool)).repeat_interleave(rounds * n_graphs)
+    probs, embs = [], []
+    for s in range(0, len(gid), batch):
+        e = net.embed(sampler.draw(gid[s : s + batch]))
+        logits = net.classify(e).masked_fill(~mask, float("-inf"))
+        probs.append(torch.softmax(logits, dim=1).cpu())
+        embs.append(e.cpu())
+    G = len(pool)
+    P = torch.cat(probs).reshape(G, rounds, n_graphs, -1).mean(2)
+    E = torch.cat(embs).reshape(G, rounds, n_graphs, -1).mean(2)
+    return P, torch.nn.functional.normalize(E, dim=-1)
+
+
+def _cosine_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (1.0 - a @ b.T).clamp(min=0.0)
+
+
+def calibrate(model: InsituModel, pool: GraphPool, *, rounds: int = 8, seed: int = 0) -> dict:
+    """The open-set rule of a trained model, from its training pool (see the module doc).
+
+    Returns a JSON-able dict: ``threshold``, ``d_in``, ``d_between``, and the bank
+    (``bank`` (M, E) embeddings, ``bank_class`` (M,), ``bank_tag`` (M,)) as lists.
+    """
+    if rounds < 2:
+        raise ConfigError("calibrate: rounds must be >= 2 (half bank, half queries)")
+    _, E = object_outputs(model, pool, rounds=rounds, seed=seed + 101)
+    G, R, _ = E.shape
+    half = R // 2
+    bank, queries = E[:, :half].reshape(G * half, -1), E[:, half:].reshape(-1, E.shape[2])
+    d_in = _cosine_distance(queries, bank).min(1).values
+    big = torch.from_numpy(pool.counts >= model.n_points // 2)  # fragments resample poorly
+    q_groups = big.repeat_interleave(R - half)
+    d_in_q = float(torch.quantile(d_in[q_groups] if q_groups.any() else d_in, IN_QUANTILE))
+    classes = torch.from_numpy(pool.classes)
+    d_between = _between(E, classes, big)
+    if d_between is None:
+        d_between = 100.0 * max(d_in_q, 1e-6)
+    threshold = math.sqrt(max(d_in_q, 1e-6) * max(d_between, 1e-6))
+    return {
+        "rule": "knn-cosine",
+        "threshold": threshold,
+        "d_in": d_in_q,
+        "d_between": d_between,
+        "n_graphs": N_GRAPHS,
+        "bank": E.reshape(G * R, -1).numpy().astype(np.float32),
+        "bank_class": classes.repeat_interleave(R).numpy(),
+        "bank_tag": np.array([t for t in pool.tags for _ in range(R)], dtype=np.str_),
+    }
+
+
+def _between(E: torch.Tensor, classes: torch.Tensor, big: torch.Tensor) -> float | None:
+    """Smallest distance between draws of two different positive classes (or, with one
+    positive class, between it and the large null objects)."""
+    pos = torch.unique(classes[classes > 0])
+    best = None
+    for c in pos.tolist():
+        mine = E[classes == c].reshape(-1, E.shape[2])
+        others = (classes > 0) & (classes != c) if len(pos) > 1 else (classes == 0) & big
+        if not others.any():
+            continue
+        d = float(_cosine_distance(mine, E[others].reshape(-1, E.shape[2])).min())
+        best = d if best is None else min(best, d)
+    return best
+
+
+@dataclass(frozen=True)
+class Identification:
+    """What the model says about one object of a scene.
+
+    Attributes:
+        key: the object's key in the classified scene.
+        index: predicted class (0 = null: a known, non-personalised object), -1 if unknown.
+        label: the predicted class's label (None for null or unknown).
+        probability: averaged softmax probability of ``softmax_index``.
+        softmax_index: argmax of the averaged softmax.
+        distance: open-set score: cosine distance to the nearest training draw.
+        threshold: the model's open-set threshold (known iff distance <= threshold).
+        nearest: the training object of that nearest draw (``"<version>/<key>"``).
+        nearest_index: that training object's class (set even when unknown).
+    """
+
+    key: str
+    index: int
+    label: str | None
+    probability: float
+    softmax_index: int
+    distance: float
+    threshold: float
+    nearest: str
+    nearest_index: int
+
+    @property
+    def known(self) -> bool:
+        return self.index >= 0
+
+    @property
+    def tracked(self) -> bool:
+        return self.index > 0
+
+    def to_dict(self) -> dict:
+        return {
+            "key": self.key,
+            "index": self.index,
+            "label": self.label,
+            "known": self.known,
+            "probability": round(self.probability, 4),
+            "softmax_index": self.softmax_index,
+            "distance": round(self.distance, 6),
+            "threshold": round(self.threshold, 6),
+            "nearest": self.nearest,
+            "nearest_index": self.nearest_index,
+        }
+
+
+def identify(
+    model: InsituModel,
+    scene: Scene,
+    *,
+    keys: list[str] | None = None,
+    n_graphs: int = N_GRAPHS,
+    seed: int = 0,
+) -> list[Identification]:
+    """Classify objects of ``scene`` (all, or ``keys``) with the open-set rule.
+
+    Raises:
+        ConfigError: the model has no open-set calibration, or the scene's features are of
+            another encoder or width.
+    """
+    model.check_scene(scene)
+    rule = model.openset
+    if not rule:
+        raise ConfigError("the model has no open-set calibration (train it first)")
+    objs = scene.objects if keys is None else [scene.object(k) for k in keys]
+    if not objs:
+        return []
+    members = object_members(scene)
+    pool = GraphPool.build(
+        [(node_attributes(scene, members[o.object_id - 1], model.nodes), 0, o.key) for o in objs]
+    )
+    P, E = object_outputs(model, pool, n_graphs=n_graphs, seed=seed)
+    P, E = P[:, 0], E[:, 0]
+    bank = torch.as_tensor(np.asarray(rule["bank"]), dtype=torch.float32)
+    bank_class = np.asarray(rule["bank_class"])
+    bank_tag = [str(t) for t in rule["bank_tag"]]
+    active = model.labels.active_mask().numpy()
+    usable = torch.from_numpy(active[bank_class])
+    d = _cosine_distance(E, bank)
+    d[:, ~usable] = float("inf")
+    dist, near = d.min(1)
+    tau = float(rule["threshold"])
+    out = []
+    for i, o in enumerate(objs):
+        j = int(near[i])
+        known = bool(dist[i] <= tau)
+        idx = int(bank_class[j]) if known else -1
+        out.append(
+            Identification(
+                key=o.key,
+                index=idx,
+                label=model.labels.entries[idx].label if idx > 0 else None,
+                probability=float(P[i].max()),
+                softmax_index=int(P[i].argmax()),
+                distance=float(dist[i]),
+                threshold=tau,
+                nearest=bank_tag[j],
+                nearest_index=int(bank_class[j]),
+            )
+        )
+    return out

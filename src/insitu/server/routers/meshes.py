@@ -1,0 +1,117 @@
+"""Meshes of a version (GLB by default, or PLY), coloured by rgb / class / object / heat map,
+and the meshes of single objects."""
+
+from __future__ import annotations
+
+import re
+from typing import Annotated, Literal
+
+import numpy as np
+from fastapi import APIRouter, Query, Response
+from fastapi.responses import FileResponse
+
+from insitu.errors import ConfigError, NotFound
+from insitu.scene.colors import vertex_colors
+from insitu.server.context import Ctx, ServerContext
+from insitu.server.labels import check_live, current_objects, merged_ids
+from insitu.server.scenes import MEDIA, encode_mesh, faces_mesh
+from insitu.store import Version
+
+router = APIRouter(prefix="/spaces/{space}/versions/{version}", tags=["meshes"])
+
+Format = Annotated[Literal["glb", "ply"], Query(description="glb (default) or binary ply.")]
+Coloring = Annotated[
+    Literal["rgb", "class", "object", "heat"],
+    Query(description="Vertex colours: fused rgb, class, object, or the heat map of `text`."),
+]
+Text = Annotated[str | None, Query(min_length=1, max_length=500, description="For color=heat.")]
+
+_MESH_RESPONSES = {
+    200: {
+        "content": {MEDIA["glb"]: {}, MEDIA["ply"]: {}},
+        "description": "The mesh; header X-Vertex-Count gives its number of vertices.",
+    }
+}
+
+
+def mesh_response(data: bytes, fmt: str, filename: str, n_vertices: int) -> Response:
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", filename)
+    headers = {
+        "Content-Disposition": f'inline; filename="{safe}.{fmt}"',
+        "X-Vertex-Count": str(n_vertices),
+    }
+    return Response(data, media_type=MEDIA[fmt], headers=headers)
+
+
+def colors_for(ctx: ServerContext, v: Version, coloring: str, text: str | None) -> np.ndarray:
+    """(V, 3) uint8 vertex colours of a version's mesh."""
+    scene = ctx.scenes.scene(v)
+    if coloring == "heat":
+        if not text:
+            raise ConfigError("color=heat needs the query text: add &text=...")
+        result = ctx.scenes.search(v)(text)
+        return result.heat_colors(np.asarray(scene.mesh.colors))
+    merged = (
+        merged_ids(current_objects(ctx.store, v.space, v.name)) if coloring == "object" else None
+    )
+    return vertex_colors(scene, coloring, merged=merged)
+
+
+@router.get(
+    "/mesh",
+    summary="The version's mesh",
+    response_class=Response,
+    responses=_MESH_RESPONSES,
+)
+def version_mesh(
+    space: str,
+    version: str,
+    ctx: Ctx,
+    format: Format = "glb",
+    color: Coloring = "rgb",
+    text: Text = None,
+) -> Response:
+    v = ctx.version(space, version)
+    scene = ctx.scenes.scene(v)
+    n = scene.mesh.n_vertices
+    name = f"{v.space}-{v.name}-{color}"
+    stored = v.path / f"mesh.{format}"
+    if color == "rgb" and stored.is_file():
+        headers = {"X-Vertex-Count": str(n)}
+        return FileResponse(
+            stored,
+            media_type=MEDIA[format],
+            filename=f"{name}.{format}",
+            headers=headers,
+            content_disposition_type="inline",
+        )
+    data = encode_mesh(scene.mesh, format, colors_for(ctx, v, color, text))
+    return mesh_response(data, format, name, n)
+
+
+@router.get(
+    "/objects/{key}/mesh",
+    summary="One object's mesh (with its merged parts)",
+    response_class=Response,
+    responses=_MESH_RESPONSES,
+)
+def object_mesh(
+    space: str,
+    version: str,
+    key: str,
+    ctx: Ctx,
+    format: Format = "glb",
+    color: Coloring = "rgb",
+    text: Text = None,
+) -> Response:
+    v = ctx.version(space, version)
+    objects = current_objects(ctx.store, v.space, v.name)
+    check_live(ctx.store, v.space, v.name, objects, [key])
+    scene = ctx.scenes.scene(v)
+    ids = [int(objects[m]["object_id"]) for m in objects[key]["members"]]
+    mesh = faces_mesh(scene, ids, colors_for(ctx, v, color, text))
+    if mesh.n_faces == 0:
+        raise NotFound(f"object {key!r} has no faces in the mesh (too small to mesh)")
+    return mesh_response(
+        encode_mesh(mesh, format), format, f"{v.space}-{v.name}-{key}", mesh.n_vertices
+    )

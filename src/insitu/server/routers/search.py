@@ -1,0 +1,107 @@
+"""Natural-language search of a version: ranked objects, per-vertex relevance (float16), or
+the heat-map mesh."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import numpy as np
+from fastapi import APIRouter, Query, Response
+
+from insitu.query import QueryResult
+from insitu.server.context import Ctx, ServerContext
+from insitu.server.labels import current_objects
+from insitu.server.routers.meshes import MEDIA, Format, mesh_response
+from insitu.server.scenes import encode_mesh
+from insitu.server.schemas import RankedObjectPublic, SearchPublic
+from insitu.store import Version
+
+router = APIRouter(prefix="/spaces/{space}/versions/{version}/search", tags=["search"])
+
+Text = Annotated[
+    str, Query(min_length=1, max_length=500, description="What to look for, in words.")
+]
+TopK = Annotated[int, Query(ge=1, le=1000, description="Objects to return.")]
+
+RELEVANCE_DOC = (
+    "The relevance of every mesh vertex to the text, in [0, 1], in the mesh's vertex order: "
+    "a little-endian float16 array of V values (2 V bytes; numpy: "
+    "`np.frombuffer(body, '<f2')`, JS: `new Float16Array(buf)` or decode the halves). "
+    "Header `X-Vertex-Count` gives V."
+)
+
+
+def run_search(
+    ctx: ServerContext, space: str, version: str, text: str
+) -> tuple[Version, QueryResult]:
+    v = ctx.version(space, version)
+    return v, ctx.scenes.search(v)(text)
+
+
+def ranked(
+    ctx: ServerContext, v: Version, result: QueryResult, top_k: int
+) -> list[RankedObjectPublic]:
+    """The result's objects with the user's names; parts of merged objects count for the
+    object they were merged into (its best part decides its place)."""
+    objects = current_objects(ctx.store, v.space, v.name)
+    out: dict[str, RankedObjectPublic] = {}
+    for r in result.objects:
+        key = r.key
+        if key in objects and objects[key]["merged_into"]:
+            key = objects[key]["merged_into"]
+        if key in out:
+            continue
+        rec = objects.get(key, {})
+        out[key] = RankedObjectPublic(
+            key=key,
+            label=rec.get("name") or key,
+            class_name=rec.get("class_name", r.class_name),
+            score=round(r.score, 5),
+            relevance=round(r.relevance, 5),
+        )
+    return list(out.values())[:top_k]
+
+
+@router.get("", summary="Search: ranked objects for a text")
+def search(space: str, version: str, text: Text, ctx: Ctx, top_k: TopK = 10) -> SearchPublic:
+    """Ranked objects (walls, floor and other stuff left out). The per-vertex relevance is at
+    `.../search/relevance`, the heat-map mesh at `.../search/mesh`."""
+    v, result = run_search(ctx, space, version, text)
+    return SearchPublic(
+        space=v.space,
+        version=v.name,
+        text=result.text,
+        negatives=result.negatives,
+        objects=ranked(ctx, v, result, top_k),
+        vertex_count=len(result.relevance),
+    )
+
+
+@router.get(
+    "/relevance",
+    summary="Search: relevance per vertex (float16)",
+    description=RELEVANCE_DOC,
+    response_class=Response,
+    responses={200: {"content": {"application/octet-stream": {}}, "description": RELEVANCE_DOC}},
+)
+def relevance(space: str, version: str, text: Text, ctx: Ctx) -> Response:
+    _, result = run_search(ctx, space, version, text)
+    data = np.asarray(result.relevance, dtype="<f2").tobytes()
+    headers = {"X-Vertex-Count": str(len(result.relevance))}
+    return Response(data, media_type="application/octet-stream", headers=headers)
+
+
+@router.get(
+    "/mesh",
+    summary="Search: the heat-map mesh",
+    response_class=Response,
+    responses={200: {"content": {MEDIA["glb"]: {}, MEDIA["ply"]: {}}, "description": "The mesh"}},
+)
+def heat_mesh(space: str, version: str, text: Text, ctx: Ctx, format: Format = "glb") -> Response:
+    """The version's mesh coloured by relevance (turbo colour map blended over the fused
+    colour, alpha 0.5 r); the same as `.../mesh?color=heat&text=...`."""
+    v, result = run_search(ctx, space, version, text)
+    scene = ctx.scenes.scene(v)
+    colors = result.heat_colors(np.asarray(scene.mesh.colors))
+    data = encode_mesh(scene.mesh, format, colors)
+    return mesh_response(data, format, f"{v.space}-{v.name}-heat", scene.mesh.n_vertices)

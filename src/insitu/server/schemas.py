@@ -1,0 +1,238 @@
+"""Request and response bodies: ``XCreate`` (what a client sends), ``XPublic`` (what it gets),
+``XsPublic`` (a list: ``{"data": [...], "count": n}``)."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+
+SPACE_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
+Name = Annotated[
+    str,
+    StringConstraints(
+        strip_whitespace=True, min_length=1, max_length=64, pattern=r"^[^\x00-\x1f\x7f]+$"
+    ),
+]
+"""A user's name for an object: 1-64 printable characters."""
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ErrorPublic(BaseModel):
+    error: str = Field(description="Kind of error, e.g. NotFound, ValidationError, TooLarge.")
+    detail: str = Field(description="What was wrong, in words.")
+
+
+# -- spaces ----------------------------------------------------------------------------------
+
+
+class SpaceCreate(Strict):
+    name: str = Field(
+        pattern=SPACE_NAME,
+        description="1-64 letters, digits, '.', '_', '-'; starts with a letter or digit; "
+        "unique regardless of case.",
+        examples=["office"],
+    )
+    description: str = Field("", max_length=2000)
+
+
+class SpacePublic(BaseModel):
+    name: str
+    description: str
+    created: datetime
+    n_versions: int
+
+
+class SpacesPublic(BaseModel):
+    data: list[SpacePublic]
+    count: int
+
+
+# -- versions ----------------------------------------------------------------------------------
+
+
+class VersionPublic(BaseModel):
+    space: str
+    name: str = Field(description="v000, v001, ... in the order captures were stored.")
+    index: int
+    capture_name: str
+    created: datetime
+    n_objects: int
+    manifest: dict[str, Any] | None = Field(
+        None, description="The version's manifest (only on GET of one version)."
+    )
+
+
+class VersionsPublic(BaseModel):
+    data: list[VersionPublic]
+    count: int
+
+
+# -- jobs ---------------------------------------------------------------------------------------
+
+
+class JobPublic(BaseModel):
+    id: str
+    kind: str = Field(description="process (an upload) or train.")
+    space: str | None
+    state: Literal["queued", "running", "done", "failed", "cancelled"]
+    progress: float = Field(ge=0, le=1)
+    stage: str = Field(description="What the job is doing: starting, fuse, scene, save, ...")
+    error: str | None
+    params: dict[str, Any]
+    result: dict[str, Any] | None = Field(description="When done: e.g. {'version': 'v001'}.")
+    created: datetime
+    updated: datetime
+    finished: bool
+
+
+class JobsPublic(BaseModel):
+    data: list[JobPublic]
+    count: int
+
+
+# -- objects and user actions -------------------------------------------------------------------
+
+
+class ObjectPublic(BaseModel):
+    """An object of a version, after the user's actions (other stored fields pass through)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    key: str = Field(description="Stable id within the version, '<class>:<n>'.")
+    class_name: str
+    name: str | None = Field(description="The user's name for it, if any.")
+    n_voxels: int
+    centroid: list[float]
+    bbox_min: list[float]
+    bbox_max: list[float]
+    remembered: bool = False
+    merged_into: str | None = Field(None, description="Key of the object it is now part of.")
+    members: list[str] = Field(description="Keys it is made of (itself first).")
+
+
+class ObjectsPublic(BaseModel):
+    data: list[ObjectPublic]
+    count: int
+
+
+class RenameCreate(Strict):
+    name: Name
+
+
+class RememberCreate(Strict):
+    label: Name | None = Field(
+        None,
+        description="Its identity in the in-situ model (default: the key); pass the identity "
+        "an object was re-identified as to keep tracking it across versions.",
+    )
+
+
+class MergeCreate(Strict):
+    keys: list[str] = Field(
+        min_length=2,
+        max_length=256,
+        description="Objects of this version; the first one is kept, the others become its parts.",
+    )
+    name: Name | None = None
+
+
+class UndoCreate(Strict):
+    label_id: int | None = Field(None, description="The action to undo (default: the last).")
+
+
+class LabelPublic(BaseModel):
+    id: int
+    space: str
+    version: str | None
+    action: str
+    payload: dict[str, Any]
+    created: datetime
+    undone: datetime | None
+
+
+class LabelsPublic(BaseModel):
+    data: list[LabelPublic]
+    count: int
+
+
+class ActionPublic(BaseModel):
+    label: LabelPublic = Field(description="The stored action (undo it by its id).")
+    object: ObjectPublic | None = Field(description="The object after the action.")
+
+
+# -- search ---------------------------------------------------------------------------------------
+
+
+class RankedObjectPublic(BaseModel):
+    key: str
+    label: str = Field(description="The user's name if any, else the key.")
+    class_name: str
+    score: float = Field(description="Mean similarity over its vertices (size-shrunk).")
+    relevance: float = Field(description="The same on the heat map's [0, 1] scale.")
+
+
+class SearchPublic(BaseModel):
+    space: str
+    version: str
+    text: str
+    negatives: list[str] = Field(description="Texts the query was contrasted with.")
+    objects: list[RankedObjectPublic]
+    vertex_count: int
+
+
+# -- learning and diff ---------------------------------------------------------------------------
+
+
+class TrainCreate(Strict):
+    versions: list[str] | None = Field(
+        None, description="Versions whose labels to learn from (default: all)."
+    )
+    max_epochs: int | None = Field(None, ge=1, le=1000)
+
+
+class ModelPublic(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    space: str
+    trained: bool
+    detail: dict[str, Any] = {}
+
+
+class DiffEntryPublic(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    state: Literal["unchanged", "moved", "missing", "new"]
+    base_key: str | None
+    key: str | None
+
+
+class DiffPublic(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    space: str
+    base: str
+    version: str
+    data: list[DiffEntryPublic]
+    count: int
+
+
+# -- service ---------------------------------------------------------------------------------------
+
+
+class HealthPublic(BaseModel):
+    status: Literal["ok"]
+
+
+class InfoPublic(BaseModel):
+    insitu: str
+    api: str
+    python: str
+    torch: str
+    encoder: str
+    device: str
+    jobs_running: int
