@@ -43,6 +43,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--voxel", type=float, default=0.04, help="voxel size in metres (default 0.04)")
     p.add_argument("--max-frames", type=int, help="with --capture: use at most N frames")
+    p.add_argument(
+        "--serve", action="store_true", help="then serve the space to the web viewer (Ctrl-C stops)"
+    )
+    p.add_argument("--port", type=int, default=3291, help="with --serve: TCP port (default 3291)")
     p.set_defaults(func=run_demo)
 
     e = sub.add_parser(
@@ -110,6 +114,30 @@ def run_demo(args: argparse.Namespace) -> int:
     print(
         f"demo done in {time.perf_counter() - t0:.1f} s; meshes in {out}/, space {DEMO_SPACE!r} in {store.data_dir}"
     )
+    if args.serve:
+        return _serve(store.data_dir, args.port, args.encoder)
+    print(f"to search, label and diff it in the browser: insitu serve --data {store.data_dir}")
+    return 0
+
+
+def _viewer_settings(data_dir: Path, port: int, encoder: str):
+    from insitu.server.auth import resolve_token
+    from insitu.server.settings import ServerSettings
+
+    settings = ServerSettings(data=data_dir, port=port, encoder=encoder)
+    token, _ = resolve_token(settings)
+    return settings, token
+
+
+def _serve(data_dir: Path, port: int, encoder: str) -> int:
+    import uvicorn
+
+    from insitu.server import create_app
+
+    settings, token = _viewer_settings(data_dir, port, encoder)
+    print(f"web viewer: http://127.0.0.1:{port}/  token: {token}")
+    print(f"(the token is kept in {settings.token_path}; Ctrl-C stops the server)")
+    uvicorn.run(create_app(settings), host="127.0.0.1", port=port, log_level="warning")
     return 0
 
 
