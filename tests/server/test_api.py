@@ -84,13 +84,13 @@ def test_tour_of_every_route(synth, client):
     call("GET", "/spaces/office/versions/v000/search?text=tv", 200)
     call("GET", "/spaces/office/versions/v000/search/relevance?text=tv", 200)
     call("GET", "/spaces/office/versions/v000/search/mesh?text=tv", 200)
-    for path in (
-        "/spaces/home/learn",
-        "/spaces/home/model",
-        "/spaces/home/diff?base=v000",
-        "/spaces/home/versions/v001/missing/mesh",
+    for path, code in (
+        ("/spaces/home/learn", 409),  # nothing remembered on home
+        ("/spaces/home/model", 200),  # trained: false
+        ("/spaces/home/diff?base=v000", 409),  # no model yet
+        ("/spaces/home/versions/v001/missing/mesh", 409),  # no model yet
     ):
-        call("POST" if path.endswith("learn") else "GET", path, 501)
+        call("POST" if path.endswith("learn") else "GET", path, code)
     call("DELETE", "/spaces/office/versions/v000", 204)
     call("DELETE", "/spaces/office", 204)
     call("GET", "/spaces/office", 404)

@@ -190,35 +190,99 @@ class SearchPublic(BaseModel):
 
 class TrainCreate(Strict):
     versions: list[str] | None = Field(
-        None, description="Versions whose labels to learn from (default: all)."
+        None,
+        max_length=1000,
+        description="Versions whose labels to learn from (default: all with remembered objects).",
     )
-    max_epochs: int | None = Field(None, ge=1, le=1000)
+    max_epochs: int | None = Field(None, ge=1, le=1000, description="Default: 200.")
+    time_budget_s: float | None = Field(
+        None, gt=0, le=3600, description="Stop training after this long (default: 120 s)."
+    )
+
+
+class ModelClassPublic(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    index: int = Field(description="Output index (0, the null class, is not listed).")
+    label: str = Field(description="Identity across versions (the key where first remembered).")
+    name: str | None = Field(description="The user's name for it, if any.")
+    key: str | None = Field(description="Its key in the version it was last trained from.")
+    class_name: str | None
+    version: str | None = Field(description="That version.")
+    active: bool = Field(description="False once forgotten.")
 
 
 class ModelPublic(BaseModel):
+    """The in-situ model of a space; ``trained: false`` (and nothing else) when there is none
+    yet."""
+
     model_config = ConfigDict(extra="allow")
 
     space: str
     trained: bool
-    detail: dict[str, Any] = {}
+    trained_at: str | None = Field(None, description="When it was saved (UTC, ISO 8601).")
+    versions: list[str] = Field([], description="Versions it was trained from (last training).")
+    encoder: str | None = None
+    fine_tuned: bool | None = Field(None, description="Whether it extended a previous model.")
+    epochs: int | None = None
+    accuracy: float | None = Field(None, description="Training accuracy of the last epoch.")
+    stopped: str | None = Field(None, description="accuracy, epochs or time.")
+    classes: list[ModelClassPublic] = []
+    n_classes: int = Field(0, description="Active remembered classes.")
 
 
-class DiffEntryPublic(BaseModel):
+class DiffObjectPublic(BaseModel):
+    """What happened to one object remembered on the base version."""
+
     model_config = ConfigDict(extra="allow")
 
-    state: Literal["unchanged", "moved", "missing", "new"]
-    base_key: str | None
-    key: str | None
+    key: str = Field(description="Its key in the base version.")
+    label: str
+    name: str | None
+    class_name: str
+    state: Literal["unchanged", "moved", "missing", "untrained"] = Field(
+        description="untrained: remembered after the model was trained (learn again)."
+    )
+    matched: str | None = Field(description="Its key in the later version (None if missing).")
+    parts: list[str] = Field(description="Further keys of the later version that are part of it.")
+    displacement_m: list[float] | None = Field(description="Motion of its centroid (base frame).")
+    distance_m: float
+    rotation_deg: float
+    surface_distance_m: float | None
+    centroid_old: list[float] | None
+    centroid_new: list[float] | None
+    motion: list[list[float]] | None = Field(description="(4, 4) rigid motion, base frame.")
+    identification: dict[str, Any] | None
+
+
+class DiffNewPublic(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    key: str = Field(description="Its key in the later version.")
+    class_name: str
+    n_voxels: int
+    centroid_m: list[float]
+    resembles: str | None = Field(description="Look-alikes: the label it is taken for.")
+    identification: dict[str, Any] | None
 
 
 class DiffPublic(BaseModel):
+    """:meth:`insitu.learn.diff.Diff.to_dict` with the space, versions and model."""
+
     model_config = ConfigDict(extra="allow")
 
     space: str
     base: str
     version: str
-    data: list[DiffEntryPublic]
-    count: int
+    model: dict[str, Any] = Field(description="trained_at, versions of the model used.")
+    counts: dict[str, int] = Field(description="unchanged, moved, missing, new.")
+    move_threshold_m: float
+    registration: dict[str, Any] = Field(description="Later version -> base (T_old_new, ...).")
+    objects: list[DiffObjectPublic] = Field(description="The objects remembered on base.")
+    new: list[DiffNewPublic] = Field(description="Objects the model does not know.")
+    lookalikes: list[DiffNewPublic] = Field(
+        description="Second objects taken for a remembered one that was found elsewhere."
+    )
 
 
 # -- service ---------------------------------------------------------------------------------------

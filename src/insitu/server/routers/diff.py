@@ -7,17 +7,13 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query, Response
 
+from insitu.server import learning
 from insitu.server.context import Ctx
-from insitu.server.errors import NotImplementedYet
-from insitu.server.routers.meshes import Format
+from insitu.server.routers.meshes import _MESH_RESPONSES, Format, mesh_response
+from insitu.server.scenes import encode_mesh
 from insitu.server.schemas import DiffPublic
 
 router = APIRouter(prefix="/spaces/{space}", tags=["diff"])
-
-_MISSING = (
-    "version diff is not available in this build yet (insitu.learn has no re-identification "
-    "/ diff entry point the server can call)"
-)
 
 
 @router.get("/diff", summary="What changed between two versions")
@@ -27,16 +23,42 @@ def diff_versions(
     base: Annotated[str, Query(description="The earlier version (vNNN).")],
     version: Annotated[str, Query(description="The later version (vNNN or latest).")] = "latest",
 ) -> DiffPublic:
-    ctx.store.get_version(space, base)
-    ctx.store.get_version(space, version)
-    raise NotImplementedYet(_MISSING)
+    """For every object remembered on ``base`` (with the user's merges): found in
+    ``version`` unchanged or moved (with its motion), or missing; and the objects the
+    space's in-situ model does not know (``new``). 404: unknown version; 409: no model yet
+    (POST /learn first); 422: base and version are the same."""
+    run = learning.compute_diff(ctx, space, base, version)
+    return DiffPublic(**learning.diff_public(run))
 
 
 @router.get(
     "/versions/{version}/missing/mesh",
     summary="Last geometry of the remembered objects missing from a version",
     response_class=Response,
+    responses=_MESH_RESPONSES,
 )
-def missing_mesh(space: str, version: str, ctx: Ctx, format: Format = "glb") -> Response:
-    ctx.store.get_version(space, version)
-    raise NotImplementedYet(_MISSING)
+def missing_mesh(
+    space: str,
+    version: str,
+    ctx: Ctx,
+    format: Format = "glb",
+    base: Annotated[
+        str | None, Query(description="The earlier version (default: the one before).")
+    ] = None,
+) -> Response:
+    """The objects remembered on ``base`` that the diff finds missing from ``version``, as
+    they were last seen (the base's mesh), placed in ``version``'s frame and drawn red;
+    header X-Missing-Keys lists them. 404: none is missing; 409: no model yet, or no
+    earlier version."""
+    v = ctx.version(space, version)
+    b = ctx.version(v.space, base) if base is not None else learning.previous_version(ctx, v)
+    run = learning.compute_diff(ctx, v.space, b.name, v.name)
+    mesh, keys = learning.missing_mesh(run)
+    response = mesh_response(
+        encode_mesh(mesh, format),
+        format,
+        f"{v.space}-{v.name}-missing-from-{b.name}",
+        mesh.n_vertices,
+    )
+    response.headers["X-Missing-Keys"] = ",".join(keys)
+    return response
