@@ -1,0 +1,72 @@
+"""In-situ learning: user actions, the space's graph classifier, re-identification, diffs.
+
+The flow for one space (``replay`` -> ``train_model`` -> ``save_model``; later
+``load_model`` -> ``diff_versions``):
+
+    >>> from insitu.learn import replay, train_model, TrainingSource, diff_versions
+    >>> scene1, pers = replay(scene_v000, actions_v000)  # doctest: +SKIP
+    >>> result = train_model(TrainingSource(scene1, pers, "v000"))  # doctest: +SKIP
+    >>> diff = diff_versions(scene1, scene_v001, result.model, pers)  # doctest: +SKIP
+    >>> diff.counts()  # doctest: +SKIP
+    {'unchanged': 7, 'moved': 2, 'missing': 1, 'new': 2}
+
+Modules: :mod:`~insitu.learn.actions` (merge, rename, remember, forget; replay of the
+log), :mod:`~insitu.learn.model` (EdgeConv / DGCNN-style network),
+:mod:`~insitu.learn.train` (graph sampling, training, fine-tuning),
+:mod:`~insitu.learn.persist` (save / load), :mod:`~insitu.learn.reid` (classification with
+the open-set rule), :mod:`~insitu.learn.register` (version-to-version registration),
+:mod:`~insitu.learn.diff` (unchanged / moved / missing / new, viewer colours),
+:mod:`~insitu.learn.evaluate` (scoring against synthetic ground truth).
+"""
+
+from insitu.learn.actions import (
+    ACTIONS,
+    Personalization,
+    Tracked,
+    check_action,
+    merge_objects,
+    rename,
+    replay,
+)
+from insitu.learn.core import ClassEntry, InsituModel, LabelTable, NodeSpec
+from insitu.learn.diff import Diff, DiffConfig, DiffView, ObjectDiff, diff_colors, diff_versions
+from insitu.learn.model import EdgeConv, GraphClassifier, ModelConfig
+from insitu.learn.persist import ModelFileError, load_model, save_model
+from insitu.learn.register import Registration, register_points, register_scenes
+from insitu.learn.reid import Identification, identify
+from insitu.learn.train import TrainConfig, TrainingSource, TrainResult, train_model
+
+__all__ = [
+    "ACTIONS",
+    "ClassEntry",
+    "Diff",
+    "DiffConfig",
+    "DiffView",
+    "EdgeConv",
+    "GraphClassifier",
+    "Identification",
+    "InsituModel",
+    "LabelTable",
+    "ModelConfig",
+    "ModelFileError",
+    "NodeSpec",
+    "ObjectDiff",
+    "Personalization",
+    "Registration",
+    "Tracked",
+    "TrainConfig",
+    "TrainResult",
+    "TrainingSource",
+    "check_action",
+    "diff_colors",
+    "diff_versions",
+    "identify",
+    "load_model",
+    "merge_objects",
+    "register_points",
+    "register_scenes",
+    "rename",
+    "replay",
+    "save_model",
+    "train_model",
+]

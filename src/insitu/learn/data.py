@@ -37,13 +37,16 @@ def node_attributes(scene: Scene, members: np.ndarray, nodes: NodeSpec) -> np.nd
     return np.concatenate(parts, axis=1).astype(np.float16)
 
 
-def object_members(scene: Scene) -> list[np.ndarray]:
-    """Voxel indices of every object, by object id (entry i = object id i + 1)."""
+def object_members(scene: Scene) -> dict[int, np.ndarray]:
+    """Object id -> indices of its voxels, for every object of the scene."""
     vo = np.asarray(scene.voxel_object)
     order = np.argsort(vo, kind="stable")
-    counts = np.bincount(vo, minlength=len(scene.objects) + 1)
-    bounds = np.concatenate([[0], np.cumsum(counts)])
-    return [order[bounds[i] : bounds[i + 1]] for i in range(1, len(scene.objects) + 1)]
+    ids = vo[order]
+    out = {}
+    for o in scene.objects:
+        lo, hi = np.searchsorted(ids, [o.object_id, o.object_id + 1])
+        out[o.object_id] = order[lo:hi]
+    return out
 
 
 @dataclass

@@ -181,13 +181,18 @@ class Diff:
         return c
 
     def carry_forward(self) -> list[dict]:
-        """``remember`` actions for the new version: each found object under its old label
-        (log them on the new version so that fine-tuning there keeps the identity)."""
-        return [
-            {"action": "remember", "key": o.matched, "label": o.label}
-            for o in self.objects
-            if o.matched is not None
-        ]
+        """Actions for the new version that keep the identities found: each found object's
+        fragments merged into it, and the object remembered under its old label. Log them on
+        the new version before fine-tuning there (otherwise the found objects would be
+        drawn as null samples while their old labels are positives)."""
+        out = []
+        for o in self.objects:
+            if o.matched is None:
+                continue
+            if o.parts:
+                out.append({"action": "merge", "keys": [o.matched, *o.parts]})
+            out.append({"action": "remember", "key": o.matched, "label": o.label})
+        return out
 
     def to_dict(self) -> dict:
         return {
@@ -233,7 +238,7 @@ def diff_versions(
     by_key = {i.key: i for i in ids}
     new_mem, old_mem = object_members(new), object_members(old)
     new_pts = {
-        o.key: reg.apply(np.asarray(new.voxel_coords)[new_mem[o.object_id - 1]] * new.voxel_size_m)
+        o.key: reg.apply(np.asarray(new.voxel_coords)[new_mem[o.object_id]] * new.voxel_size_m)
         for o in new.objects
         if not o.stuff
     }
@@ -243,48 +248,62 @@ def diff_versions(
     results: list[ObjectDiff] = []
     for key, t in personalization.tracked.items():
         o = old.object(key)
-        old_pts = np.asarray(old.voxel_coords)[old_mem[o.object_id - 1]] * vs
+        old_pts = np.asarray(old.voxel_coords)[old_mem[o.object_id]] * vs
         od = ObjectDiff(key, t.label, t.name, o.class_name, "missing", centroid_old=old_pts.mean(0))
         results.append(od)
         entry = model.labels.get(t.label)
         if entry is None or not entry.active:
             od.state = "untrained"
             continue
-        cands = [i for i in ids if i.index == entry.index and i.key in new_pts]
-        if not cands:
+        found = _find(o, entry.index, ids, new, new_pts, claimed, cfg)
+        if found is None:
             continue
-        reach = max(cfg.attach_gap_voxels * vs, 0.5 * float(np.linalg.norm(o.size_m)))
-        anchor, parts = _group(cands, new, new_pts, reach, cfg.min_new_voxels)
-        size = {x.key: x.n_voxels for x in new.objects}
-        strays = [
-            i.key
-            for i in ids
-            if i.index < 0
-            and i.key in new_pts
-            and i.nearest_index == entry.index
-            and size[i.key] <= cfg.max_fragment_fraction * o.n_voxels
-            and _gap(new_pts[i.key], new_pts[anchor.key]) <= reach
-        ]
-        parts += strays
-        lookalike_keys.update(c.key for c in cands if c is not anchor and c.key not in parts)
+        anchor, parts, others = found
+        lookalike_keys.update(others)
         od.matched, od.parts, od.identification = anchor.key, parts, anchor
         claimed.update([anchor.key, *parts])
-        found = np.concatenate([new_pts[k] for k in [anchor.key, *parts]])
-        od.centroid_new = found.mean(0)
-        od.surface_distance_m = _surface_distance(old_pts, found)
-        if od.surface_distance_m <= thr:
-            od.state = "unchanged"
-        else:
-            od.state = "moved"
-            od.motion = object_motion(old_pts, found, up=up, voxel_size_m=vs)
-            od.displacement_m = (
-                transform_points(od.motion, od.centroid_old[None])[0] - od.centroid_old
-            )
-            R = od.motion[:3, :3]
-            od.rotation_deg = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+        _place(od, old_pts, np.concatenate([new_pts[k] for k in [anchor.key, *parts]]), thr, up, vs)
     new_list = _new_objects(new, ids, by_key, claimed, model, cfg)
     lookalikes = _lookalikes(new, by_key, lookalike_keys - claimed, model, cfg)
     return Diff(results, new_list, reg, thr, ids, lookalikes)
+
+
+def _find(o, index: int, ids, new: Scene, new_pts: dict, claimed: set, cfg: DiffConfig):
+    """(anchor, fragment keys, look-alike keys) of remembered object ``o`` (class
+    ``index``) among the new version's objects, or None when none takes its class."""
+    vs = new.voxel_size_m
+    cands = [i for i in ids if i.index == index and i.key in new_pts]
+    if not cands:
+        return None
+    reach = max(cfg.attach_gap_voxels * vs, 0.5 * float(np.linalg.norm(o.size_m)))
+    anchor, parts = _group(cands, new, new_pts, reach, cfg.min_new_voxels)
+    size = {x.key: x.n_voxels for x in new.objects}
+    parts += [
+        i.key
+        for i in ids
+        if i.index < 0
+        and i.key in new_pts
+        and i.key not in claimed
+        and i.nearest_index == index
+        and size[i.key] <= cfg.max_fragment_fraction * o.n_voxels
+        and _gap(new_pts[i.key], new_pts[anchor.key]) <= reach
+    ]
+    others = [c.key for c in cands if c is not anchor and c.key not in parts]
+    return anchor, parts, others
+
+
+def _place(od: ObjectDiff, old_pts, found, thr: float, up, vs: float) -> None:
+    """Unchanged or moved (with the motion) from the old and the found voxels (old frame)."""
+    od.centroid_new = found.mean(0)
+    od.surface_distance_m = _surface_distance(old_pts, found)
+    if od.surface_distance_m <= thr:
+        od.state = "unchanged"
+        return
+    od.state = "moved"
+    od.motion = object_motion(old_pts, found, up=up, voxel_size_m=vs)
+    od.displacement_m = transform_points(od.motion, od.centroid_old[None])[0] - od.centroid_old
+    R = od.motion[:3, :3]
+    od.rotation_deg = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
 
 def _group(cands, scene: Scene, pts: dict, reach: float, min_voxels: int):

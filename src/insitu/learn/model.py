@@ -43,10 +43,12 @@ class ModelConfig:
     """Neighbours per node in each EdgeConv graph (the paper: 20; capped at the node count)."""
     proj_dim: int = 64
     """Per-node projection of the input attributes before the first EdgeConv (0: none)."""
-    edge_dims: tuple[int, ...] = (64, 64, 128, 256)
-    """Output width of each EdgeConv layer (DGCNN's classification network)."""
+    edge_dims: tuple[int, ...] = (64, 64)
+    """Output width of each EdgeConv layer. DGCNN's classifier has (64, 64, 128, 256); on
+    30-node graphs (k = 20: nearly complete) two layers re-identify as well and train about
+    4x faster on a CPU (``benchmarks/insitu.py`` compares them)."""
     emb_dim: int = 256
-    """Embedding width before pooling (the paper: 1024; 256 measured as accurate here)."""
+    """Embedding width before pooling (the paper: 1024; 256 re-identifies as well here)."""
     head_dims: tuple[int, ...] = (256, 128)
     """Hidden widths of the classification MLP (its last is the open-set embedding)."""
     dropout: float = 0.5

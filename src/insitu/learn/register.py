@@ -6,8 +6,11 @@ so "moved" needs them in one frame. The paper aligned its scans by hand; here:
 1. Coarse: candidate rotations are the identity (scans relocalised in one frame, the common
    case for AR devices) and the 24 rotations that map the principal axes of one cloud onto
    the signed, permuted principal axes of the other, each with the centroids aligned. Each
-   candidate gets a few trimmed-ICP iterations on a small sample; the lowest residual wins.
-   If the identity already fits within ``good_residual_voxels`` the others are skipped.
+   candidate gets a few trimmed-ICP iterations on a small sample and is ranked by how many
+   points land within 1.5 voxels of the old cloud: all points, plus the voxels of thing
+   objects, because walls and floor alone are symmetric (a box room matches itself turned
+   by 180 degrees) and only the furniture tells the turns apart. If the identity already
+   fits within ``good_residual_voxels`` the others are skipped.
 2. Fine: trimmed ICP (point-to-point, Kabsch on the ``trim`` fraction of closest pairs),
    so objects that moved, appeared or vanished, and areas seen in only one scan, are
    outliers rather than pulling the fit.
@@ -198,6 +201,7 @@ def register_points(
     coarse_points: int = 2_000,
     iters: int = 60,
     good_residual_voxels: float = 1.0,
+    salient_new: np.ndarray | None = None,
     seed: int = 0,
 ) -> Registration:
     """Register ``new_points`` (N, 3) onto ``old_points`` (M, 3), metres.
@@ -207,7 +211,12 @@ def register_points(
         trim: fraction of closest pairs each ICP step fits.
         max_points, coarse_points: random subsample sizes (fine, coarse).
         good_residual_voxels: accept the identity start without trying others when its
-            coarse residual is at most this many voxels.
+            coarse residual is at most this many voxels (and, with ``salient_new``, at least
+            half the salient points agree).
+        salient_new: (N,) bool, new points that break the symmetry of the static frame
+            (furniture: a box-shaped room matches itself turned by 180 degrees). Coarse
+            candidates are ranked by the fraction of points within 1.5 voxels of the old
+            cloud, of all points plus of the salient ones; the trimmed residual breaks ties.
     """
     for name, p in (("new_points", new_points), ("old_points", old_points)):
         if p.ndim != 2 or p.shape[1] != 3 or len(p) < 10:
@@ -223,16 +232,30 @@ def register_points(
     src, dst = sample(new_points, max_points), np.asarray(old_points, dtype=np.float64)
     tree = cKDTree(dst)
     csrc = sample(src, coarse_points)
+    csal = None
+    if salient_new is not None and np.count_nonzero(salient_new) >= 10:
+        csal = sample(np.asarray(new_points)[np.asarray(salient_new, bool)], coarse_points)
     tol, vs = 0.01 * voxel_size_m, voxel_size_m
+
+    def inliers(T, p) -> float:
+        d = tree.query(transform_points(T, p), k=1, distance_upper_bound=1.5 * vs)[0]
+        return float(np.mean(np.isfinite(d)))
+
+    def score(T) -> float:
+        """Inlier fractions (within 1.5 voxels): all points, plus the salient ones."""
+        return inliers(T, csrc) + (0.0 if csal is None else inliers(T, csal))
+
     best = None
     cands = [("identity", np.eye(4))]
     for i, (name, T0) in enumerate(cands):
         T, rms, _ = trimmed_icp(
             csrc, tree, dst, T0, trim=trim, iters=15, tol_m=tol, max_dist_m=20 * vs
         )
-        if best is None or rms < best[2]:
-            best = (name, T, rms)
-        if i == 0 and rms > good_residual_voxels * vs:
+        key = (score(T), -rms)
+        if best is None or key > best[2]:
+            best = (name, T, key)
+        settled = rms <= good_residual_voxels * vs and (csal is None or inliers(T, csal) >= 0.5)
+        if i == 0 and not settled:
             cands.extend(_candidates(src, sample(dst, max_points)))
     name, T, _ = best
     # Point-to-plane on the surfaces of the old version: walls and floor converge in a few
@@ -244,6 +267,13 @@ def register_points(
     T, rms, it = trimmed_icp(
         src, tree, dst, T, trim=trim, iters=iters, tol_m=tol, max_dist_m=5 * vs, normals=normals
     )
+    # Point-to-point polish: on two voxel grids point-to-plane can stall a fraction of a
+    # voxel off (staircase normals); pairing points directly snaps grid onto grid.
+    T2, rms2, it2 = trimmed_icp(
+        src, tree, dst, T, trim=trim, iters=iters, tol_m=tol, max_dist_m=2 * vs
+    )
+    if rms2 <= rms:
+        T, rms, it = T2, rms2, it + it2
     d, _ = tree.query(transform_points(T, src), k=1, distance_upper_bound=2 * vs)
     inliers = float(np.mean(np.isfinite(d)))
     return Registration(T, rms, inliers, name, it)
@@ -256,6 +286,9 @@ def scene_points(scene: Scene) -> np.ndarray:
 
 def register_scenes(old: Scene, new: Scene, **kwargs) -> Registration:
     """Register version ``new`` to version ``old`` on their surface voxels (see module doc);
-    ``kwargs`` go to :func:`register_points`."""
+    the voxels of thing objects are the salient points. ``kwargs`` go to
+    :func:`register_points`."""
     kwargs.setdefault("voxel_size_m", max(old.voxel_size_m, new.voxel_size_m))
+    things = np.array([0] + [o.object_id for o in new.objects if not o.stuff])
+    kwargs.setdefault("salient_new", np.isin(np.asarray(new.voxel_object), things[1:]))
     return register_points(scene_points(new), scene_points(old), **kwargs)

@@ -197,7 +197,7 @@ def identify(
         return []
     members = object_members(scene)
     pool = GraphPool.build(
-        [(node_attributes(scene, members[o.object_id - 1], model.nodes), 0, o.key) for o in objs]
+        [(node_attributes(scene, members[o.object_id], model.nodes), 0, o.key) for o in objs]
     )
     P, E = object_outputs(model, pool, n_graphs=n_graphs, seed=seed)
     P, E = P[:, 0], E[:, 0]

@@ -38,6 +38,7 @@ from insitu.learn.actions import Personalization
 from insitu.learn.core import InsituModel, LabelTable, NodeSpec
 from insitu.learn.data import GraphPool, GraphSampler, node_attributes, object_members
 from insitu.learn.model import GraphClassifier, ModelConfig
+from insitu.learn.reid import calibrate
 from insitu.scene.scene import Scene
 
 log = logging.getLogger(__name__)
@@ -54,8 +55,9 @@ class TrainConfig:
     """Voxels per graph (the paper: 30)."""
     batch_size: int = 128
     """Graphs per optimiser step (the paper: 128)."""
-    graphs_per_class: int = 32
-    """Graphs per class present in one epoch."""
+    graphs_per_class: int = 64
+    """Graphs per class present in one epoch (the paper does not say; with 32 the early
+    stop comes before the embedding separates look-alike objects well)."""
     null_fraction: float = 0.25
     """Share of null-class graphs (at least the null class's equal share)."""
     max_epochs: int = 200
@@ -150,7 +152,7 @@ def build_pool(
             raise NotFound(f"tracked objects not in the scene: {missing}")
         members = object_members(sc)
         for o in sc.objects:
-            rows = members[o.object_id - 1]
+            rows = members[o.object_id]
             if len(rows) > max_rows:
                 rows = np.sort(rng.choice(rows, max_rows, replace=False))
             t = pers.tracked.get(o.key)
@@ -193,62 +195,20 @@ def train_model(
         raise ConfigError("train_model: no sources")
     device = resolve_device(cfg.device)
     t_start = time.perf_counter()
-    if init is not None:
-        for s in sources:
-            init.check_scene(s.scene)
-        nodes, labels = init.nodes, copy.deepcopy(init.labels)
-    else:
-        nodes = NodeSpec(sources[0].scene.feature_dim, cfg.use_color, cfg.use_offset)
-        labels = LabelTable()
-    encoders = {s.scene.encoder_name for s in sources}
-    if len(encoders) > 1:
-        raise ConfigError(f"sources come from different encoders: {sorted(encoders)}")
-    pool = build_pool(sources, labels, nodes, max_rows=cfg.max_rows_per_group, seed=cfg.seed)
-    forgotten = set().union(*(s.personalization.forgotten for s in sources))
-    for e in labels.entries[1:]:
-        if e.label in forgotten:
-            e.active = False
-    if init is not None and init.memory is not None:
-        pool = pool.merged(GraphPool.from_arrays(init.memory))
-    inactive = {e.index for e in labels.entries if not e.active}
-    keep = [g for g in pool.groups() if g[1] not in inactive]
-    pool = GraphPool.build(keep)
+    nodes, labels, pool = _prepare(sources, init, cfg)
     present = sorted(set(pool.classes.tolist()))
-    if not any(c > 0 for c in present):
-        raise ConfigError("nothing to learn: no tracked (remembered) objects")
-    untrained = [e.display for e in labels.positives if e.index not in present]
-    if untrained:
-        log.warning("no training data for %s (kept, not trained)", untrained)
-
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(cfg.seed)
         if init is not None:
             net = copy.deepcopy(init.net).to(device)
-            gen = torch.Generator().manual_seed(cfg.seed + 1)
-            net.grow(len(labels), generator=gen)
+            net.grow(len(labels), generator=torch.Generator().manual_seed(cfg.seed + 1))
         else:
             mc = ModelConfig(in_dim=nodes.in_dim, n_classes=len(labels), **(model_config or {}))
             net = GraphClassifier(mc).to(device)
         model = InsituModel(net, labels, nodes, n_points=cfg.n_points, meta={})
         result = _fit(model, pool, present, cfg, device, t_start, on_progress)
-
-    from insitu.learn.reid import calibrate  # reid builds on this module's model
-
     model.openset = calibrate(model, pool, rounds=cfg.calibration_rounds, seed=cfg.seed)
-    mem_rng = np.random.default_rng([cfg.seed, 11])
-    pos = GraphPool.build([g for g in pool.groups() if g[1] > 0]).subsample(
-        mem_rng, per_group=cfg.memory_rows_per_group,
-        max_groups_per_class=cfg.memory_groups_per_class,
-    )  # fmt: skip
-    null = [g for g in pool.groups() if g[1] == 0][-cfg.memory_null_groups :]
-    memory = pos.merged(
-        GraphPool.build(null).subsample(
-            mem_rng, per_group=cfg.memory_rows_per_group, max_groups_per_class=len(null)
-        )
-        if null
-        else None
-    )
-    model.memory = memory.to_arrays()
+    model.memory = _memory(pool, cfg).to_arrays()
     model.meta = {
         "encoder": sources[0].scene.encoder_name,
         "voxel_size_m": sources[0].scene.voxel_size_m,
@@ -260,6 +220,54 @@ def train_model(
     if on_progress is not None:
         on_progress(1.0, "done")
     return result
+
+
+def _prepare(sources, init: InsituModel | None, cfg: TrainConfig):
+    """Node spec, label table (extended) and the pool to draw from: the model's memory
+    first, then the sources (newest last), without retired classes."""
+    if init is not None:
+        for s in sources:
+            init.check_scene(s.scene)
+        nodes, labels = init.nodes, copy.deepcopy(init.labels)
+    else:
+        nodes = NodeSpec(sources[0].scene.feature_dim, cfg.use_color, cfg.use_offset)
+        labels = LabelTable()
+    encoders = {s.scene.encoder_name for s in sources}
+    if len(encoders) > 1:
+        raise ConfigError(f"sources come from different encoders: {sorted(encoders)}")
+    pool = build_pool(sources, labels, nodes, max_rows=cfg.max_rows_per_group, seed=cfg.seed)
+    if init is not None and init.memory is not None:
+        pool = GraphPool.from_arrays(init.memory).merged(pool)
+    forgotten = set().union(*(s.personalization.forgotten for s in sources))
+    for e in labels.entries[1:]:
+        if e.label in forgotten:
+            e.active = False
+    inactive = {e.index for e in labels.entries if not e.active}
+    pool = GraphPool.build([g for g in pool.groups() if g[1] not in inactive])
+    present = set(pool.classes.tolist())
+    if not any(c > 0 for c in present):
+        raise ConfigError("nothing to learn: no tracked (remembered) objects")
+    untrained = [e.display for e in labels.positives if e.index not in present]
+    if untrained:
+        log.warning("no training data for %s (kept, not trained)", untrained)
+    return nodes, labels, pool
+
+
+def _memory(pool: GraphPool, cfg: TrainConfig) -> GraphPool:
+    """The bounded sample of the pool kept with the model (newest groups per class)."""
+    rng = np.random.default_rng([cfg.seed, 11])
+    groups = pool.groups()
+    pos = GraphPool.build([g for g in groups if g[1] > 0]).subsample(
+        rng, per_group=cfg.memory_rows_per_group, max_groups_per_class=cfg.memory_groups_per_class
+    )
+    null = [g for g in groups if g[1] == 0][-cfg.memory_null_groups :]
+    if not null:
+        return pos
+    return pos.merged(
+        GraphPool.build(null).subsample(
+            rng, per_group=cfg.memory_rows_per_group, max_groups_per_class=len(null)
+        )
+    )
 
 
 def _class_table(pool: GraphPool, n_classes: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,0 +1,98 @@
+"""Day 1 vs day 2: remembered objects unchanged / moved / missing, new objects, F1 >= 0.9."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from insitu.learn.diff import COLORS, diff_colors, diff_versions
+from insitu.learn.evaluate import score_diff
+from insitu.scene.mesh import Mesh
+
+
+@pytest.fixture(scope="module")
+def diff(days, trained):
+    return diff_versions(days["taught"], days["scene2"], trained.model, days["pers"])
+
+
+def _score(d, days, scene2=None):
+    return score_diff(
+        d, days["changes"], days["tracked"], scene2 or days["scene2"], days["room1"], days["room2"]
+    )
+
+
+def test_every_state_has_f1_at_least_0_9(diff, days):
+    score = _score(diff, days)
+    truth = score["gt_state"]
+    assert {"unchanged", "moved", "missing"} <= set(truth.values()), truth
+    for state in ("unchanged", "moved", "missing", "new"):
+        assert score[state]["f1"] >= 0.9, (state, score[state], score["pred_state"])
+    assert score["new"]["tp"] == 2
+
+
+def test_moved_objects_have_the_right_displacement(diff, days):
+    vs = days["scene1"].voxel_size_m
+    errors = _score(diff, days)["displacement_error_m"]
+    assert len(errors) == 2
+    assert max(errors.values()) <= 2 * vs, errors
+    truth = {c.instance_id: c for c in days["changes"]}
+    for key, iid in days["tracked"].items():
+        o = diff.object(key)
+        if truth[iid].state == "moved":
+            assert o.surface_distance_m > diff.move_threshold_m
+            assert np.linalg.norm(o.displacement_m) > 0.1
+        elif truth[iid].state == "unchanged":
+            assert np.allclose(o.displacement_m, 0) and o.matched is not None
+
+
+def test_missing_objects_keep_their_geometry(diff, days):
+    view = diff_colors(diff, days["taught"], days["scene2"])
+    assert view.vertex_colors.shape == (days["scene2"].mesh.n_vertices, 3)
+    assert view.vertex_colors.dtype == np.uint8
+    missing = diff.by_state("missing")
+    assert [m["key"] for m in view.missing] == [o.key for o in missing]
+    for m, o in zip(view.missing, missing, strict=True):
+        ref = days["taught"].object_mesh(o.key)
+        np.testing.assert_allclose(m["vertices"], ref.vertices, atol=1e-4)  # same frame
+        assert len(m["faces"]) == len(ref.faces) >= 10
+        assert m["color"] == COLORS["missing"]
+    vo = days["scene2"].vertex_object
+    ids = {o.key: o.object_id for o in days["scene2"].objects}
+    for n in diff.new:
+        assert (view.vertex_colors[vo == ids[n.key]] == COLORS["new"]).all()
+    moved = diff.by_state("moved")[0]
+    assert (view.vertex_colors[vo == ids[moved.matched]] == COLORS["moved"]).all()
+
+
+def test_to_dict_is_json(diff):
+    d = json.loads(json.dumps(diff.to_dict()))
+    assert d["counts"] == diff.counts()
+    assert d["registration"]["residual_m"] < 0.01
+    assert {o["state"] for o in d["objects"]} <= {"unchanged", "moved", "missing"}
+
+
+def _turned(scene, shift_vox=(7, -4, 2)):
+    """The scene turned 90 degrees about z and shifted by whole voxels (stays on its grid)."""
+    R = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    t = np.array(shift_vox)
+    vs = scene.voxel_size_m
+    coords = (np.asarray(scene.voxel_coords) @ R.T + t).astype(np.int32)
+    verts = (np.asarray(scene.mesh.vertices, np.float64) @ R.T + t * vs).astype(np.float32)
+    objects = [dataclasses.replace(o, centroid=R @ o.centroid + t * vs) for o in scene.objects]
+    mesh = Mesh(verts, scene.mesh.faces, scene.mesh.colors)
+    return dataclasses.replace(scene, voxel_coords=coords, mesh=mesh, objects=objects)
+
+
+def test_diff_registers_a_scan_in_another_frame(diff, days, trained):
+    """The paper aligned its scans by hand; here day 2 arrives turned and shifted."""
+    turned = _turned(days["scene2"])
+    d2 = diff_versions(days["taught"], turned, trained.model, days["pers"])
+    assert d2.registration.init != "identity"
+    assert d2.registration.residual_m < 0.01
+    assert {o.key: o.state for o in d2.objects} == {o.key: o.state for o in diff.objects}
+    assert sorted(n.key for n in d2.new) == sorted(n.key for n in diff.new)
+    for a, b in zip(diff.by_state("moved"), d2.by_state("moved"), strict=True):
+        np.testing.assert_allclose(a.displacement_m, b.displacement_m, atol=0.03)

@@ -1,0 +1,74 @@
+"""The graph classifier: EdgeConv implementations agree, k-NN, growth of the output layer."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+from insitu.errors import ConfigError, ShapeError
+from insitu.learn.model import EDGE_MODES, EdgeConv, GraphClassifier, ModelConfig, knn
+
+
+class TestKnn:
+    def test_self_is_nearest_and_k_is_capped(self):
+        x = torch.tensor([[[0.0], [1.0], [3.0], [7.0]]])
+        idx = knn(x, 10)
+        assert idx.shape == (1, 4, 4)
+        assert idx[0, :, 0].tolist() == [0, 1, 2, 3]
+        assert idx[0, 2, :2].tolist() == [2, 1]  # 3 -> itself, then 1 (distance 2)
+
+
+class TestEdgeConv:
+    @pytest.mark.parametrize("training", [True, False])
+    def test_modes_compute_the_same_function(self, training):
+        torch.manual_seed(0)
+        base = EdgeConv(8, 12, k=5, mode="naive")
+        with torch.no_grad():  # negative BN scales exercise the fused min/max switch
+            base.bn.weight.copy_(torch.randn(12))
+            base.bn.running_mean.copy_(torch.randn(12))
+            base.bn.running_var.copy_(torch.rand(12) + 0.5)
+        x = torch.randn(3, 10, 8)
+        outs = {}
+        for mode in EDGE_MODES:
+            m = copy.deepcopy(base).train(training)
+            m.mode = mode
+            xx = x.clone().requires_grad_(True)
+            y = m(xx)
+            (y * torch.linspace(-1, 1, 12)).sum().backward()
+            outs[mode] = (y.detach(), xx.grad, m.linear.weight.grad, m.bn.running_var.clone())
+        for mode in ("split", "fused"):
+            for a, b in zip(outs["naive"], outs[mode], strict=True):
+                torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+    def test_unknown_mode(self):
+        with pytest.raises(ConfigError):
+            EdgeConv(4, 4, k=3, mode="fast")
+
+
+class TestGraphClassifier:
+    def test_shapes_and_shape_error(self):
+        net = GraphClassifier(ModelConfig(in_dim=6, n_classes=4)).eval()
+        assert net(torch.randn(2, 30, 6)).shape == (2, 4)
+        assert net.embed(torch.randn(2, 30, 6)).shape == (2, net.config.head_dims[-1])
+        with pytest.raises(ShapeError, match=r"\(B, N, 6\)"):
+            net(torch.randn(2, 30, 5))
+
+    def test_grow_keeps_existing_outputs(self):
+        torch.manual_seed(1)
+        net = GraphClassifier(ModelConfig(in_dim=6, n_classes=3)).eval()
+        x = torch.randn(4, 30, 6)
+        before = net(x)
+        net.grow(5)
+        after = net(x)
+        assert after.shape == (4, 5) and net.config.n_classes == 5
+        torch.testing.assert_close(after[:, :3], before)
+        with pytest.raises(ConfigError):
+            net.grow(2)
+
+    def test_config_round_trip(self):
+        cfg = ModelConfig(in_dim=9, n_classes=7, edge_dims=(32, 48), emb_dim=64)
+        assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+        with pytest.raises(ConfigError):
+            ModelConfig(in_dim=9, n_classes=7, dropout=1.0)
