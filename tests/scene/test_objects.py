@@ -82,3 +82,40 @@ def test_evaluation_reports_segmentation_and_query(oracle_scene, tmp_path):
     assert seg["available"] and seg["mean_iou"] > 0.7
     assert q["available"] and q["top1_accuracy"] == 1.0 and q["mean_precision@top"] > 0.8
     assert report.sections["reconstruction"]["accuracy_mm"] < 30
+
+
+def test_evaluation_of_reidentification(oracle_scene, tmp_path):
+    from conftest import VOXEL
+    from insitu.capture import open_capture
+    from insitu.evaluation import evaluate
+    from insitu.fusion import FusionConfig
+    from insitu.models import ZeroShotSegmenter
+    from insitu.pipeline import process_frames
+    from insitu.synth import make_day2, write_capture
+    from insitu.synth.oracle import OracleEncoder
+
+    room2, changes = make_day2(oracle_scene["room"], 12, n_moved=1, n_removed=1, n_added=1)
+    cap2 = write_capture(
+        room2, tmp_path / "day2", n_frames=24, width=240, height=180, seed=12, changes=changes
+    )
+    # Oracle features depend only on class names and instance ids: day 1's scene is reused.
+    enc2 = OracleEncoder(cap2, dim=32, cell_px=2)
+    segmenter = ZeroShotSegmenter(enc2, oracle_scene["segmenter"].vocabulary)
+    day2, _, _ = process_frames(
+        open_capture(cap2), enc2, segmenter, fusion=FusionConfig(voxel_size_m=VOXEL), progress=False
+    )
+    save_scene(oracle_scene["scene"], tmp_path / "s1")
+    save_scene(day2, tmp_path / "s2")
+    rep = evaluate(
+        oracle_scene["capture"],
+        tmp_path / "s1",
+        encoder=enc2,
+        day2_capture=cap2,
+        day2_scene_dir=tmp_path / "s2",
+    )
+    reid = rep.sections["reidentification"]
+    assert reid["available"], reid
+    assert reid["remembered"] >= 4
+    for state in ("unchanged", "missing"):
+        assert reid[f"{state}_f1"] >= 0.9, reid
+    assert "unchanged_f1" in rep.table()

@@ -60,6 +60,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="folder written by `insitu fuse`, or a version folder",
     )
     e.add_argument("--json", type=Path, help="also write the metrics to this JSON file")
+    e.add_argument("--day2", type=Path, help="a day-2 capture of the same room (re-identification)")
+    e.add_argument("--day2-scene", type=Path, help="the processed day-2 scene (a version folder)")
     e.set_defaults(func=run_eval)
 
 
@@ -107,9 +109,11 @@ def run_demo(args: argparse.Namespace) -> int:
     if args.capture is None:
         from insitu.evaluation import evaluate
 
-        report = evaluate(captures[0], first.path)
+        report = evaluate(
+            captures[0], first.path, day2_capture=captures[1], day2_scene_dir=versions[1].path
+        )
         (out / "eval-day1.json").write_text(report.to_json())
-        print("evaluation of day 1 against the ground truth:")
+        print("evaluation against the ground truth (re-identification: day 2 vs day 1):")
         print(report.table())
     print(
         f"demo done in {time.perf_counter() - t0:.1f} s; meshes in {out}/, space {DEMO_SPACE!r} in {store.data_dir}"
@@ -171,7 +175,13 @@ def _synthetic_captures(out: Path, seed: int, frames: int) -> Path:
 def run_eval(args: argparse.Namespace) -> int:
     from insitu.evaluation import evaluate
 
-    report = evaluate(args.capture, args.scene, options=capture_options(args))
+    report = evaluate(
+        args.capture,
+        args.scene,
+        options=capture_options(args),
+        day2_capture=args.day2,
+        day2_scene_dir=args.day2_scene,
+    )
     print(report.table())
     if args.json:
         args.json.write_text(report.to_json())

@@ -47,12 +47,15 @@ def evaluate(
     *,
     options: CaptureOptions | None = None,
     encoder=None,
+    day2_capture: str | Path | None = None,
+    day2_scene_dir: str | Path | None = None,
 ) -> EvalReport:
     """Evaluate a scene folder against ``capture``'s ``ground_truth.json``.
 
     ``scene_dir`` is either ``insitu fuse`` output (a volume: reconstruction only) or a
     processed scene (``scene.json``: also segmentation, and search when ``encoder`` is given
-    or the scene's encoder can be loaded).
+    or the scene's encoder can be loaded). With a day-2 capture and its processed scene,
+    also re-identification and the version diff.
     """
     gt = load_ground_truth(capture)
     reader = open_capture(capture, options)
@@ -86,5 +89,14 @@ def evaluate(
             q = query_metrics(scene, gt.room, encoder)
             q.pop("per_class", None)
             report.sections["query"] = q
-    report.sections["reidentification"] = dict(NOT_AVAILABLE)
+    if scene is None or day2_capture is None or day2_scene_dir is None:
+        report.sections["reidentification"] = dict(
+            NOT_AVAILABLE, reason="needs a processed day-1 scene and a day-2 capture and scene"
+        )
+    else:
+        from insitu.evaluation.reidentification import reid_metrics
+
+        report.sections["reidentification"] = reid_metrics(
+            scene, load_scene(day2_scene_dir), gt, load_ground_truth(day2_capture)
+        )
     return report
