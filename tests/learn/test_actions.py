@@ -194,6 +194,23 @@ class TestReplay:
         with pytest.raises(NotFound):
             replay(tiny_scene(), [{"action": "remember", "key": "sofa:0"}])
 
+    def test_applicable_drops_dead_keys(self):
+        from insitu.learn.actions import applicable
+
+        log = [
+            {"action": "merge", "keys": ["cup:0", "cup:1"]},
+            {"action": "rename", "key": "cup:1", "name": "gone"},  # merged away
+            {"action": "remember", "keys": ["cup:1", "chair:0", "sofa:3"]},
+            {"action": "merge", "keys": ["cup:1", "chair:0"]},  # one live key left
+        ]
+        out = applicable(tiny_scene(), log)
+        assert out == [
+            {"action": "merge", "keys": ["cup:0", "cup:1"]},
+            {"action": "remember", "keys": ["chair:0"]},
+        ]
+        _, pers = replay(tiny_scene(), out)
+        assert pers.keys == ["cup:0", "chair:0"]
+
     def test_normalize(self):
         assert normalize_action({"action": "forget", "key": "a", "undone": True}) is None
         assert check_action({"action": "forget", "label": "v000/cup:0"})["label"] == "v000/cup:0"

@@ -96,3 +96,36 @@ def test_diff_registers_a_scan_in_another_frame(diff, days, trained):
     assert sorted(n.key for n in d2.new) == sorted(n.key for n in diff.new)
     for a, b in zip(diff.by_state("moved"), d2.by_state("moved"), strict=True):
         np.testing.assert_allclose(a.displacement_m, b.displacement_m, atol=0.03)
+
+
+def test_missing_object_left_its_place_empty(diff):
+    for o in diff.by_state("missing"):
+        assert o.occupied_fraction is not None and o.occupied_fraction < 0.3, o
+
+
+def test_unknown_object_on_old_surfaces_is_not_new(days, trained):
+    """An object the model does not recognise but which sits where surfaces already were
+    (here: day 1 itself, one untaught object given foreign features) is not new."""
+    from insitu.learn.diff import DiffConfig
+    from insitu.learn.reid import identify
+
+    scene = days["taught"]
+    target = max(
+        (o for o in scene.objects if not o.stuff and o.key not in days["pers"].tracked),
+        key=lambda o: o.n_voxels,
+    )
+    assert target.n_voxels >= 15
+    feats = np.array(scene.voxel_features, dtype=np.float32)
+    rng = np.random.default_rng(0)
+    v = rng.standard_normal(feats.shape[1])
+    m = scene.voxel_object == target.object_id
+    feats[m] = v / np.linalg.norm(v)
+    changed = dataclasses.replace(scene, voxel_features=feats.astype(np.float16))
+    (ident,) = identify(trained.model, changed, keys=[target.key])
+    assert not ident.known
+    d = diff_versions(scene, changed, trained.model, days["pers"])
+    assert target.key not in [n.key for n in d.new]
+    assert {o.state for o in d.objects} == {"unchanged"}
+    loose = DiffConfig(max_old_surface_fraction=1.0)
+    d2 = diff_versions(scene, changed, trained.model, days["pers"], config=loose)
+    assert target.key in [n.key for n in d2.new]

@@ -67,6 +67,7 @@ def test_refuses_other_weights(saved, tmp_path):
         load_model(m, device="cpu")
 
 
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")
 def test_refuses_pickles(saved, tmp_path):
     m = _copy(saved, tmp_path)
     (m / "model.pt").write_bytes(pickle.dumps({"w": np.zeros(3)}))

@@ -47,7 +47,7 @@ def test_never_trained_class_is_new(days):
     assert len(held) == 2
     scene = drop_objects(days["taught"], held)
     pers = Personalization({k: t for k, t in days["pers"].tracked.items() if k not in held})
-    cfg = TrainConfig(seed=0, device="cpu", progress=False)
+    cfg = TrainConfig(seed=0, device="cpu", progress=False, graphs_per_class=32, cooldown_epochs=5)
     model = train_model(TrainingSource(scene, pers, "v000"), config=cfg).model
     ids = {i.key: i for i in identify(model, days["taught"])}
     for k in held:

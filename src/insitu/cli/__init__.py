@@ -23,6 +23,7 @@ COMMAND_MODULES = [
     "insitu.cli.demo_cmds",
     "insitu.cli.space_cmds",
     "insitu.cli.serve_cmd",
+    "insitu.cli.learn_cmds",
 ]
 
 

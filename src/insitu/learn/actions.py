@@ -283,6 +283,36 @@ def _merged_record(scene: Scene, members: np.ndarray, kept: SceneObject, oid: in
     )
 
 
+def applicable(scene: Scene, actions: Iterable[Any]) -> list[dict]:
+    """The active actions that still apply to ``scene``, flattened, in order: keys that the
+    scene lacks or that an earlier merge took away are dropped, and so is an action left
+    with no key (a merge with fewer than two). For logs written by several clients."""
+    live = {o.key for o in scene.objects}
+    out = []
+    for raw in actions:
+        a = normalize_action(raw)
+        if a is None:
+            continue
+        if a.get("action") == "forget" and "label" in a and "key" not in a and "keys" not in a:
+            out.append(a)
+            continue
+        try:
+            keys = [k for k in dict.fromkeys(_keys_of(a)) if k in live]
+        except ConfigError:
+            continue
+        if a.get("action") == "merge":
+            if len(keys) < 2:
+                continue
+            live.difference_update(keys[1:])
+            a = {**a, "keys": keys}
+        elif not keys:
+            continue
+        elif "keys" in a:
+            a = {**a, "keys": keys}
+        out.append(a)
+    return out
+
+
 def check_action(action: Mapping) -> dict:
     """Validate one action payload (for the store / server before logging it); return it.
 
@@ -309,6 +339,7 @@ __all__ = [
     "ACTIONS",
     "Personalization",
     "Tracked",
+    "applicable",
     "check_action",
     "merge_objects",
     "normalize_action",

@@ -4,12 +4,19 @@ and new objects.
 For every object the user remembered on the old version:
 
 1. **Found?** The in-situ model classifies every object of the new version
-   (:func:`insitu.learn.reid.identify`, with its open-set rule). New objects that take the
-   remembered object's class are its candidates. The *anchor* is the candidate closest to
-   the training data (open-set distance), preferring candidates of at least
-   ``min_new_voxels`` voxels; other candidates within the object's reach of the anchor
-   (half the old bounding-box diagonal, at least ``attach_gap_voxels``) are its fragments
-   (a segmentation can split an object differently on another day). No candidate: *missing*.
+   (:func:`insitu.learn.reid.identify`, with its open-set rule). New-version objects that
+   take the remembered object's class are its candidates. Candidates within the object's
+   *reach* of each other (half its old bounding-box diagonal, at least
+   ``attach_gap_voxels``) form groups; the group holding the candidate closest to the
+   training data (open-set distance; among candidates of at least ``min_new_voxels`` if
+   any) is the object, its largest member the *anchor*, the others its fragments (a
+   segmentation can cut an object differently on another day). Candidates of other groups
+   are *look-alikes*: a second object the model takes for it. No candidate: *missing*.
+   Unknown pieces also count as fragments when they are within reach, at most
+   ``max_fragment_fraction`` of the object's old size, nearest to its training draws, and
+   within ``sqrt(threshold * d_between)`` of them (halfway, on a log scale, between the
+   open-set threshold and the distance that separates two different objects): thin parts
+   such as legs carry features mixed with the floor's.
 2. **Where?** The new version is registered to the old (:mod:`insitu.learn.register`), and
    the object's old voxels are compared with the found voxels in the old frame:
    ``surface_distance`` = the smaller of the two directed median nearest-voxel distances
@@ -22,19 +29,24 @@ For every object the user remembered on the old version:
    voxels onto the found ones, from 12 turns about the floor normal); ``displacement_m``
    is where that motion takes the old centroid, minus the old centroid (old frame).
 
-**New objects**: thing objects of the new version that the open-set rule rejects
-(unknown to the model), of at least ``min_new_voxels`` voxels (a graph of 30 draws from
-fewer distinct voxels is mostly repeats, and such fragments are below what the model
-resolves), and not fragments of a found object: an unknown piece within a found object's
-reach, at most half its size, whose nearest training object is that object, is counted as
-its fragment (thin parts such as legs carry features mixed with the floor's).
+**New objects**: thing objects of the new version that the open-set rule rejects (unknown
+to the model) or that are look-alikes, that are not fragments of a found object, of at
+least ``min_new_voxels`` voxels (a graph of 30 draws from fewer distinct voxels is mostly
+repeats: such pieces are below what the model resolves), and that pass the space check.
 
-**Look-alikes**: candidates of a remembered class too far from its anchor to be part of it:
-a second object the model takes for the remembered one (listed apart, not as new).
+**Space check**: a new object takes space that was free before. An object most of whose
+voxels (``max_old_surface_fraction``) lie within ``old_surface_voxels`` of surfaces the
+old version still has (its surfaces minus those of remembered objects found missing or
+moved) is not new: it was there, and the model does not recognise it because it was never
+taught (non-personalised objects are one broad null class; the paper names telling them
+from new objects as a limitation) or because its features changed with the views (a
+view-dependent encoder, a segment cut differently). It needs the registration, and it
+only filters what the model already calls unknown.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -64,6 +76,11 @@ class DiffConfig:
     max_fragment_fraction: float = 0.5
     """An unknown piece is a fragment of a found object only if at most this fraction of
     the object's old size (a piece is smaller than the whole)."""
+    old_surface_voxels: float = 1.5
+    """A new-version voxel within this many voxels of an old surface lies on that surface."""
+    max_old_surface_fraction: float = 0.5
+    """An unknown object is new only if at most this fraction of it lies on old surfaces
+    (a new object takes space that was free; see the module docstring)."""
     n_graphs: int = 16
     """Graphs drawn per object for classification."""
     seed: int = 0
@@ -87,6 +104,10 @@ class ObjectDiff:
             frame (None when missing).
         motion: (4, 4) estimated rigid motion in the old frame (identity unless moved).
         identification: the model's output for the matched object.
+        occupied_fraction: for a missing object, the fraction of its old voxels that have a
+            surface of the new version within ``old_surface_voxels``: high means something
+            is still where it was that the model does not recognise (a different object,
+            or the same one looking different).
     """
 
     key: str
@@ -103,6 +124,7 @@ class ObjectDiff:
     centroid_new: np.ndarray | None = None
     motion: np.ndarray = field(default_factory=lambda: np.eye(4))
     identification: Identification | None = None
+    occupied_fraction: float | None = None
 
     def to_dict(self) -> dict:
         r = lambda a: None if a is None else [round(float(v), 5) for v in np.ravel(a)]  # noqa: E731
@@ -123,6 +145,9 @@ class ObjectDiff:
             "centroid_old": r(self.centroid_old),
             "centroid_new": r(self.centroid_new),
             "motion": None if self.motion is None else np.round(self.motion, 6).tolist(),
+            "occupied_fraction": None
+            if self.occupied_fraction is None
+            else round(self.occupied_fraction, 4),
             "identification": None
             if self.identification is None
             else self.identification.to_dict(),
@@ -137,8 +162,10 @@ class NewObject:
     centroid_m: np.ndarray
     """New-frame centroid."""
     resembles: str | None = None
-    """For a look-alike: the label of the remembered object it is taken for."""
+    """For a look-alike, the label of the remembered object the model takes it for."""
     identification: Identification | None = None
+    old_surface_fraction: float = 0.0
+    """Fraction of its voxels lying on surfaces the old version already had."""
 
     def to_dict(self) -> dict:
         return {
@@ -147,6 +174,7 @@ class NewObject:
             "n_voxels": self.n_voxels,
             "centroid_m": [round(float(v), 5) for v in self.centroid_m],
             "resembles": self.resembles,
+            "old_surface_fraction": round(self.old_surface_fraction, 4),
             "identification": None
             if self.identification is None
             else self.identification.to_dict(),
@@ -163,8 +191,8 @@ class Diff:
     move_threshold_m: float
     identifications: list[Identification] = field(default_factory=list)
     lookalikes: list[NewObject] = field(default_factory=list)
-    """Objects the model takes for a remembered object that was found elsewhere: a second
-    object that looks like it (not counted as new)."""
+    """Objects (of at least ``min_new_voxels``) the model takes for a remembered object that
+    was found elsewhere; those that pass the space check are in :attr:`new` too."""
 
     def by_state(self, state: str) -> list[ObjectDiff]:
         return [o for o in self.objects if o.state == state]
@@ -243,6 +271,8 @@ def diff_versions(
         if not o.stuff
     }
     up = up_axis(old)
+    rule = model.openset or {}
+    d_frag = math.sqrt(float(rule.get("threshold", 0.0)) * float(rule.get("d_between", 0.0)))
     claimed: set[str] = set()
     lookalike_keys: set[str] = set()
     results: list[ObjectDiff] = []
@@ -255,7 +285,7 @@ def diff_versions(
         if entry is None or not entry.active:
             od.state = "untrained"
             continue
-        found = _find(o, entry.index, ids, new, new_pts, claimed, cfg)
+        found = _find(o, entry.index, ids, new, new_pts, claimed, cfg, d_frag)
         if found is None:
             continue
         anchor, parts, others = found
@@ -263,12 +293,34 @@ def diff_versions(
         od.matched, od.parts, od.identification = anchor.key, parts, anchor
         claimed.update([anchor.key, *parts])
         _place(od, old_pts, np.concatenate([new_pts[k] for k in [anchor.key, *parts]]), thr, up, vs)
-    new_list = _new_objects(new, ids, by_key, claimed, model, cfg)
-    lookalikes = _lookalikes(new, by_key, lookalike_keys - claimed, model, cfg)
+    _occupancy(results, old, old_mem, new, reg, cfg)
+    # Surfaces the old version still has: all but those of remembered objects now gone.
+    gone = [old.object(od.key).object_id for od in results if od.state in ("missing", "moved")]
+    still = np.asarray(old.voxel_coords)[~np.isin(old.voxel_object, gone)] * vs
+    on_old = cKDTree(still)
+    look = {k: model.labels.entries[by_key[k].index].label for k in lookalike_keys - claimed}
+    new_list = _new_objects(new, by_key, claimed, look, new_pts, on_old, cfg)
+    lookalikes = [
+        NewObject(o.key, o.class_name, o.n_voxels, np.array(o.centroid), look[o.key], by_key[o.key])
+        for o in new.objects
+        if o.key in look and o.n_voxels >= cfg.min_new_voxels
+    ]
     return Diff(results, new_list, reg, thr, ids, lookalikes)
 
 
-def _find(o, index: int, ids, new: Scene, new_pts: dict, claimed: set, cfg: DiffConfig):
+def _occupancy(results, old: Scene, old_mem, new: Scene, reg: Registration, cfg) -> None:
+    missing = [od for od in results if od.state == "missing"]
+    if not missing:
+        return
+    tree = cKDTree(reg.apply(np.asarray(new.voxel_coords) * new.voxel_size_m))
+    r = cfg.old_surface_voxels * old.voxel_size_m
+    for od in missing:
+        pts = np.asarray(old.voxel_coords)[old_mem[old.object(od.key).object_id]] * old.voxel_size_m
+        d, _ = tree.query(pts, k=1, distance_upper_bound=r)
+        od.occupied_fraction = float(np.mean(np.isfinite(d)))
+
+
+def _find(o, index: int, ids, new: Scene, new_pts: dict, claimed: set, cfg, d_frag: float):
     """(anchor, fragment keys, look-alike keys) of remembered object ``o`` (class
     ``index``) among the new version's objects, or None when none takes its class."""
     vs = new.voxel_size_m
@@ -276,8 +328,17 @@ def _find(o, index: int, ids, new: Scene, new_pts: dict, claimed: set, cfg: Diff
     if not cands:
         return None
     reach = max(cfg.attach_gap_voxels * vs, 0.5 * float(np.linalg.norm(o.size_m)))
-    anchor, parts = _group(cands, new, new_pts, reach, cfg.min_new_voxels)
     size = {x.key: x.n_voxels for x in new.objects}
+    groups = _clusters(cands, new_pts, reach)
+
+    def best(group):  # its closest member to the training data (big ones preferred)
+        big = [c for c in group if size[c.key] >= cfg.min_new_voxels] or group
+        return min(c.distance for c in big)
+
+    group = min(groups, key=best)
+    anchor = max(group, key=lambda c: (size[c.key], -c.distance))
+    parts = [c.key for c in group if c is not anchor]
+    found = np.concatenate([new_pts[c.key] for c in group])
     parts += [
         i.key
         for i in ids
@@ -285,11 +346,22 @@ def _find(o, index: int, ids, new: Scene, new_pts: dict, claimed: set, cfg: Diff
         and i.key in new_pts
         and i.key not in claimed
         and i.nearest_index == index
+        and i.distance <= d_frag
         and size[i.key] <= cfg.max_fragment_fraction * o.n_voxels
-        and _gap(new_pts[i.key], new_pts[anchor.key]) <= reach
+        and _gap(new_pts[i.key], found) <= reach
     ]
-    others = [c.key for c in cands if c is not anchor and c.key not in parts]
+    others = [c.key for g in groups if g is not group for c in g]
     return anchor, parts, others
+
+
+def _clusters(cands, pts: dict, reach: float) -> list[list]:
+    """Single-linkage groups of candidates whose voxel sets come within ``reach``."""
+    groups: list[list] = []
+    for c in cands:
+        touching = [g for g in groups if any(_gap(pts[c.key], pts[m.key]) <= reach for m in g)]
+        merged = [c] + [m for g in touching for m in g]
+        groups = [g for g in groups if not any(g is t for t in touching)] + [merged]
+    return groups
 
 
 def _place(od: ObjectDiff, old_pts, found, thr: float, up, vs: float) -> None:
@@ -306,15 +378,6 @@ def _place(od: ObjectDiff, old_pts, found, thr: float, up, vs: float) -> None:
     od.rotation_deg = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
 
 
-def _group(cands, scene: Scene, pts: dict, reach: float, min_voxels: int):
-    """Anchor (closest to training, big enough if any is) and the candidates within reach."""
-    size = {o.key: o.n_voxels for o in scene.objects}
-    big = [c for c in cands if size[c.key] >= min_voxels] or cands
-    anchor = min(big, key=lambda c: (c.distance, -size[c.key]))
-    parts = [c.key for c in cands if c is not anchor and _gap(pts[c.key], pts[anchor.key]) <= reach]
-    return anchor, parts
-
-
 def _gap(a: np.ndarray, b: np.ndarray) -> float:
     """Smallest distance between two point sets."""
     small, large = (a, b) if len(a) <= len(b) else (b, a)
@@ -328,24 +391,21 @@ def _surface_distance(a: np.ndarray, b: np.ndarray) -> float:
     return float(min(np.median(da), np.median(db)))
 
 
-def _new_objects(new: Scene, ids, by_key, claimed, model: InsituModel, cfg: DiffConfig):
+def _new_objects(new: Scene, by_key, claimed, look: dict, new_pts, on_old: cKDTree, cfg):
+    """Unknown thing objects and look-alikes: big enough, mostly off the old surfaces."""
     out = []
+    r = cfg.old_surface_voxels * new.voxel_size_m
     for o in new.objects:
         i = by_key.get(o.key)
         if o.stuff or i is None or o.key in claimed or o.n_voxels < cfg.min_new_voxels:
             continue
-        if i.index < 0:
-            out.append(NewObject(o.key, o.class_name, o.n_voxels, np.array(o.centroid), None, i))
-    return out
-
-
-def _lookalikes(new: Scene, by_key, keys, model: InsituModel, cfg: DiffConfig):
-    out = []
-    for o in new.objects:
-        if o.key in keys and o.n_voxels >= cfg.min_new_voxels:
-            i = by_key[o.key]
-            lab = model.labels.entries[i.index].label
-            out.append(NewObject(o.key, o.class_name, o.n_voxels, np.array(o.centroid), lab, i))
+        if i.index >= 0 and o.key not in look:
+            continue
+        d, _ = on_old.query(new_pts[o.key], k=1, distance_upper_bound=r)
+        frac = float(np.mean(np.isfinite(d)))
+        if frac <= cfg.max_old_surface_fraction:
+            c = np.array(o.centroid)
+            out.append(NewObject(o.key, o.class_name, o.n_voxels, c, look.get(o.key), i, frac))
     return out
 
 

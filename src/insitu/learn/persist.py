@@ -28,7 +28,7 @@ from insitu.learn.model import GraphClassifier, ModelConfig
 
 FORMAT = "insitu-learn-model"
 FORMAT_VERSION = 1
-_BANK = ("bank", "bank_class", "bank_tag")
+_BANK = ("bank", "bank_class", "bank_tag", "center", "scale")
 _MEMORY = ("attrs", "counts", "classes", "tags")
 
 

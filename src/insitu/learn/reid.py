@@ -20,9 +20,12 @@ al. 2022), and their scale can be read off the training data:
 
 The threshold is their geometric mean, ``tau = sqrt(q99(d_in) * d_between)``: halfway, on
 a log scale, between "the same object drawn again" and "two objects the model separates".
-An object farther than ``tau`` from everything the model was trained on is new; one within
-``tau`` takes the class of its nearest training draw (which agrees with the averaged
-softmax in the ordinary case; both are reported). Cosine distance on unit embeddings.
+An object farther than ``tau`` from everything the model was trained on is unknown (new,
+unless :mod:`insitu.learn.diff` finds it on old surfaces); one within ``tau`` takes the
+argmax of the averaged softmax if that class has a training draw within ``tau``, else the
+class of its nearest training draw (the two agree in the ordinary case). Distances are cosine distances of the
+object embeddings after standardising each dimension by the bank's mean and spread
+(:func:`standardize`).
 """
 
 from __future__ import annotations
@@ -54,7 +57,7 @@ def object_outputs(
     seed: int = 0,
     batch: int = 512,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean probabilities (G, R, C) and unit mean embeddings (G, R, E) of each group, from
+    """Mean probabilities (G, R, C) and mean embeddings (G, R, E) of each group, from
     ``rounds`` independent object-level draws of ``n_graphs`` graphs each (on CPU)."""
     net = model.net.eval()
     dev = model.device
@@ -70,7 +73,16 @@ def object_outputs(
     G = len(pool)
     P = torch.cat(probs).reshape(G, rounds, n_graphs, -1).mean(2)
     E = torch.cat(embs).reshape(G, rounds, n_graphs, -1).mean(2)
-    return P, torch.nn.functional.normalize(E, dim=-1)
+    return P, E
+
+
+def standardize(E: torch.Tensor, center: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """Unit vectors of ``(E - center) / scale`` (per dimension, from the training bank).
+
+    Raw embeddings share a large common component (the last hidden layer is a LeakyReLU of
+    a BatchNorm), which makes plain cosine distances tiny and compressed; standardising by
+    the bank's per-dimension mean and spread first spreads them (a diagonal Mahalanobis)."""
+    return torch.nn.functional.normalize((E - center) / scale, dim=-1)
 
 
 def _cosine_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -80,12 +92,16 @@ def _cosine_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 def calibrate(model: InsituModel, pool: GraphPool, *, rounds: int = 8, seed: int = 0) -> dict:
     """The open-set rule of a trained model, from its training pool (see the module doc).
 
-    Returns a JSON-able dict: ``threshold``, ``d_in``, ``d_between``, and the bank
-    (``bank`` (M, E) embeddings, ``bank_class`` (M,), ``bank_tag`` (M,)) as lists.
+    Returns a dict: scalars ``threshold``, ``d_in``, ``d_between``, and arrays ``center``,
+    ``scale`` (E,) (the standardisation) and the bank: ``bank`` (M, E) standardised unit
+    embeddings, ``bank_class`` (M,), ``bank_tag`` (M,).
     """
     if rounds < 2:
         raise ConfigError("calibrate: rounds must be >= 2 (half bank, half queries)")
     _, E = object_outputs(model, pool, rounds=rounds, seed=seed + 101)
+    flat = E.reshape(-1, E.shape[2])
+    center, scale = flat.mean(0), flat.std(0).clamp(min=1e-6)
+    E = standardize(E, center, scale)
     G, R, _ = E.shape
     half = R // 2
     bank, queries = E[:, :half].reshape(G * half, -1), E[:, half:].reshape(-1, E.shape[2])
@@ -104,6 +120,8 @@ def calibrate(model: InsituModel, pool: GraphPool, *, rounds: int = 8, seed: int
         "d_in": d_in_q,
         "d_between": d_between,
         "n_graphs": N_GRAPHS,
+        "center": center.numpy().astype(np.float32),
+        "scale": scale.numpy().astype(np.float32),
         "bank": E.reshape(G * R, -1).numpy().astype(np.float32),
         "bank_class": classes.repeat_interleave(R).numpy(),
         "bank_tag": np.array([t for t in pool.tags for _ in range(R)], dtype=np.str_),
@@ -133,7 +151,8 @@ class Identification:
         key: the object's key in the classified scene.
         index: predicted class (0 = null: a known, non-personalised object), -1 if unknown.
         label: the predicted class's label (None for null or unknown).
-        probability: averaged softmax probability of ``softmax_index``.
+        probability: averaged softmax probability of ``index`` (of ``softmax_index`` when
+            unknown).
         softmax_index: argmax of the averaged softmax.
         distance: open-set score: cosine distance to the nearest training draw.
         threshold: the model's open-set threshold (known iff distance <= threshold).
@@ -200,7 +219,9 @@ def identify(
         [(node_attributes(scene, members[o.object_id], model.nodes), 0, o.key) for o in objs]
     )
     P, E = object_outputs(model, pool, n_graphs=n_graphs, seed=seed)
-    P, E = P[:, 0], E[:, 0]
+    center = torch.as_tensor(np.asarray(rule["center"]), dtype=torch.float32)
+    scale = torch.as_tensor(np.asarray(rule["scale"]), dtype=torch.float32)
+    P, E = P[:, 0], standardize(E[:, 0], center, scale)
     bank = torch.as_tensor(np.asarray(rule["bank"]), dtype=torch.float32)
     bank_class = np.asarray(rule["bank_class"])
     bank_tag = [str(t) for t in rule["bank_tag"]]
@@ -210,18 +231,23 @@ def identify(
     d[:, ~usable] = float("inf")
     dist, near = d.min(1)
     tau = float(rule["threshold"])
+    bank_class_t = torch.from_numpy(bank_class)
     out = []
     for i, o in enumerate(objs):
         j = int(near[i])
-        known = bool(dist[i] <= tau)
-        idx = int(bank_class[j]) if known else -1
+        sm = int(P[i].argmax())
+        idx = -1
+        if dist[i] <= tau:
+            # The averaged softmax picks the class, among those the open-set rule allows.
+            ok_sm = bool((d[i][bank_class_t == sm] <= tau).any())
+            idx = sm if ok_sm else int(bank_class[j])
         out.append(
             Identification(
                 key=o.key,
                 index=idx,
                 label=model.labels.entries[idx].label if idx > 0 else None,
-                probability=float(P[i].max()),
-                softmax_index=int(P[i].argmax()),
+                probability=float(P[i, idx]) if idx >= 0 else float(P[i].max()),
+                softmax_index=sm,
                 distance=float(dist[i]),
                 threshold=tau,
                 nearest=bank_tag[j],
