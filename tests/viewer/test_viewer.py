@@ -154,8 +154,8 @@ def test_diff_view(page):
         timeout=30_000,
     )
     errors = page.locator(".msg.error")
-    if errors.count():  # a server without diff says so readably (HTTP 501)
-        assert "Not available" in errors.first.text_content()
+    if errors.count():  # no in-situ model trained yet: the page says so readably (HTTP 409)
+        assert "no in-situ model yet" in errors.first.text_content()
     else:
         assert page.locator("#diff-legend").is_visible()
     page.wait_for_timeout(300)
