@@ -31,10 +31,21 @@ def view_weights(
         raise ConfigError(f"weight mode must be one of {WEIGHT_MODES}, got {mode!r}")
     if mode == "uniform":
         return np.zeros((0, 0), dtype=np.float32)
-    conf = np.zeros((0, 0), np.uint8) if confidence is None else np.ascontiguousarray(confidence, np.uint8)
+    conf = (
+        np.zeros((0, 0), np.uint8)
+        if confidence is None
+        else np.ascontiguousarray(confidence, np.uint8)
+    )
     out = np.empty(depth.shape, dtype=np.float32)
-    _quality_weights(np.ascontiguousarray(depth, np.float32), float(K[0, 0]), float(K[1, 1]),
-                     float(K[0, 2]), float(K[1, 2]), conf, out)
+    _quality_weights(
+        np.ascontiguousarray(depth, np.float32),
+        float(K[0, 0]),
+        float(K[1, 1]),
+        float(K[0, 2]),
+        float(K[1, 2]),
+        conf,
+        out,
+    )
     return out
 
 
@@ -58,8 +69,12 @@ def _quality_weights(depth, fx, fy, cx, cy, conf, out):
             if 0 < u < w - 1 and 0 < v < h - 1:
                 zl, zr, zu, zd = depth[v, u - 1], depth[v, u + 1], depth[v - 1, u], depth[v + 1, u]
                 smooth = (
-                    zl > 0 and zr > 0 and zu > 0 and zd > 0
-                    and abs(zr - zl) < 0.1 * z and abs(zd - zu) < 0.1 * z
+                    zl > 0
+                    and zr > 0
+                    and zu > 0
+                    and zd > 0
+                    and abs(zr - zl) < 0.1 * z
+                    and abs(zd - zu) < 0.1 * z
                 )
                 if smooth:
                     # Back-projected neighbours: p = ((u - cx) / fx * z, (v - cy) / fy * z, z).
