@@ -6,8 +6,9 @@ Sections (all on this machine's CPU unless ``--device cuda``):
    k = 20) for the textbook form (edge features built per edge, no input projection) and
    for the split / fused forms with the input projected down first; input widths 32 (the
    oracle encoder of the tests) and 512 (CLIP). Variants run round-robin (machine noise
-   hits all alike), median of the repeats after a warm-up; ratios are against the textbook
-   form in the same run.
+   hits all alike) after a warm-up; the fastest of the repeats is reported (noise only
+   adds time), with the median beside it; ratios are against the textbook form in the same
+   run.
 2. Synthetic day-1 / day-2 rooms (2 moved, 1 removed, 2 added) processed with the oracle
    encoder; the user's teaching is played from the ground truth (fragments merged, every
    object of >= 20 voxels remembered).
@@ -77,11 +78,14 @@ def edgeconv_section(device: str, repeats: int) -> None:
                         torch.cuda.synchronize()
                     if rep:
                         times[name].append(time.perf_counter() - t0)
-            base = statistics.median(times["textbook (per-edge linear, no projection)"])
+            base = min(times["textbook (per-edge linear, no projection)"])
             print(f"  edge_dims={edge_dims} D={D}")
             for name, ts in times.items():
-                m = statistics.median(ts)
-                print(f"    {name:44s} {1000 * m:8.1f} ms   x{base / m:5.2f}")
+                m = min(ts)
+                print(
+                    f"    {name:44s} {1000 * m:8.1f} ms (median {1000 * statistics.median(ts):.0f})"
+                    f"   x{base / m:5.2f}"
+                )
 
 
 def build_days(

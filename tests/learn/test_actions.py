@@ -167,6 +167,15 @@ class TestReplay:
         _, pers = replay(tiny_scene(), [*log, {"action": "remember", "key": "cup:1"}])
         assert pers.keys == ["cup:0", "cup:1"] and not pers.forgotten
 
+    def test_merging_tracked_objects_retires_the_second_label(self):
+        log = [
+            {"action": "remember", "keys": ["cup:0", "cup:1"]},
+            {"action": "merge", "keys": ["cup:1", "cup:0"]},
+        ]
+        _, pers = replay(tiny_scene(), log)
+        assert pers.keys == ["cup:1"] and pers.tracked["cup:1"].label == "cup:1"
+        assert pers.forgotten == {"cup:0"}
+
     def test_labels_carry_across_versions(self):
         log = [{"action": "remember", "key": "cup:1", "label": "v000/cup:0"}]
         _, pers = replay(tiny_scene(), log)

@@ -57,6 +57,14 @@ class TestDeterminism:
         assert fracs == sorted(fracs) and 0 <= fracs[0] and fracs[-1] == 1.0
         assert seen[-1][1] == "done" and {s for _, s in seen[:-1]} == {"train"}
 
+    def test_colour_and_offset_attributes(self, days):
+        src = TrainingSource(days["taught"], _subset(days, 3))
+        cfg = TrainConfig(**SMALL, use_color=True, use_offset=True)
+        model = train_model(src, config=cfg).model
+        assert model.nodes.in_dim == days["taught"].feature_dim + 6
+        assert model.net.config.in_dim == model.nodes.in_dim
+        assert len(identify(model, days["taught"], keys=_subset(days, 3).keys)) == 3
+
     def test_nothing_tracked(self, days):
         with pytest.raises(ConfigError, match="nothing to learn"):
             train_model(

@@ -186,6 +186,8 @@ def replay(scene: Scene, actions: Iterable[Any]) -> tuple[Scene, Personalization
 
 
 def _after_merge(pers: Personalization, keys: list[str], name: str | None) -> None:
+    """The merged object keeps the first tracked label among ``keys``; the labels of the
+    other tracked objects are retired (their objects are now part of it)."""
     kept, gone = keys[0], keys[1:]
     labels = [pers.tracked[k].label for k in keys if k in pers.tracked]
     for k in gone:
@@ -196,6 +198,7 @@ def _after_merge(pers: Personalization, keys: list[str], name: str | None) -> No
         pers.names[kept] = name
     pers.tracked.pop(kept, None)
     pers.remember(kept, label=labels[0] if labels else None)
+    pers.forgotten.update(labels[1:])
 
 
 def rename(scene: Scene, key: str, name: str | None) -> Scene:

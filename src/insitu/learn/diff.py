@@ -83,6 +83,8 @@ class DiffConfig:
     (a new object takes space that was free; see the module docstring)."""
     n_graphs: int = 16
     """Graphs drawn per object for classification."""
+    threshold_scale: float = 1.0
+    """Multiplies the model's open-set threshold (see :func:`insitu.learn.reid.identify`)."""
     seed: int = 0
     """Seeds the graph draws (and the registration's subsampling)."""
 
@@ -262,7 +264,9 @@ def diff_versions(
     reg = registration or register_scenes(old, new, seed=cfg.seed)
     vs = old.voxel_size_m
     thr = max(cfg.move_threshold_voxels * vs, 2.0 * reg.residual_m)
-    ids = identify(model, new, n_graphs=cfg.n_graphs, seed=cfg.seed)
+    ids = identify(
+        model, new, n_graphs=cfg.n_graphs, seed=cfg.seed, threshold_scale=cfg.threshold_scale
+    )
     by_key = {i.key: i for i in ids}
     new_mem, old_mem = object_members(new), object_members(old)
     new_pts = {
@@ -272,7 +276,8 @@ def diff_versions(
     }
     up = up_axis(old)
     rule = model.openset or {}
-    d_frag = math.sqrt(float(rule.get("threshold", 0.0)) * float(rule.get("d_between", 0.0)))
+    tau = float(rule.get("threshold", 0.0)) * cfg.threshold_scale
+    d_frag = math.sqrt(tau * float(rule.get("d_between", 0.0)))
     claimed: set[str] = set()
     lookalike_keys: set[str] = set()
     results: list[ObjectDiff] = []

@@ -7,15 +7,18 @@ is recomputed in each layer's input space (``cdist`` + ``topk``, no graph librar
 layers' outputs concatenated, lifted to an embedding, max- and mean-pooled over the nodes,
 and an MLP head with dropout.
 
-Two changes make it fast on a CPU without changing what it computes:
+Three changes make it fast on a CPU; the first is a different (smaller) network, the other
+two compute exactly the same function (``benchmarks/insitu.py`` measures each):
 
 - the node attributes are projected down (``proj_dim``) before the first EdgeConv, so a
   512-d CLIP feature costs one (N, 512) x (512, 64) product per graph, not one per edge;
 - each EdgeConv's linear layer on the edge feature ``[x_i, x_j - x_i]`` is split into
   per-node parts, ``W [x_i, x_j - x_i] = (W_a - W_b) x_i + W_b x_j``, computed once per node
-  *before* the neighbour gather; the edges then only add and gather. ``split_edge=False``
-  keeps the textbook form (concatenate per edge, then the linear layer) for comparison;
-  both give the same result for the same weights.
+  *before* the neighbour gather (``edge_mode="split"``);
+- BatchNorm + LeakyReLU are monotonic per channel, so the neighbour max is taken before
+  them, with the batch statistics of all edges computed in closed form
+  (``edge_mode="fused"``, the default): no autograd tensor of edge size at all.
+  ``edge_mode="naive"`` is the textbook form, for comparison and tests.
 """
 
 from __future__ import annotations

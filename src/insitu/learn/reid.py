@@ -2,7 +2,7 @@
 
 Each object is classified from ``n_graphs`` random graphs of its voxels (16 by default):
 their softmax probabilities are averaged (the predicted class) and their embeddings (the
-network's last hidden layer) are averaged and normalised (the object's embedding).
+network's last hidden layer) are averaged (the object's embedding).
 
 Open-set rule: an object is *known* when its embedding is close to the embedding of some
 training object, *unknown* ("new") otherwise. The softmax alone cannot say this: it spreads
@@ -16,16 +16,20 @@ al. 2022), and their scale can be read off the training data:
   bank entry (the bank = object-level draws of every training object): the resampling
   spread of a known object. Its 99th percentile is the in-distribution distance.
 - ``d_between``: the smallest distance between draws of two *different* personalised
-  objects: how close two objects are that the model has learnt to tell apart.
+  objects: how close two objects are that the model has learnt to tell apart (with a
+  single personalised object: its distance to the large null objects; with none of
+  those either, ``100 * d_in``).
 
 The threshold is their geometric mean, ``tau = sqrt(q99(d_in) * d_between)``: halfway, on
 a log scale, between "the same object drawn again" and "two objects the model separates".
 An object farther than ``tau`` from everything the model was trained on is unknown (new,
 unless :mod:`insitu.learn.diff` finds it on old surfaces); one within ``tau`` takes the
 argmax of the averaged softmax if that class has a training draw within ``tau``, else the
-class of its nearest training draw (the two agree in the ordinary case). Distances are cosine distances of the
-object embeddings after standardising each dimension by the bank's mean and spread
-(:func:`standardize`).
+class of its nearest training draw (the two agree in the ordinary case). Distances are
+cosine distances of the object embeddings after standardising each dimension by the
+bank's mean and spread (:func:`standardize`). The rule is calibrated on the training
+scan only, so it does not see how much features drift between scans: encoders whose
+features change with the viewpoint need a looser threshold than oracle-like ones.
 """
 
 from __future__ import annotations
@@ -200,8 +204,11 @@ def identify(
     keys: list[str] | None = None,
     n_graphs: int = N_GRAPHS,
     seed: int = 0,
+    threshold_scale: float = 1.0,
 ) -> list[Identification]:
     """Classify objects of ``scene`` (all, or ``keys``) with the open-set rule.
+
+    ``threshold_scale`` multiplies the calibrated threshold (> 1: more objects known).
 
     Raises:
         ConfigError: the model has no open-set calibration, or the scene's features are of
@@ -230,7 +237,9 @@ def identify(
     d = _cosine_distance(E, bank)
     d[:, ~usable] = float("inf")
     dist, near = d.min(1)
-    tau = float(rule["threshold"])
+    if threshold_scale <= 0:
+        raise ConfigError(f"threshold_scale must be > 0, got {threshold_scale}")
+    tau = float(rule["threshold"]) * threshold_scale
     bank_class_t = torch.from_numpy(bank_class)
     out = []
     for i, o in enumerate(objs):
