@@ -126,6 +126,27 @@ class TestChannels:
         vol.integrate(plane_frame(1.0), maps={"feat": fmap})
         assert 0 < vol.channels["feat"].n_rows < vol.n_voxels / 4
 
+    def test_pooled_channel_equals_dense_while_rows_grow(self):
+        # The same map fused into a pooled and a dense channel must give every voxel the same
+        # sums, also when the pooled rows run out in the middle of a frame (each frame sees
+        # a new strip of the plane, so new rows are needed every frame).
+        specs = (ChannelSpec("pooled", 2, pooled=True), ChannelSpec("dense", 2))
+        vol = Volume(FusionConfig(voxel_size_m=0.005), channels=specs, device="cpu")
+        rng = np.random.default_rng(0)
+        for i in range(8):
+            values = torch.from_numpy(rng.random((6, 8, 2), dtype=np.float32))
+            fmap = FeatureMap.regular(values, (48, 64))
+            vol.integrate(
+                plane_frame(1.0, T=translated(0.15 * i), index=i),
+                maps={"pooled": fmap, "dense": fmap},
+            )
+        assert vol.channels["pooled"].n_rows > 2 * 4096  # grew several times
+        flat = torch.arange(vol.n_voxels)
+        pooled_mean, pooled_w = vol.channels["pooled"].mean(flat)
+        dense_mean, dense_w = vol.channels["dense"].mean(flat)
+        torch.testing.assert_close(pooled_w, dense_w)
+        torch.testing.assert_close(pooled_mean, dense_mean)
+
     def test_map_width_is_checked(self):
         vol = Volume(channels=(ChannelSpec("feat", 5),), device="cpu")
         with pytest.raises(ShapeError, match="expected 5 channels"):

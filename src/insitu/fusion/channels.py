@@ -104,15 +104,14 @@ class Channel:
             gy = _np(y).astype(np.float64)
             slots = np.zeros(0, np.int32)
             if self.spec.pooled:
+                # Room for every band voxel first: a kernel that ran out of rows half-way
+                # would leave slots pointing at rows a retry hands out again (two voxels
+                # sharing one row).
+                self._reserve_rows(self.n_rows + int(count.sum()))
                 slots = self.slots.numpy()
-                while True:
-                    n = kn.assign_slots(
-                        flat, count, self.nvox, slots, self.n_rows, self.sum.shape[0]
-                    )
-                    if n >= 0:
-                        self.n_rows = n
-                        break
-                    self._reserve_rows(self.n_rows + int(count.sum()))
+                n = kn.assign_slots(flat, count, self.nvox, slots, self.n_rows, self.sum.shape[0])
+                assert n >= 0, "pooled channel rows were reserved for the whole band"
+                self.n_rows = n
             kn.accumulate_channel(
                 flat,
                 uv,
