@@ -15,6 +15,7 @@ from insitu.capture.frame import Frame
 from insitu.fusion import COLOR, ChannelSpec, FusionConfig, Volume
 from insitu.models.base import Encoder
 from insitu.models.segment import Segmenter
+from insitu.models.vocabulary import Vocabulary
 from insitu.scene.build import SceneConfig, build_scene
 from insitu.scene.scene import FEATURE, SEMANTIC, Scene
 
@@ -29,6 +30,7 @@ class Timings:
     scene_s: float = 0.0
     frames: int = 0
     extra: dict = field(default_factory=dict)
+    """Backend facts (workers, shards, bytes moved), merged into :meth:`to_dict`."""
 
     def to_dict(self) -> dict:
         return {
@@ -38,7 +40,7 @@ class Timings:
             "frames": self.frames,
             "fuse_ms_per_frame": round(1000 * self.fuse_s / max(1, self.frames), 2),
             "encode_ms_per_frame": round(1000 * self.encode_s / max(1, self.frames), 2),
-        }
+        } | self.extra
 
 
 def semantic_volume(
@@ -99,12 +101,37 @@ def process_frames(
     timings = fuse_semantic(
         frames, vol, encoder, segmenter, total=total, progress=progress, on_progress=on_progress
     )
+    sc = scene_from_volume(
+        vol,
+        segmenter.vocabulary,
+        encoder_name=encoder.name,
+        config=scene,
+        timings=timings,
+        on_progress=on_progress,
+    )
+    return sc, vol, timings
+
+
+def scene_from_volume(
+    volume: Volume,
+    vocabulary: Vocabulary,
+    *,
+    encoder_name: str,
+    config: SceneConfig | None = None,
+    timings: Timings | None = None,
+    on_progress: ProgressFn | None = None,
+) -> Scene:
+    """Post-processing, once per capture whatever ran the fusion: mesh, objects, scene.
+
+    ``timings`` (when given) gets ``scene_s`` and is recorded in the scene's metadata.
+    """
     if on_progress is not None:
         on_progress(0.9, "scene")
     t0 = time.perf_counter()
-    sc = build_scene(vol, segmenter.vocabulary, encoder_name=encoder.name, config=scene)
-    timings.scene_s = time.perf_counter() - t0
-    sc.meta["timings"] = timings.to_dict()
+    sc = build_scene(volume, vocabulary, encoder_name=encoder_name, config=config)
+    if timings is not None:
+        timings.scene_s = time.perf_counter() - t0
+        sc.meta["timings"] = timings.to_dict()
     if on_progress is not None:
         on_progress(1.0, "done")
-    return sc, vol, timings
+    return sc

@@ -13,13 +13,13 @@ from functools import lru_cache
 from pathlib import Path
 
 from insitu import __version__
-from insitu.capture import CaptureOptions, open_capture
+from insitu.capture import CaptureOptions
 from insitu.errors import ConfigError
+from insitu.execution import FuseBackend, LocalBackend
 from insitu.fusion import FusionConfig, save_volume
 from insitu.models.registry import load_encoder
-from insitu.models.segment import ZeroShotSegmenter
 from insitu.models.vocabulary import Vocabulary, coco_panoptic
-from insitu.pipeline import ProgressFn, process_frames
+from insitu.pipeline import ProgressFn, scene_from_volume
 from insitu.query import QueryConfig, SceneSearch
 from insitu.scene.build import SceneConfig
 from insitu.scene.io import load_scene, save_scene
@@ -58,30 +58,32 @@ def process_capture(
     options: ProcessOptions | None = None,
     *,
     encoder=None,
+    backend: FuseBackend | None = None,
     progress: bool = True,
     on_progress: ProgressFn | None = None,
 ) -> Version:
     """Process ``capture`` into the next version of ``space`` (created if missing).
 
-    ``encoder`` overrides ``options.encoder`` with an already built encoder (tests, servers
-    that keep one loaded).
+    Args:
+        encoder: an already built encoder instead of ``options.encoder`` (tests, servers
+            that keep one loaded; local backend only).
+        backend: where fusion runs (default :class:`~insitu.execution.LocalBackend`; a
+            :class:`~insitu.execution.ray_backend.RayBackend` shards it over a cluster).
+            Post-processing runs here, once, on the fused volume.
     """
     opts = options or ProcessOptions()
     t0 = time.perf_counter()
-    reader = open_capture(capture, opts.capture)
-    if encoder is None:
-        encoder = load_encoder(opts.encoder, device=opts.device, cache_dir=opts.cache_dir)
     vocab = load_vocabulary(opts.vocabulary_file)
-    segmenter = ZeroShotSegmenter(encoder, vocab)
-    scene, volume, timings = process_frames(
-        reader,
-        encoder,
-        segmenter,
-        fusion=opts.fusion,
-        scene=opts.scene,
-        device=opts.device,
-        total=len(reader),
-        progress=progress,
+    fused = (backend or LocalBackend()).fuse(
+        capture, opts, vocab, encoder=encoder, progress=progress, on_progress=on_progress
+    )
+    volume, timings = fused.volume, fused.timings
+    scene = scene_from_volume(
+        volume,
+        vocab,
+        encoder_name=fused.encoder_name,
+        config=opts.scene,
+        timings=timings,
         on_progress=on_progress,
     )
     if not any(s.name == space for s in store.list_spaces()):
@@ -92,16 +94,16 @@ def process_capture(
         if opts.save_volume:
             save_volume(volume, draft.path / "volume")
         draft.manifest = {
-            "encoder": encoder.name,
-            "feature_dim": encoder.dim,
+            "encoder": fused.encoder_name,
+            "feature_dim": fused.feature_dim,
             "vocabulary": list(vocab.names),
             "voxel_size_m": opts.fusion.voxel_size_m,
             "fusion": opts.fusion.to_dict(),
             "capture": {
                 "path": str(capture),
-                "format": reader.format_name,
+                "format": fused.format_name,
                 "frames_used": timings.frames,
-                "frames_skipped": reader.skipped.count,
+                "frames_skipped": fused.frames_skipped,
             },
             "timings": timings.to_dict()
             | {

@@ -128,6 +128,10 @@ class CaptureReader(ABC):
         """The k-th selected frame (``None`` if the reader skips it)."""
         return self._load(self._entries[self._selected[k]], self._selected[k])
 
+    def source_index(self, k: int) -> int:
+        """Index in the capture's own frame list of the k-th selected frame."""
+        return self._selected[k]
+
     def postprocess_depth(
         self, depth: np.ndarray, where: str, confidence: np.ndarray | None = None
     ) -> np.ndarray:

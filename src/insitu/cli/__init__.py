@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "insitu.cli.fuse_cmd",
     "insitu.cli.demo_cmds",
     "insitu.cli.space_cmds",
+    "insitu.cli.batch_cmd",
     "insitu.cli.serve_cmd",
     "insitu.cli.learn_cmds",
 ]

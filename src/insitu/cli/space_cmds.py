@@ -8,6 +8,9 @@ from pathlib import Path
 
 from insitu.cli.common import add_capture_arguments, capture_options
 from insitu.cli.fuse_cmd import add_fusion_arguments, fusion_config
+from insitu.errors import ConfigError
+from insitu.execution import make_backend
+from insitu.execution.ray_backend import DEFAULT_SHARD_FRAMES
 from insitu.query import QueryConfig
 from insitu.spaces import DEFAULT_ENCODER, ProcessOptions, open_scene, process_capture, search
 from insitu.store import Store
@@ -19,6 +22,46 @@ def add_data_argument(p: argparse.ArgumentParser) -> None:
         type=Path,
         help="data directory (default: $INSITU_DATA, else the user data folder)",
     )
+
+
+def add_backend_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("execution")
+    g.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="local: this process (default); ray: frames sharded over a Ray cluster "
+        "(pip install 'insitu[ray]')",
+    )
+    g.add_argument(
+        "--address",
+        help="Ray cluster address (ray://HOST:10001, HOST:6379 or auto); default: start a "
+        "local cluster on this machine",
+    )
+    g.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="Ray encoder workers (default: one per GPU, else one per CPU)",
+    )
+    g.add_argument(
+        "--shard-frames",
+        type=int,
+        metavar="N",
+        help=f"frames per Ray shard (default {DEFAULT_SHARD_FRAMES})",
+    )
+
+
+def backend_from_args(args: argparse.Namespace):
+    """The backend the execution flags ask for."""
+    ray_options = {
+        k: v
+        for k, v in (("workers", args.workers), ("shard_frames", args.shard_frames))
+        if v is not None
+    }
+    if args.backend == "local" and ray_options:
+        raise ConfigError("--workers and --shard-frames need --backend ray")
+    return make_backend(args.backend, address=args.address, **ray_options)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -43,6 +86,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="per-view weights (default uniform, as the paper: quality weights did not help on "
         "synthetic rooms, see benchmarks/view_weights.py)",
     )
+    add_backend_arguments(p)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run_process)
 
@@ -89,15 +133,24 @@ def run_process(args: argparse.Namespace) -> int:
         cache_dir=args.cache,
     )
     store = Store(args.data)
-    v = process_capture(store, args.space, args.capture, opts, progress=not args.no_progress)
+    with backend_from_args(args) as backend:
+        v = process_capture(
+            store, args.space, args.capture, opts, backend=backend, progress=not args.no_progress
+        )
     m = v.manifest
     t, c = m["timings"], m["counts"]
+    where = ""
+    if t.get("backend") == "ray":
+        where = (
+            f" on {t['workers']} Ray workers ({t['shards']} shards, fusion {t['fuse_wall_s']:.1f} s "
+            f"wall, {t['bytes_per_frame'] / 1e6:.1f} MB moved per frame)"
+        )
     print(
         f"{args.space}/{v.name}: {m['capture']['frames_used']} frames "
         f"({m['capture']['frames_skipped']} skipped), {c['objects']} objects, "
         f"{c['vertices']:,} vertices; encode {t['encode_ms_per_frame']:.0f} ms/frame, "
         f"fuse {t['fuse_ms_per_frame']:.1f} ms/frame, scene {t['scene_s']:.1f} s, "
-        f"total {t['total_s']:.1f} s -> {v.path}"
+        f"total {t['total_s']:.1f} s{where} -> {v.path}"
     )
     return 0
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +53,14 @@ def volume_to_arrays(vol) -> tuple[dict, dict[str, np.ndarray]]:
 
 
 def volume_from_arrays(header: dict, arrays: dict[str, np.ndarray], *, device=None):
+    with warnings.catch_warnings():
+        # Arrays from np.load(mmap) or Ray's object store are read-only; they are only read
+        # here (copied into the volume's own tensors), never written.
+        warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+        return _volume_from_arrays(header, arrays, device=device)
+
+
+def _volume_from_arrays(header: dict, arrays: dict[str, np.ndarray], *, device=None):
     from insitu.fusion.volume import Volume
 
     specs = tuple(ChannelSpec(**c) for c in header["channels"])
@@ -79,6 +88,86 @@ def volume_from_arrays(header: dict, arrays: dict[str, np.ndarray], *, device=No
             ch.w[:n] = w
     vol.frames_integrated = int(header.get("frames_integrated", 0))
     return vol
+
+
+def _merge_rows(
+    keys_a: np.ndarray, keys_b: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sorted union of two unique key sets, and where each input's keys land in it."""
+    union = np.union1d(keys_a, keys_b)
+    return union, np.searchsorted(union, keys_a), np.searchsorted(union, keys_b)
+
+
+def _add_rows(n: int, rows_a, a: np.ndarray, rows_b, b: np.ndarray) -> np.ndarray:
+    # Each input's rows are unique, so plain fancy-index assignment and += are exact sums.
+    out = np.zeros((n, *a.shape[1:]), dtype=np.result_type(a, b))
+    out[rows_a] = a
+    out[rows_b] += b
+    return out
+
+
+def merge_volume_arrays(
+    a: tuple[dict, dict[str, np.ndarray]], b: tuple[dict, dict[str, np.ndarray]]
+) -> tuple[dict, dict[str, np.ndarray]]:
+    """Add two volumes given as :func:`volume_to_arrays` output, without building either.
+
+    The same sums as :meth:`Volume.merge_`, computed on the arrays (sorted-key unions and
+    row-wise adds), so a reduction step costs a few array passes instead of two volume
+    rebuilds. The result's blocks are in sorted key order.
+    """
+    (ha, xa), (hb, xb) = a, b
+    geometry = ("voxel_size_m", "trunc_voxels", "block_voxels")
+    if any(ha["config"][k] != hb["config"][k] for k in geometry):
+        raise InsituError(
+            "cannot merge volumes with (voxel, trunc, block) "
+            f"{[ha['config'][k] for k in geometry]} and {[hb['config'][k] for k in geometry]}"
+        )
+    if ha["channels"] != hb["channels"]:
+        raise InsituError("cannot merge volumes with different channels")
+    nvox = int(ha["config"]["block_voxels"]) ** 3
+
+    def keys(x) -> np.ndarray:
+        return pack_keys_torch(torch.from_numpy(np.ascontiguousarray(x["block_coords"]))).numpy()
+
+    union, ra, rb = _merge_rows(keys(xa), keys(xb))
+    n = len(union)
+    coords = np.empty((n, 3), dtype=np.int32)
+    coords[ra] = xa["block_coords"]
+    coords[rb] = xb["block_coords"]
+    out = {
+        "block_coords": coords,
+        "tsdf_sum": _add_rows(n, ra, xa["tsdf_sum"], rb, xb["tsdf_sum"]),
+        "weight": _add_rows(n, ra, xa["weight"], rb, xb["weight"]),
+    }
+    for c in ha["channels"]:
+        name = c["name"]
+        sa, sb, wa, wb = (x[f"{name}.{k}"] for k in ("sum", "weight") for x in (xa, xb))
+        if c["pooled"]:
+            # Global voxel ids in the merged block order: row * nvox + voxel-in-block.
+            va, vb = xa[f"{name}.voxels"], xb[f"{name}.voxels"]
+            ga = ra[va // nvox] * nvox + va % nvox
+            gb = rb[vb // nvox] * nvox + vb % nvox
+            voxels, pa, pb = _merge_rows(ga, gb)
+            out[f"{name}.voxels"] = voxels.astype(np.int64)
+            out[f"{name}.sum"] = _add_rows(len(voxels), pa, sa, pb, sb)
+            out[f"{name}.weight"] = _add_rows(len(voxels), pa, wa, pb, wb)
+        else:
+            # Dense per-voxel rows, block-major: view them as (blocks, nvox, ...).
+            def blocks(x):
+                return x.reshape(-1, nvox, *x.shape[1:])
+
+            out[f"{name}.sum"] = _add_rows(n, ra, blocks(sa), rb, blocks(sb)).reshape(
+                n * nvox, *sa.shape[1:]
+            )
+            out[f"{name}.weight"] = _add_rows(n, ra, blocks(wa), rb, blocks(wb)).reshape(
+                n * nvox, *wa.shape[1:]
+            )
+    header = ha | {
+        "n_blocks": n,
+        "frames_integrated": int(ha.get("frames_integrated", 0))
+        + int(hb.get("frames_integrated", 0)),
+    }
+    return header, out
 
 
 def save_volume(vol, folder: str | Path) -> Path:
