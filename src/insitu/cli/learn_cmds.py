@@ -8,23 +8,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import shutil
-import uuid
 from pathlib import Path
 
 import numpy as np
 
 from insitu.cli.space_cmds import add_data_argument
 from insitu.errors import Conflict, NotFound
-from insitu.learn.actions import applicable, check_action, replay
+from insitu.learn.actions import applicable, check_action, replay, replay_applicable
 from insitu.learn.diff import COLORS, diff_colors, diff_versions
-from insitu.learn.persist import load_model, save_model
-from insitu.learn.train import TrainConfig, TrainingSource, train_model
+from insitu.learn.persist import MODEL_DIR, install_model, load_model
+from insitu.learn.train import TrainConfig, train_model, training_sources
 from insitu.spaces import open_scene
 from insitu.store import Store
-
-MODEL_DIR = ".model"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -118,31 +113,16 @@ def model_dir(store: Store, space: str) -> Path:
     return store.get_space(space).path / MODEL_DIR
 
 
-def _install(folder: Path, model) -> None:
-    tmp = folder.with_name(f"{MODEL_DIR}.tmp-{uuid.uuid4().hex[:8]}")
-    old = folder.with_name(f"{MODEL_DIR}.old-{uuid.uuid4().hex[:8]}")
-    try:
-        save_model(model, tmp)
-        if folder.exists():
-            os.replace(folder, old)
-        os.replace(tmp, folder)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-        shutil.rmtree(old, ignore_errors=True)
-
-
 def run_learn(args: argparse.Namespace) -> int:
     store = Store(args.data)
     versions = args.versions or [v.name for v in store.list_versions(args.space)]
-    sources = []
-    for name in versions:
-        v, scene = open_scene(store, args.space, name)
-        labels = store.list_labels(args.space, v.name)
-        if not labels:
-            continue
-        sc, pers = replay(scene, applicable(scene, labels))
-        if pers.tracked or pers.forgotten:
-            sources.append(TrainingSource(sc, pers, v.name))
+
+    def logs():
+        for name in versions:
+            v, scene = open_scene(store, args.space, name)
+            yield v.name, scene, store.list_labels(args.space, v.name)
+
+    sources = training_sources(logs())
     if not sources:
         raise Conflict(f"nothing to learn in {args.space!r}: remember objects first (insitu label)")
     folder = model_dir(store, args.space)
@@ -157,7 +137,7 @@ def run_learn(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
     )
     res = train_model(sources, init=init, config=cfg)
-    _install(folder, res.model)
+    install_model(res.model, folder)
     names = ", ".join(e.display for e in res.model.labels.positives)
     print(
         f"{args.space}: {'fine-tuned' if init else 'trained'} on {', '.join(s.version for s in sources)}"
@@ -175,8 +155,8 @@ def run_diff(args: argparse.Namespace) -> int:
     model = load_model(folder, device=args.device)
     b, old_scene = open_scene(store, args.space, args.base)
     v, new_scene = open_scene(store, args.space, args.version)
-    old, pers = replay(old_scene, applicable(old_scene, store.list_labels(args.space, b.name)))
-    new, _ = replay(new_scene, applicable(new_scene, store.list_labels(args.space, v.name)))
+    old, pers = replay_applicable(old_scene, store.list_labels(args.space, b.name))
+    new, _ = replay_applicable(new_scene, store.list_labels(args.space, v.name))
     diff = diff_versions(old, new, model, pers)
     if args.out:
         _write_view(diff, old, new, args.out)

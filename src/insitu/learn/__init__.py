@@ -13,7 +13,7 @@ The flow for one space (``replay`` -> ``train_model`` -> ``save_model``; later
 Modules: :mod:`~insitu.learn.actions` (merge, rename, remember, forget; replay of the
 log), :mod:`~insitu.learn.model` (EdgeConv / DGCNN-style network),
 :mod:`~insitu.learn.train` (graph sampling, training, fine-tuning),
-:mod:`~insitu.learn.persist` (save / load), :mod:`~insitu.learn.reid` (classification with
+:mod:`~insitu.learn.persist` (save / load; a space's model folder), :mod:`~insitu.learn.reid` (classification with
 the open-set rule), :mod:`~insitu.learn.register` (version-to-version registration),
 :mod:`~insitu.learn.diff` (unchanged / moved / missing / new, viewer colours),
 :mod:`~insitu.learn.evaluate` (scoring against synthetic ground truth).
@@ -23,21 +23,36 @@ from insitu.learn.actions import (
     ACTIONS,
     Personalization,
     Tracked,
+    applicable,
     check_action,
     merge_objects,
     rename,
     replay,
+    replay_applicable,
 )
 from insitu.learn.core import ClassEntry, InsituModel, LabelTable, NodeSpec
 from insitu.learn.diff import Diff, DiffConfig, DiffView, ObjectDiff, diff_colors, diff_versions
 from insitu.learn.model import EdgeConv, GraphClassifier, ModelConfig
-from insitu.learn.persist import ModelFileError, load_model, save_model
+from insitu.learn.persist import (
+    MODEL_DIR,
+    ModelFileError,
+    install_model,
+    load_model,
+    save_model,
+)
 from insitu.learn.register import Registration, register_points, register_scenes
 from insitu.learn.reid import Identification, identify
-from insitu.learn.train import TrainConfig, TrainingSource, TrainResult, train_model
+from insitu.learn.train import (
+    TrainConfig,
+    TrainingSource,
+    TrainResult,
+    train_model,
+    training_sources,
+)
 
 __all__ = [
     "ACTIONS",
+    "MODEL_DIR",
     "ClassEntry",
     "Diff",
     "DiffConfig",
@@ -57,16 +72,20 @@ __all__ = [
     "TrainConfig",
     "TrainResult",
     "TrainingSource",
+    "applicable",
     "check_action",
     "diff_colors",
     "diff_versions",
     "identify",
+    "install_model",
     "load_model",
     "merge_objects",
     "register_points",
     "register_scenes",
     "rename",
     "replay",
+    "replay_applicable",
     "save_model",
     "train_model",
+    "training_sources",
 ]

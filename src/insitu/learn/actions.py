@@ -316,6 +316,13 @@ def applicable(scene: Scene, actions: Iterable[Any]) -> list[dict]:
     return out
 
 
+def replay_applicable(scene: Scene, actions: Iterable[Any]) -> tuple[Scene, Personalization]:
+    """:func:`replay` of the actions of the log that still apply (:func:`applicable`), so a
+    log written by several clients (the CLI, the server) replays without tripping over a
+    key that an earlier merge took away."""
+    return replay(scene, applicable(scene, actions))
+
+
 def check_action(action: Mapping) -> dict:
     """Validate one action payload (for the store / server before logging it); return it.
 
@@ -348,4 +355,5 @@ __all__ = [
     "normalize_action",
     "rename",
     "replay",
+    "replay_applicable",
 ]

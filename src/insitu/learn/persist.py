@@ -9,13 +9,17 @@ A model folder holds:
 - ``memory.npz``: the open-set bank and the graph memory (``np.load(allow_pickle=False)``).
 
 Files are written under temporary names and renamed into place, ``labels.json`` last, so a
-folder with a ``labels.json`` is complete.
+folder with a ``labels.json`` is complete. A space keeps its model in ``<space>/.model/``
+(:data:`MODEL_DIR`), replaced as a whole by :func:`install_model`.
 """
 
 from __future__ import annotations
 
+import glob
 import json
 import os
+import shutil
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +34,9 @@ FORMAT = "insitu-learn-model"
 FORMAT_VERSION = 1
 _BANK = ("bank", "bank_class", "bank_tag", "center", "scale")
 _MEMORY = ("attrs", "counts", "classes", "tags")
+
+MODEL_DIR = ".model"
+"""A space's model folder, inside the space's folder (the CLI and the server use it)."""
 
 
 class ModelFileError(InsituError):
@@ -61,6 +68,32 @@ def save_model(model: InsituModel, folder: str | Path) -> Path:
         "meta": model.meta,
     }
     _atomic(folder / "labels.json", lambda f: f.write(json.dumps(header, indent=1).encode()))
+    return folder
+
+
+def install_model(model: InsituModel, folder: str | Path) -> Path:
+    """Write ``model`` next to ``folder`` and swap it into place; return ``folder``.
+
+    The model is saved into ``<folder>.tmp-<id>``; the current folder (if any) is renamed to
+    ``<folder>.old-<id>``, the new one renamed into place, then the old one is removed, so a
+    reader sees either the old model or the new one (a crash between the two renames leaves
+    the old one as ``<folder>.old-<id>``). Leftovers ``<folder>.*-*`` of earlier crashes are
+    removed. One writer of a folder at a time (the server holds the space's write lock).
+    """
+    folder = Path(folder)
+    tag = uuid.uuid4().hex[:12]
+    tmp = folder.with_name(f"{folder.name}.tmp-{tag}")
+    old = folder.with_name(f"{folder.name}.old-{tag}")
+    try:
+        save_model(model, tmp)
+        if folder.exists():
+            os.replace(folder, old)
+        os.replace(tmp, folder)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    shutil.rmtree(old, ignore_errors=True)
+    for debris in folder.parent.glob(f"{glob.escape(folder.name)}.*-*"):  # of earlier crashes
+        shutil.rmtree(debris, ignore_errors=True)
     return folder
 
 

@@ -24,8 +24,9 @@ import copy
 import logging
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -34,7 +35,7 @@ from tqdm import tqdm
 
 from insitu.device import resolve_device
 from insitu.errors import ConfigError, NotFound
-from insitu.learn.actions import Personalization
+from insitu.learn.actions import Personalization, replay_applicable
 from insitu.learn.core import InsituModel, LabelTable, NodeSpec
 from insitu.learn.data import GraphPool, GraphSampler, node_attributes, object_members
 from insitu.learn.model import GraphClassifier, ModelConfig
@@ -130,6 +131,21 @@ class TrainResult:
             "stopped": self.stopped,
             "classes": len(self.model.labels),
         }
+
+
+def training_sources(
+    logs: Iterable[tuple[str | None, Scene, Iterable[Any]]], *, tracked_only: bool = False
+) -> list[TrainingSource]:
+    """The training sources of versions, each given as ``(version, scene, action log)``: the
+    scene with the log's applicable actions replayed (:func:`replay_applicable`), in order.
+    A version that tracks no object counts for the labels it forgot (their classes are
+    retired), or not at all with ``tracked_only``."""
+    out = []
+    for version, scene, actions in logs:
+        sc, pers = replay_applicable(scene, actions)
+        if pers.tracked or (pers.forgotten and not tracked_only):
+            out.append(TrainingSource(sc, pers, version))
+    return out
 
 
 def build_pool(

@@ -2,11 +2,12 @@
 
 - **Training** (:func:`submit_training`): a ``train`` job replays the active labels of every
   version (or of the versions asked for), builds a
-  :class:`~insitu.learn.train.TrainingSource` for each version with tracked objects, trains
+  :class:`~insitu.learn.train.TrainingSource` for each version with tracked objects
+  (:func:`insitu.learn.train.training_sources`), trains
   (fine-tuning the space's previous model when there is one and it fits the scenes) and
   saves the model into ``<data>/<space>/.model/``.
 - **Model files**: written to ``<data>/<space>/.model.tmp-<id>/`` and swapped into place
-  under the space's write lock (the old folder is renamed to ``.model.old-<id>`` first, then
+  (:func:`insitu.learn.persist.install_model`) under the space's write lock (the old folder is renamed to ``.model.old-<id>`` first, then
   removed), so a reader sees either the old model or the new one. Folders whose names start
   with a dot are not versions for the store (its recovery only looks at ``vNNN`` folders),
   and deleting the space deletes its model with it.
@@ -18,12 +19,8 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import os
-import shutil
 import threading
-import uuid
 from collections import OrderedDict
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -34,19 +31,16 @@ from typing import Any
 import numpy as np
 
 from insitu.errors import ConfigError, Conflict, NotFound
-from insitu.learn.actions import Personalization, replay
+from insitu.learn.actions import replay_applicable
 from insitu.learn.core import InsituModel
 from insitu.learn.diff import Diff, diff_colors, diff_versions
-from insitu.learn.persist import load_model, save_model
-from insitu.learn.train import TrainConfig, TrainingSource, train_model
+from insitu.learn.persist import MODEL_DIR, install_model, load_model
+from insitu.learn.train import TrainConfig, train_model, training_sources
 from insitu.scene.mesh import Mesh
 from insitu.scene.scene import Scene
 from insitu.server.context import ServerContext
 from insitu.server.jobs import Reporter
-from insitu.store import Job, Label, Store, Version
-
-MODEL_DIR = ".model"
-"""The space's model folder, inside the space's folder."""
+from insitu.store import Job, Version
 
 NOTHING_TO_LEARN = (
     "nothing to learn in space {space!r}: no object is remembered, renamed or merged"
@@ -55,36 +49,6 @@ NOTHING_TO_LEARN = (
 
 
 # -- labels -> actions ---------------------------------------------------------------------------
-
-
-def applicable_labels(store: Store, space: str, version: str) -> list[Label]:
-    """The version's active labels that still apply, in order (the rule of
-    :func:`insitu.server.labels.apply_labels`: a label naming an object merged away by an
-    earlier one is skipped), so :func:`insitu.learn.actions.replay` never trips over them."""
-    keys = {r["key"] for r in store.list_objects(space, version)}
-    merged_away: set[str] = set()
-
-    def live(k: object) -> bool:
-        return isinstance(k, str) and k in keys and k not in merged_away
-
-    out = []
-    for label in store.list_labels(space, version):
-        p = label.payload
-        if label.action == "merge":
-            ks = [k for k in dict.fromkeys(p.get("keys") or ()) if live(k)]
-            if len(ks) < 2:
-                continue
-            merged_away.update(ks[1:])
-            out.append(dataclasses.replace(label, payload={**p, "keys": ks}))
-        elif label.action in ("rename", "remember", "forget"):
-            if live(p.get("key")):
-                out.append(label)
-    return out
-
-
-def replayed(ctx: ServerContext, v: Version) -> tuple[Scene, Personalization]:
-    """The version's scene with the user's actions applied, and its personalisation."""
-    return replay(ctx.scenes.scene(v), applicable_labels(ctx.store, v.space, v.name))
 
 
 def tracked_versions(ctx: ServerContext, space: str, versions: Iterable[Version]) -> list[str]:
@@ -170,25 +134,6 @@ def require_model(ctx: ServerContext, space: str) -> InsituModel:
     return model
 
 
-def _install(space_dir: Path, model: InsituModel) -> Path:
-    """Write ``model`` next to the model folder and swap it into place."""
-    tag = uuid.uuid4().hex[:12]
-    tmp = space_dir / f"{MODEL_DIR}.tmp-{tag}"
-    old = space_dir / f"{MODEL_DIR}.old-{tag}"
-    final = space_dir / MODEL_DIR
-    try:
-        save_model(model, tmp)
-        if final.exists():
-            os.replace(final, old)
-        os.replace(tmp, final)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    shutil.rmtree(old, ignore_errors=True)
-    for debris in space_dir.glob(f"{MODEL_DIR}.*-*"):  # of earlier crashes
-        shutil.rmtree(debris, ignore_errors=True)
-    return final
-
-
 # -- training -------------------------------------------------------------------------------------
 
 
@@ -249,13 +194,14 @@ def _train(
     report: Reporter,
 ) -> dict[str, Any]:
     report(0.0, "replay")
-    sources = []
-    for i, name in enumerate(versions):
-        v = ctx.store.get_version(space, name)
-        scene, pers = replayed(ctx, v)
-        if pers.tracked:
-            sources.append(TrainingSource(scene, pers, v.name))
-        report(0.05 * (i + 1) / len(versions), "replay")
+
+    def logs():
+        for i, name in enumerate(versions):
+            v = ctx.store.get_version(space, name)
+            yield v.name, ctx.scenes.scene(v), ctx.store.list_labels(space, v.name)
+            report(0.05 * (i + 1) / len(versions), "replay")  # once the version is replayed
+
+    sources = training_sources(logs(), tracked_only=True)
     if not sources:
         raise Conflict(NOTHING_TO_LEARN.format(space=space, where=""))
     init = load_space_model(ctx, space)
@@ -282,7 +228,7 @@ def _train(
         sp = ctx.store.get_space(space)  # NotFound if it was deleted meanwhile
         if sp.created != created:
             raise NotFound(f"space {space!r} was deleted while training")
-        _install(sp.path, model)
+        install_model(model, sp.path / MODEL_DIR)
     return {
         **result.to_dict(),
         "versions": [s.version for s in sources],
@@ -354,8 +300,8 @@ def compute_diff(ctx: ServerContext, space: str, base: str, version: str) -> Dif
         raise ConfigError(f"base and version are both {v.name}: diff two different versions")
     folder = _model_folder(ctx.store.get_space(b.space).path)
     model = require_model(ctx, b.space)
-    b_labels = applicable_labels(ctx.store, b.space, b.name)
-    v_labels = applicable_labels(ctx.store, v.space, v.name)
+    b_labels = ctx.store.list_labels(b.space, b.name)
+    v_labels = ctx.store.list_labels(v.space, v.name)
     key = (
         str(b.path),
         b.created.isoformat(),
@@ -369,8 +315,8 @@ def compute_diff(ctx: ServerContext, space: str, base: str, version: str) -> Dif
         if key in _diffs:
             _diffs.move_to_end(key)
             return _diffs[key]
-    old, pers = replay(ctx.scenes.scene(b), b_labels)
-    new, _ = replay(ctx.scenes.scene(v), v_labels)
+    old, pers = replay_applicable(ctx.scenes.scene(b), b_labels)
+    new, _ = replay_applicable(ctx.scenes.scene(v), v_labels)
     diff = diff_versions(old, new, model, pers)
     run = DiffRun(b, v, old, new, diff, dict(model.meta))
     with _diffs_lock:
@@ -426,7 +372,6 @@ def missing_mesh(run: DiffRun) -> tuple[Mesh, list[str]]:
 
 __all__ = [
     "MODEL_DIR",
-    "applicable_labels",
     "compute_diff",
     "diff_public",
     "load_space_model",
