@@ -7,39 +7,20 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from server_helpers import VOXEL, Synth, client_for, copy_data
-
-from insitu.fusion import FusionConfig
-from insitu.spaces import ProcessOptions, process_capture
-from insitu.store import Store
-from insitu.synth import CLASS_NAMES, make_day2, make_room, write_capture
-from insitu.synth.oracle import OracleEncoder
+from server_helpers import VOXEL, Synth, client_for, copy_data, make_synth, seed_space
 
 
 @pytest.fixture(scope="session")
 def synth(tmp_path_factory) -> Synth:
     root = tmp_path_factory.mktemp("synth")
-    room = make_room(4, n_objects=6)
-    room2, changes = make_day2(room, 5, n_moved=1, n_removed=1, n_added=1)
-    size = {"n_frames": 12, "width": 160, "height": 120, "seed": 4}
-    day1 = write_capture(room, root / "day1", **size)
-    day2 = write_capture(room2, root / "day2", changes=changes, **size)
-    vocab = root / "classes.txt"
-    stuff = ("floor", "wall", "ceiling")
-    vocab.write_text("\n".join(n + (" [stuff]" if n in stuff else "") for n in CLASS_NAMES))
-    return Synth(day1, day2, vocab, OracleEncoder([day1, day2], dim=16))
+    return make_synth(root, room_seed=4, n_objects=6, n_frames=12, width=160, height=120, seed=4)
 
 
 @pytest.fixture(scope="session")
 def seeded(synth, tmp_path_factory) -> Path:
     """A data directory with space ``home``: v000 = day 1, v001 = day 2 (read-only: copy it)."""
     data = tmp_path_factory.mktemp("seeded") / "data"
-    opts = ProcessOptions(fusion=FusionConfig(voxel_size_m=VOXEL), vocabulary_file=str(synth.vocab))
-    with Store(data) as store:
-        store.create_space("home", description="test room")
-        for cap in (synth.day1, synth.day2):
-            process_capture(store, "home", cap, opts, encoder=synth.encoder, progress=False)
-    return data
+    return seed_space(data, "home", synth, voxel=VOXEL, description="test room")
 
 
 @pytest.fixture

@@ -29,6 +29,47 @@ class Synth:
     encoder: OracleEncoder
 
 
+STUFF = ("floor", "wall", "ceiling")
+
+
+def make_synth(
+    root: Path,
+    *,
+    room_seed: int,
+    n_objects: int,
+    n_frames: int,
+    width: int,
+    height: int,
+    seed: int,
+) -> Synth:
+    """Day 1 and day 2 of a synthetic room (one object moved, one removed, one added) as
+    captures under ``root``, the vocabulary file (stuff marked) and the oracle encoder."""
+    from insitu.synth import CLASS_NAMES, make_day2, make_room, write_capture
+
+    room = make_room(room_seed, n_objects=n_objects)
+    room2, changes = make_day2(room, 5, n_moved=1, n_removed=1, n_added=1)
+    size = {"n_frames": n_frames, "width": width, "height": height, "seed": seed}
+    day1 = write_capture(room, root / "day1", **size)
+    day2 = write_capture(room2, root / "day2", changes=changes, **size)
+    vocab = root / "classes.txt"
+    vocab.write_text("\n".join(n + (" [stuff]" if n in STUFF else "") for n in CLASS_NAMES))
+    return Synth(day1, day2, vocab, OracleEncoder([day1, day2], dim=16))
+
+
+def seed_space(data: Path, space: str, synth: Synth, *, voxel: float, description: str) -> Path:
+    """A data directory ``data`` with ``space``: v000 = day 1, v001 = day 2 (processed with
+    the oracle encoder); returns ``data``."""
+    from insitu.fusion import FusionConfig
+    from insitu.spaces import ProcessOptions, process_capture
+
+    opts = ProcessOptions(fusion=FusionConfig(voxel_size_m=voxel), vocabulary_file=str(synth.vocab))
+    with Store(data) as store:
+        store.create_space(space, description=description)
+        for cap in (synth.day1, synth.day2):
+            process_capture(store, space, cap, opts, encoder=synth.encoder, progress=False)
+    return data
+
+
 def zip_folder(folder: Path, prefix: str | None = None) -> bytes:
     """A zip of ``folder`` with its files under ``prefix/`` (default: the folder's name)."""
     prefix = folder.name if prefix is None else prefix

@@ -18,15 +18,9 @@ import pytest
 SERVER_TESTS = Path(__file__).parents[1] / "server"
 sys.path.insert(0, str(SERVER_TESTS))
 
-from server_helpers import Synth  # noqa: E402
+from server_helpers import Synth, make_synth, seed_space  # noqa: E402
 from test_live import launch  # noqa: E402
 from viewer_helpers import ARTIFACTS  # noqa: E402
-
-from insitu.fusion import FusionConfig  # noqa: E402
-from insitu.spaces import ProcessOptions, process_capture  # noqa: E402
-from insitu.store import Store  # noqa: E402
-from insitu.synth import CLASS_NAMES, make_day2, make_room, write_capture  # noqa: E402
-from insitu.synth.oracle import OracleEncoder  # noqa: E402
 
 VOXEL = 0.05
 CHROMIUM_ARGS = [
@@ -74,15 +68,7 @@ def browser():
 @pytest.fixture(scope="session")
 def demo_synth(tmp_path_factory) -> Synth:
     root = tmp_path_factory.mktemp("viewer-synth")
-    room = make_room(7, n_objects=8)
-    room2, changes = make_day2(room, 5, n_moved=1, n_removed=1, n_added=1)
-    size = {"n_frames": 16, "width": 240, "height": 180, "seed": 7}
-    day1 = write_capture(room, root / "day1", **size)
-    day2 = write_capture(room2, root / "day2", changes=changes, **size)
-    vocab = root / "classes.txt"
-    stuff = ("floor", "wall", "ceiling")
-    vocab.write_text("\n".join(n + (" [stuff]" if n in stuff else "") for n in CLASS_NAMES))
-    return Synth(day1, day2, vocab, OracleEncoder([day1, day2], dim=16))
+    return make_synth(root, room_seed=7, n_objects=8, n_frames=16, width=240, height=180, seed=7)
 
 
 @pytest.fixture(scope="session")
@@ -90,13 +76,8 @@ def live_viewer(demo_synth, tmp_path_factory):
     """A live server (token ``TOKEN``) over a data directory with the space ``demo``."""
     root = tmp_path_factory.mktemp("viewer-live")
     data = root / "data"
-    opts = ProcessOptions(
-        fusion=FusionConfig(voxel_size_m=VOXEL), vocabulary_file=str(demo_synth.vocab)
-    )
-    with Store(data) as store:
-        store.create_space("demo", description="synthetic room: day 1 and day 2")
-        for cap in (demo_synth.day1, demo_synth.day2):
-            process_capture(store, "demo", cap, opts, encoder=demo_synth.encoder, progress=False)
+    description = "synthetic room: day 1 and day 2"
+    seed_space(data, "demo", demo_synth, voxel=VOXEL, description=description)
     server = launch(demo_synth, data, root / "server.log")
     yield server
     server.stop()
