@@ -12,6 +12,7 @@ from fastapi.responses import FileResponse
 
 from insitu.errors import ConfigError, NotFound
 from insitu.scene.colors import vertex_colors
+from insitu.scene.mesh import Mesh
 from insitu.server.context import Ctx, ServerContext
 from insitu.server.labels import check_live, current_objects, merged_ids
 from insitu.server.scenes import MEDIA, encode_mesh, faces_mesh
@@ -41,6 +42,13 @@ def mesh_response(data: bytes, fmt: str, filename: str, n_vertices: int) -> Resp
         "X-Vertex-Count": str(n_vertices),
     }
     return Response(data, media_type=MEDIA[fmt], headers=headers)
+
+
+def encoded_response(
+    mesh: Mesh, fmt: str, filename: str, colors: np.ndarray | None = None
+) -> Response:
+    """``mesh`` encoded as ``fmt`` (with ``colors`` per vertex, if given): :func:`mesh_response`."""
+    return mesh_response(encode_mesh(mesh, fmt, colors), fmt, filename, mesh.n_vertices)
 
 
 def colors_for(ctx: ServerContext, v: Version, coloring: str, text: str | None) -> np.ndarray:
@@ -85,8 +93,7 @@ def version_mesh(
             headers=headers,
             content_disposition_type="inline",
         )
-    data = encode_mesh(scene.mesh, format, colors_for(ctx, v, color, text))
-    return mesh_response(data, format, name, n)
+    return encoded_response(scene.mesh, format, name, colors_for(ctx, v, color, text))
 
 
 @router.get(
@@ -112,6 +119,4 @@ def object_mesh(
     mesh = faces_mesh(scene, ids, colors_for(ctx, v, color, text))
     if mesh.n_faces == 0:
         raise NotFound(f"object {key!r} has no faces in the mesh (too small to mesh)")
-    return mesh_response(
-        encode_mesh(mesh, format), format, f"{v.space}-{v.name}-{key}", mesh.n_vertices
-    )
+    return encoded_response(mesh, format, f"{v.space}-{v.name}-{key}")
