@@ -120,6 +120,8 @@ class RayBackend:
         max_inflight: tasks (shards and merges) in flight at once (default 2 per worker).
         init_options: extra keyword arguments for ``ray.init`` (``object_store_memory``,
             ``runtime_env``, ...).
+        start_timeout_s: how long workers may take to start and load the encoder (they
+            wait for free CPUs / GPUs in the cluster) before the run fails with the reason.
     """
 
     name = "ray"
@@ -134,6 +136,7 @@ class RayBackend:
         shard_frames: int = DEFAULT_SHARD_FRAMES,
         max_inflight: int | None = None,
         init_options: dict | None = None,
+        start_timeout_s: float = 300.0,
     ) -> None:
         if workers is not None and workers < 1:
             raise ConfigError(f"workers must be >= 1, got {workers}")
@@ -152,6 +155,7 @@ class RayBackend:
         self.gpus_per_worker = gpus_per_worker
         self.shard_frames = shard_frames
         self.max_inflight = max_inflight
+        self.start_timeout_s = start_timeout_s
         self._started_cluster = False
         self._pool: _Pool | None = None
         if not self.ray.is_initialized():
@@ -191,7 +195,7 @@ class RayBackend:
         key = (options.encoder, device, options.cache_dir, vocabulary.names, vocabulary.stuff)
         if self._pool is not None and self._pool.key == key:
             return self._pool
-        self._release_pool()
+        self.release_workers()
         n, per_gpu = self._plan_workers(device)
         actor_cls = self.ray.remote(FuseWorker)
         threads = max(1, int(self.cpus_per_worker))
@@ -214,7 +218,19 @@ class RayBackend:
             for _ in range(n)
         ]
         try:
-            infos = self.ray.get([a.describe.remote() for a in actors])
+            infos = self.ray.get(
+                [a.describe.remote() for a in actors], timeout=self.start_timeout_s
+            )
+        except self.ray.exceptions.GetTimeoutError:
+            for a in actors:
+                self.ray.kill(a)
+            free = self.ray.available_resources()
+            raise InsituError(
+                f"{n} Ray workers ({self.cpus_per_worker:g} CPU, {per_gpu:g} GPU each) did not "
+                f"start within {self.start_timeout_s:g} s; the cluster has "
+                f"{free.get('CPU', 0):g} CPUs and {free.get('GPU', 0):g} GPUs free "
+                "(ask for fewer --workers, or wait for other jobs)"
+            ) from None
         except self.ray.exceptions.RayError as exc:
             for a in actors:
                 self.ray.kill(a)
@@ -230,7 +246,8 @@ class RayBackend:
         self._pool = _Pool(key, actors, info, [0] * n)
         return self._pool
 
-    def _release_pool(self) -> None:
+    def release_workers(self) -> None:
+        """Stop the encoder actors (the next capture starts new ones)."""
         if self._pool is not None:
             for a in self._pool.actors:
                 self.ray.kill(a)
@@ -238,7 +255,7 @@ class RayBackend:
 
     def close(self) -> None:
         """Stop the workers, and the local cluster if this backend started it."""
-        self._release_pool()
+        self.release_workers()
         if self._started_cluster and self.ray.is_initialized():
             self.ray.shutdown()
             self._started_cluster = False

@@ -1,0 +1,129 @@
+"""The Ray backend on a small local cluster (2 workers): exact reduction, failures, batches."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+import ray
+from execution_helpers import N_FRAMES, assert_same_volume, broken_copy
+
+from insitu.batch import BatchJob, run_batch, summary_table
+from insitu.cli import main
+from insitu.errors import ConfigError, InsituError
+from insitu.execution import LocalBackend, ShardError
+from insitu.execution.ray_backend import RayBackend
+from insitu.spaces import load_vocabulary, process_capture
+from insitu.store import Store
+
+# One xdist worker owns the cluster; 2 CPUs, a small object store.
+pytestmark = pytest.mark.xdist_group("ray")
+
+
+@pytest.fixture(scope="module")
+def backend():
+    b = RayBackend(
+        workers=2,
+        shard_frames=6,
+        init_options={"num_cpus": 2, "object_store_memory": 300 * 2**20},
+    )
+    yield b
+    b.close()
+    assert not ray.is_initialized()  # the backend stops the local cluster it started
+
+
+@pytest.fixture(scope="module")
+def fused_locally(capture, options):
+    return LocalBackend().fuse(
+        capture, options, load_vocabulary(options.vocabulary_file), progress=False
+    )
+
+
+def test_reduced_volume_equals_the_local_backend(backend, capture, options, fused_locally):
+    vocab = load_vocabulary(options.vocabulary_file)
+    fused = backend.fuse(capture, options, vocab, progress=False)
+    assert_same_volume(fused.volume, fused_locally.volume)
+    t = fused.timings.to_dict()
+    assert t["frames"] == N_FRAMES
+    assert (t["backend"], t["workers"], t["shards"]) == ("ray", 2, 4)
+    assert t["bytes_per_frame"] > 0
+    assert (fused.encoder_name, fused.feature_dim) == (
+        fused_locally.encoder_name,
+        fused_locally.feature_dim,
+    )
+
+
+def test_failing_shard_names_the_frame_and_the_cause(backend, capture, options, tmp_path):
+    broken = broken_copy(capture, tmp_path / "broken", frame=13)
+    store = Store(tmp_path / "data")
+    with pytest.raises(ShardError, match=r"shard 2, frame 13 .*frame-000013\.depth\.png"):
+        process_capture(store, "home", broken, options, backend=backend, progress=False)
+    assert store.list_spaces() == []  # nothing stored
+
+
+def test_batch_reports_the_failure_and_goes_on(backend, capture, options, tmp_path):
+    broken = broken_copy(capture, tmp_path / "broken", frame=2)
+    store = Store(tmp_path / "data")
+    jobs = [
+        BatchJob("hall", broken, options),
+        BatchJob("kitchen", capture, replace(options, capture=replace(options.capture, stride=2))),
+    ]
+    failed, ok = run_batch(store, jobs, backend, progress=False)
+    assert not failed.ok and "frame 2" in failed.error and failed.version is None
+    assert ok.ok and ok.version == "v000" and ok.frames == N_FRAMES // 2
+    assert [s.name for s in store.list_spaces()] == ["kitchen"]
+    table = summary_table([failed, ok])
+    assert "FAILED" in table and "1 of 2 captures processed, 1 failed" in table
+
+
+def test_a_built_encoder_is_refused(backend, capture, options):
+    with pytest.raises(ConfigError, match="loads the encoder in each worker"):
+        backend.fuse(capture, options, load_vocabulary(options.vocabulary_file), encoder=object())
+
+
+def test_workers_that_cannot_start_fail_with_the_reason(backend, capture, options):
+    # The fixture's 2 workers hold both CPUs: 2 more cannot be placed.
+    crowded = RayBackend(workers=2, start_timeout_s=3)
+    with pytest.raises(InsituError, match=r"did not start within 3 s.*CPUs .*free"):
+        crowded.fuse(capture, options, load_vocabulary(options.vocabulary_file), progress=False)
+    crowded.close()
+    assert ray.is_initialized()  # it did not start the cluster, so it does not stop it
+
+
+def test_cli_process_on_ray(backend, capture, vocabulary_file, tmp_path, capsys):
+    # The cluster the fixture started is reused (not shut down) by the command; its workers
+    # make room for the command's.
+    backend.release_workers()
+    rc = main(
+        [
+            "process",
+            str(capture),
+            "--space",
+            "room",
+            "--data",
+            str(tmp_path / "data"),
+            "--encoder",
+            "bridge:lite0",
+            "--vocabulary",
+            str(vocabulary_file),
+            "--voxel",
+            "0.05",
+            "--device",
+            "cpu",
+            "--max-frames",
+            "8",
+            "--backend",
+            "ray",
+            "--workers",
+            "2",
+            "--shard-frames",
+            "4",
+            "--no-progress",
+        ]
+    )
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "room/v000: 8 frames" in out and "on 2 Ray workers (2 shards" in out
+    assert ray.is_initialized()
+    timings = Store(tmp_path / "data").get_version("room", "latest").manifest["timings"]
+    assert (timings["backend"], timings["workers"], timings["shards"]) == ("ray", 2, 2)
