@@ -8,7 +8,7 @@ layers' outputs concatenated, lifted to an embedding, max- and mean-pooled over 
 and an MLP head with dropout.
 
 Three changes make it fast on a CPU; the first is a different (smaller) network, the other
-two compute exactly the same function (``benchmarks/insitu.py`` measures each):
+two compute exactly the same function (``benchmarks/insitu_learning.py`` measures each):
 
 - the node attributes are projected down (``proj_dim``) before the first EdgeConv, so a
   512-d CLIP feature costs one (N, 512) x (512, 64) product per graph, not one per edge;
@@ -49,7 +49,7 @@ class ModelConfig:
     edge_dims: tuple[int, ...] = (64, 64)
     """Output width of each EdgeConv layer. DGCNN's classifier has (64, 64, 128, 256); on
     30-node graphs (k = 20: nearly complete) two layers re-identify as well and train about
-    4x faster on a CPU (``benchmarks/insitu.py`` compares them)."""
+    4x faster on a CPU (``benchmarks/insitu_learning.py`` compares them)."""
     emb_dim: int = 256
     """Embedding width before pooling (the paper: 1024; 256 re-identifies as well here)."""
     head_dims: tuple[int, ...] = (256, 128)

@@ -21,7 +21,7 @@ Sections (all on this machine's CPU unless ``--device cuda``):
 6. The same with the bridge encoder (``bridge:lite0``) when it loads; skipped with a note
    otherwise.
 
-Usage: ``python benchmarks/insitu.py [--seeds 21 7] [--threads N] [--quick] [--skip-bridge]``
+Usage: ``python benchmarks/insitu_learning.py [--seeds 21 7] [--threads N] [--quick] [--skip-bridge]``
 """
 
 from __future__ import annotations
@@ -29,18 +29,12 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-# This file is called insitu.py: run as a script, its folder comes first on sys.path and
-# ``import insitu`` would import the script itself instead of the package.
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or os.getcwd()).resolve() != _HERE]
-
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
 VOXEL = 0.03
 STATES = ("unchanged", "moved", "missing", "new")
