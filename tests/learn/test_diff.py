@@ -114,7 +114,7 @@ def test_unknown_object_on_old_surfaces_is_not_new(days, trained):
         (o for o in scene.objects if not o.stuff and o.key not in days["pers"].tracked),
         key=lambda o: o.n_voxels,
     )
-    assert target.n_voxels >= 15
+    assert target.n_voxels >= 3
     feats = np.array(scene.voxel_features, dtype=np.float32)
     rng = np.random.default_rng(0)
     v = rng.standard_normal(feats.shape[1])
@@ -123,9 +123,12 @@ def test_unknown_object_on_old_surfaces_is_not_new(days, trained):
     changed = dataclasses.replace(scene, voxel_features=feats.astype(np.float16))
     (ident,) = identify(trained.model, changed, keys=[target.key])
     assert not ident.known
-    d = diff_versions(scene, changed, trained.model, days["pers"])
+    # The untaught objects left after teaching are small fragments: count them as candidates,
+    # so that only the old-surface rule tells the two configurations apart.
+    strict = DiffConfig(min_new_voxels=target.n_voxels)
+    d = diff_versions(scene, changed, trained.model, days["pers"], config=strict)
     assert target.key not in [n.key for n in d.new]
     assert {o.state for o in d.objects} == {"unchanged"}
-    loose = DiffConfig(max_old_surface_fraction=1.0)
+    loose = DiffConfig(min_new_voxels=target.n_voxels, max_old_surface_fraction=1.0)
     d2 = diff_versions(scene, changed, trained.model, days["pers"], config=loose)
     assert target.key in [n.key for n in d2.new]

@@ -197,7 +197,9 @@ def test_object_filters(shared_client):
 
 def test_actions_merge_rename_remember_undo(client):
     base = f"{API}/spaces/home/versions/v000/objects"
-    tables = [o["key"] for o in client.get(f"{base}?class_name=dining table").json()["data"]]
+    # Two things, largest first (any classes: a user merges what belongs together).
+    things = [o for o in client.get(base).json()["data"] if not o["stuff"]]
+    tables = [o["key"] for o in sorted(things, key=lambda o: -o["n_voxels"])]
     assert len(tables) >= 2
     single = client.get(f"{base}/{tables[0]}").json()
     merged = client.post(f"{base}/merge", json={"keys": tables[:2], "name": "big table"}).json()
