@@ -127,3 +127,23 @@ def test_cli_process_on_ray(backend, capture, vocabulary_file, tmp_path, capsys)
     assert ray.is_initialized()
     timings = Store(tmp_path / "data").get_version("room", "latest").manifest["timings"]
     assert (timings["backend"], timings["workers"], timings["shards"]) == ("ray", 2, 2)
+
+
+@pytest.mark.parametrize(
+    ("resources", "device", "expected"),
+    [
+        ({"CPU": 16.0, "GPU": 4.0}, None, (4, 1.0)),  # one worker per GPU
+        ({"CPU": 16.0, "GPU": 4.0}, "cpu", (16, 0.0)),  # GPUs left alone when asked for cpu
+        ({"CPU": 16.0}, None, (16, 0.0)),  # one worker per CPU
+    ],
+)
+def test_workers_follow_the_cluster_resources(backend, monkeypatch, resources, device, expected):
+    monkeypatch.setattr(backend, "workers", None)
+    monkeypatch.setattr(backend, "cluster", lambda: resources)
+    assert backend._plan_workers(device) == expected
+
+
+def test_cuda_on_a_cluster_without_gpus_is_refused(backend, monkeypatch):
+    monkeypatch.setattr(backend, "cluster", lambda: {"CPU": 8.0})
+    with pytest.raises(ConfigError, match="has no GPUs"):
+        backend._plan_workers("cuda")
