@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import threading
+import time
 from dataclasses import replace
 
 import pytest
@@ -51,6 +55,32 @@ def test_reduced_volume_equals_the_local_backend(backend, capture, options, fuse
         fused_locally.encoder_name,
         fused_locally.feature_dim,
     )
+
+
+def test_a_killed_worker_is_restarted_and_the_volume_is_still_exact(
+    backend, capture, options, fused_locally
+):
+    vocab = load_vocabulary(options.vocabulary_file)
+    backend.fuse(capture, options, vocab, progress=False)  # workers up and warm
+    victim = backend._pool.actors[0]
+    pid = ray.get(victim.describe.remote())["pid"]
+    finished = threading.Event()
+    killed_mid_run = []
+
+    def kill_soon():
+        time.sleep(1.0)
+        killed_mid_run.append(not finished.is_set())
+        os.kill(pid, signal.SIGKILL)
+
+    killer = threading.Thread(target=kill_soon)
+    killer.start()
+    fused = backend.fuse(capture, options, vocab, progress=False)
+    finished.set()
+    killer.join()
+    assert killed_mid_run == [True]
+    assert ray.get(victim.describe.remote())["pid"] != pid  # restarted
+    # Retried shards are counted once: the same volume as without the failure.
+    assert_same_volume(fused.volume, fused_locally.volume)
 
 
 def test_failing_shard_names_the_frame_and_the_cause(backend, capture, options, tmp_path):
