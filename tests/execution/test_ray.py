@@ -16,7 +16,7 @@ from insitu.batch import BatchJob, run_batch, summary_table
 from insitu.cli import main
 from insitu.errors import ConfigError, InsituError
 from insitu.execution import LocalBackend, ShardError
-from insitu.execution.ray_backend import RayBackend
+from insitu.execution.ray_backend import RayBackend, check_reachable
 from insitu.spaces import load_vocabulary, process_capture
 from insitu.store import Store
 
@@ -177,3 +177,15 @@ def test_cuda_on_a_cluster_without_gpus_is_refused(backend, monkeypatch):
     monkeypatch.setattr(backend, "cluster", lambda: {"CPU": 8.0})
     with pytest.raises(ConfigError, match="has no GPUs"):
         backend._plan_workers("cuda")
+
+
+def test_an_encoder_that_does_not_load_in_the_workers_is_reported_whole(backend, capture, options):
+    missing = replace(options, encoder="openclip:ViT-B-16/laion2b_s34b_b88k")
+    with pytest.raises(InsituError, match=r"could not load encoder .*insitu never downloads"):
+        backend.fuse(capture, missing, load_vocabulary(options.vocabulary_file), progress=False)
+
+
+def test_an_unreachable_cluster_fails_fast():
+    # Nothing listens on port 9 of this machine; the check does not wait for Ray's retries.
+    with pytest.raises(ConnectionError, match=r"nothing answers at 127\.0\.0\.1:9"):
+        check_reachable("ray://127.0.0.1:9", timeout_s=2)

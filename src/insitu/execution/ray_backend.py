@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -48,6 +49,19 @@ def import_ray():
     return ray
 
 
+def check_reachable(address: str, timeout_s: float = 10.0) -> None:
+    """Fail fast on a ``host:port`` or ``ray://host:port`` nobody listens on (``ray.init``
+    would keep retrying for minutes). ``auto`` and other forms are left to Ray."""
+    hostport = address.removeprefix("ray://")
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise ConnectionError(f"nothing answers at {hostport} ({exc.strerror or exc})") from None
+
+
 class FuseWorker:
     """The body of one Ray actor: one encoder, loaded once, fusing shards and merging partials.
 
@@ -76,11 +90,21 @@ class FuseWorker:
             pass
         if device is None:
             device = "cuda" if torch.cuda.is_available() else "cpu"
-        encoder = load_encoder(encoder_spec, device=device, cache_dir=cache_dir)
-        self.fuser = ShardFuser(encoder, vocabulary, device=device)
         self.device = device
+        self.fuser: ShardFuser | None = None
+        self.error: str | None = None
+        try:
+            encoder = load_encoder(encoder_spec, device=device, cache_dir=cache_dir)
+            self.fuser = ShardFuser(encoder, vocabulary, device=device)
+        except Exception as exc:  # reported whole by describe(), not as a dead actor
+            self.error = (
+                f"{type(exc).__name__}: {exc}" if not isinstance(exc, InsituError) else str(exc)
+            )
 
     def describe(self) -> dict:
+        """What this worker runs, or why it cannot (``error``: the encoder did not load)."""
+        if self.fuser is None:
+            return {"error": self.error, "pid": os.getpid()}
         enc = self.fuser.encoder
         return {"encoder": enc.name, "dim": enc.dim, "device": str(self.device), "pid": os.getpid()}
 
@@ -165,6 +189,7 @@ class RayBackend:
                     self.ray.init(**kwargs)
                     self._started_cluster = True
                 else:
+                    check_reachable(address)
                     self.ray.init(address=address, **kwargs)
             except ConnectionError as exc:
                 raise InsituError(f"cannot reach the Ray cluster at {address}: {exc}") from None
@@ -237,6 +262,11 @@ class RayBackend:
             raise InsituError(
                 f"Ray workers could not load encoder {options.encoder!r}: {_cause(exc)}"
             ) from None
+        failed = next((i["error"] for i in infos if i.get("error")), None)
+        if failed is not None:
+            for a in actors:
+                self.ray.kill(a)
+            raise InsituError(f"Ray workers could not load encoder {options.encoder!r}: {failed}")
         info = infos[0] | {
             "workers": n,
             "gpus_per_worker": per_gpu,
