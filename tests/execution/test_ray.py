@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import io
 import os
 import signal
 import threading
 import time
+import zipfile
 from dataclasses import replace
 
 import pytest
@@ -189,3 +191,49 @@ def test_an_unreachable_cluster_fails_fast():
     # Nothing listens on port 9 of this machine; the check does not wait for Ray's retries.
     with pytest.raises(ConnectionError, match=r"nothing answers at 127\.0\.0\.1:9"):
         check_reachable("ray://127.0.0.1:9", timeout_s=2)
+
+
+def test_server_processes_uploads_on_ray(backend, capture, vocabulary_file, tmp_path):
+    from fastapi.testclient import TestClient
+
+    from insitu.server import create_app
+    from insitu.server.settings import ServerSettings
+
+    backend.release_workers()  # the cluster's 2 CPUs go to the server's workers
+    token = "ray-test-token-0123456789"
+    settings = ServerSettings(
+        data=tmp_path / "data",
+        token=token,
+        encoder="bridge:lite0",
+        device="cpu",
+        voxel_size_m=0.05,
+        vocabulary_file=str(vocabulary_file),
+        backend="ray",
+        ray_workers=2,
+    )
+    archive = io.BytesIO()
+    with zipfile.ZipFile(archive, "w") as zf:
+        for f in sorted(capture.iterdir()):
+            zf.write(f, f"scan/{f.name}")
+    with TestClient(create_app(settings)) as client:
+        client.headers["Authorization"] = f"Bearer {token}"
+        assert client.post("/api/v1/spaces", json={"name": "home"}).status_code == 201
+        r = client.post(
+            "/api/v1/spaces/home/versions?max_frames=8",
+            content=archive.getvalue(),
+            headers={"Content-Type": "application/zip"},
+        )
+        assert r.status_code == 202, r.text
+        deadline = time.monotonic() + 240
+        while not (job := client.get(f"/api/v1/jobs/{r.json()['id']}").json())["finished"]:
+            assert time.monotonic() < deadline, job
+            time.sleep(0.2)
+        assert job["state"] == "done", job
+        v = client.get(f"/api/v1/spaces/home/versions/{job['result']['version']}").json()
+    timings = v["manifest"]["timings"]
+    assert (timings["backend"], timings["workers"], v["manifest"]["capture"]["frames_used"]) == (
+        "ray",
+        2,
+        8,
+    )
+    assert ray.is_initialized()  # the server used the running cluster and left it running

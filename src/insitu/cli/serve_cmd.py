@@ -32,6 +32,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--voxel", type=float, help="default voxel size in metres (default 0.04)")
     p.add_argument("--vocabulary", help="class list file (default: the 133 COCO-panoptic classes)")
     p.add_argument("--workers", type=int, help="background jobs at a time (default 1)")
+    p.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        help="where processing jobs fuse: local (default) or ray (a Ray cluster)",
+    )
+    p.add_argument("--address", help="with --backend ray: the cluster (default: a local one)")
+    p.add_argument("--ray-workers", type=int, help="with --backend ray: encoder workers")
     p.add_argument("--max-upload-mb", type=int, help="largest capture archive (default 4096)")
     p.add_argument(
         "--demo",
@@ -58,6 +65,9 @@ def settings_from_args(args: argparse.Namespace):
         "voxel_size_m": args.voxel,
         "vocabulary_file": args.vocabulary,
         "workers": args.workers,
+        "backend": args.backend,
+        "ray_address": args.address,
+        "ray_workers": args.ray_workers,
         "max_upload_bytes": None if args.max_upload_mb is None else args.max_upload_mb * MiB,
         "demo": args.demo,
     }

@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -182,6 +183,7 @@ class RayBackend:
         self.start_timeout_s = start_timeout_s
         self._started_cluster = False
         self._pool: _Pool | None = None
+        self._lock = threading.Lock()
         if not self.ray.is_initialized():
             kwargs = {"include_dashboard": False, "log_to_driver": False} | (init_options or {})
             try:
@@ -307,7 +309,15 @@ class RayBackend:
         progress: bool = True,
         on_progress: ProgressFn | None = None,
     ) -> FusedCapture:
-        """Fuse ``capture`` on the cluster; raises :class:`ShardError` naming the failed frame."""
+        """Fuse ``capture`` on the cluster; raises :class:`ShardError` naming the failed frame.
+
+        One capture at a time (callers on several threads, such as the server's jobs, queue
+        here): each capture already spreads over every worker.
+        """
+        with self._lock:
+            return self._fuse(capture, options, vocabulary, encoder, progress, on_progress)
+
+    def _fuse(self, capture, options, vocabulary, encoder, progress, on_progress) -> FusedCapture:
         ray = self.ray
         if encoder is not None:
             raise ConfigError(

@@ -87,6 +87,14 @@ def create_app(
             jobs = JobRunner(store, workers=settings.workers)
             scenes = SceneCache(store, factory, size=settings.scene_cache)
             ctx = ServerContext(settings, store, token, jobs, scenes, factory)
+            if settings.backend == "ray":
+                from insitu.execution import make_backend
+
+                ctx.fuse_backend = make_backend(
+                    "ray",
+                    address=settings.ray_address,
+                    **({"workers": settings.ray_workers} if settings.ray_workers else {}),
+                )
             app.state.ctx = ctx
             _clean_uploads(ctx)
             if settings.demo:
@@ -98,6 +106,8 @@ def create_app(
             finally:
                 jobs.shutdown()
                 scenes.evict_all()
+                if ctx.fuse_backend is not None:
+                    ctx.fuse_backend.close()
         finally:
             store.close()
 

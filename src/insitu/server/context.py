@@ -8,7 +8,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, Request
 
@@ -47,6 +47,8 @@ class ServerContext:
     scenes: SceneCache
     encoder_for: EncoderFactory
     locks: SpaceLocks = field(default_factory=SpaceLocks)
+    fuse_backend: Any = None
+    """The Ray backend processing jobs fuse on (``settings.backend == "ray"``); None: local."""
 
     @property
     def uploads(self) -> Path:

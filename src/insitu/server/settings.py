@@ -6,7 +6,7 @@ from __future__ import annotations
 import ipaddress
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -63,6 +63,14 @@ class ServerSettings(BaseSettings):
     """Class list file for processing (default: the 133 COCO-panoptic classes)."""
     cache_dir: str | None = None
     """Feature-map cache for processing (re-processing then skips encoding)."""
+    backend: Literal["local", "ray"] = "local"
+    """Where processing jobs fuse: ``local`` (the server's process) or ``ray`` (frames sharded
+    over a Ray cluster; its workers load ``encoder`` themselves)."""
+    ray_address: str | None = None
+    """With ``backend=ray``: the cluster to use (default: a local one, started with the
+    server and stopped with it)."""
+    ray_workers: int | None = Field(None, ge=1)
+    """With ``backend=ray``: encoder workers (default: one per GPU, else one per CPU)."""
     scene_cache: int = Field(4, ge=1, le=256)
     """Versions kept open for meshes and search (memory-mapped, plus fp32 search features)."""
     demo: bool = False

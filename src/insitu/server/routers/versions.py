@@ -78,8 +78,11 @@ def submit_processing(
     ``space``; ``upload`` (the folder holding it) is removed when the job ends."""
 
     def work(report: Reporter) -> dict[str, Any]:
-        report(0.0, "load encoder")
-        encoder = ctx.encoder_for(options.encoder)
+        # On Ray the workers load the encoder (once each, kept between jobs).
+        encoder = None
+        if ctx.fuse_backend is None:
+            report(0.0, "load encoder")
+            encoder = ctx.encoder_for(options.encoder)
         report(0.0, "fuse")
 
         def on_progress(fraction: float, stage: str) -> None:
@@ -91,6 +94,7 @@ def submit_processing(
             capture,
             options,
             encoder=encoder,
+            backend=ctx.fuse_backend,
             progress=False,
             on_progress=on_progress,
         )
