@@ -27,7 +27,9 @@ class TestVocabulary:
         with pytest.raises(NotFound):
             v.index("sofa")
 
-    @pytest.mark.parametrize("text", ["", "# only a comment\n", "chair\nchair\n", "a [b]\n"])
+    @pytest.mark.parametrize(
+        "text", ["", "# only a comment\n", "chair\nchair\n", "a [b]\n", "cup/mug\n"]
+    )
     def test_parse_rejects(self, text):
         with pytest.raises(ConfigError):
             Vocabulary.parse(text)

@@ -93,7 +93,8 @@ def test_cors_is_off_by_default_and_configurable(synth, tmp_path):
         assert r.headers["access-control-allow-origin"] == "http://viewer.test"
         r = c.get(f"{API}/spaces", headers={"Origin": "http://viewer.test"})
         assert r.headers["access-control-allow-origin"] == "http://viewer.test"
-        assert "x-vertex-count" in r.headers["access-control-expose-headers"].lower()
+        exposed = r.headers["access-control-expose-headers"].lower()
+        assert "x-vertex-count" in exposed and "x-missing-keys" in exposed
         r = c.get(f"{API}/spaces", headers={"Origin": "http://evil.test"})
         assert "access-control-allow-origin" not in r.headers
 

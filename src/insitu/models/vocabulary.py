@@ -46,6 +46,9 @@ class Vocabulary:
                 raise ConfigError(f"vocabulary: invalid class name {n!r}")
             if n in seen:
                 raise ConfigError(f"vocabulary: duplicate class name {n!r}")
+            if "/" in n:
+                # Object keys are "<class>:<n>" and appear as one URL path segment.
+                raise ConfigError(f"vocabulary: class name {n!r} contains '/' (use another word)")
             seen.add(n)
 
     def __len__(self) -> int:

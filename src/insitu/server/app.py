@@ -38,7 +38,7 @@ set with INSITU_TOKEN.
 Errors: a JSON body {"error": kind, "detail": what was wrong}, with 401 (token), 404 (no
 such space / version / object / job), 409 (clashes with the current state), 413 (too
 large), 415 (not an archive), 422 (invalid input: names, options, archives, captures),
-501 (not available in this build), 503 (a model's weights are missing).
+503 (a model's weights are missing, or the server is shutting down).
 
 Binary responses: meshes are GLB (model/gltf-binary, default) or binary PLY; the search
 relevance is a little-endian float16 array of one value per mesh vertex
@@ -130,7 +130,7 @@ def create_app(
             allow_origins=settings.cors_origins,
             allow_methods=["GET", "POST", "DELETE"],
             allow_headers=["Authorization", "Content-Type"],
-            expose_headers=["Location", "X-Vertex-Count", "Content-Disposition"],
+            expose_headers=["Location", "X-Vertex-Count", "X-Missing-Keys", "Content-Disposition"],
         )
     for router in PUBLIC:
         app.include_router(router, prefix=API_PREFIX)

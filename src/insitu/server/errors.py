@@ -33,10 +33,6 @@ class BadArchive(CaptureError):
     """An uploaded archive is corrupt, of an unknown kind, or unsafe to extract."""
 
 
-class NotImplementedYet(InsituError):
-    """A route whose library part does not exist yet."""
-
-
 class Unavailable(InsituError):
     """The server cannot do this now (e.g. it is shutting down, or a model is missing)."""
 
@@ -46,7 +42,6 @@ STATUS: tuple[tuple[type[BaseException], int], ...] = (
     (Unauthorized, 401),
     (TooLarge, 413),
     (UnsupportedMedia, 415),
-    (NotImplementedYet, 501),
     (WeightsNotFound, 503),
     (Unavailable, 503),
     (NotFound, 404),

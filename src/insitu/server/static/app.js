@@ -25,7 +25,7 @@ function say(text, kind = 'ok', ms = 6000) {
 
 function explain(e) {
   if (e instanceof ApiError) {
-    const what = { 401: 'The token was rejected', 404: 'Not found', 409: 'Not possible now', 413: 'Too large', 422: 'Invalid input', 501: 'Not available in this server yet', 503: 'A model is missing' }[e.status];
+    const what = { 401: 'The token was rejected', 404: 'Not found', 409: 'Not possible now', 413: 'Too large', 422: 'Invalid input', 503: 'A model is missing' }[e.status];
     return `${what ?? e.kind}: ${e.message}`;
   }
   return `Something went wrong: ${e.message ?? e}`;
