@@ -14,7 +14,8 @@ from insitu.models.segment import load_segmenter, register_segmenter
 class TestVocabulary:
     def test_coco_panoptic(self):
         v = coco_panoptic()
-        assert len(v) == 133 and len(v.things) == 80 and len(v.stuff_names) == 53
+        assert len(v) == 133 and len(v.things) == 90 and len(v.stuff_names) == 43
+        assert {"table", "cabinet", "shelf", "counter", "door"} <= set(v.things)
         assert v.names[0] == "person" and "dining table" in v.things
         assert {"wall", "floor", "ceiling"} <= set(v.stuff_names)
         assert not any("merged" in n or "-" in n for n in v.stuff_names)

@@ -119,6 +119,8 @@ class Vocabulary:
 
 @cache
 def coco_panoptic() -> Vocabulary:
-    """The 133 COCO-panoptic classes: 80 things, then 53 stuff."""
+    """The 133 COCO-panoptic classes in the dataset's order (its 80 things, then its 53 stuff
+    classes), with the ten stuff classes that are furniture (table, cabinet, shelf, ...)
+    counted as things: 90 things, 43 stuff."""
     text = resources.files("insitu.models").joinpath("coco_panoptic.txt").read_text("utf-8")
     return Vocabulary.parse(text, "coco_panoptic.txt")
