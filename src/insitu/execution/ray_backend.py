@@ -383,6 +383,7 @@ class RayBackend:
             raise
         finally:
             bar.close()
+            pool.load = [0] * len(pool.actors)  # cancelled leftovers are not waited for
 
         # Every shard returns a partial (an empty one when all its frames were skipped), and
         # a reader always selects at least one frame: exactly one partial is left.
