@@ -237,3 +237,32 @@ def test_server_processes_uploads_on_ray(backend, capture, vocabulary_file, tmp_
         8,
     )
     assert ray.is_initialized()  # the server used the running cluster and left it running
+
+
+def test_cli_batch_on_ray(backend, capture, vocabulary_file, tmp_path, capsys):
+    backend.release_workers()
+    broken_copy(capture, tmp_path / "broken", frame=5)
+    batch = tmp_path / "batch.yaml"
+    batch.write_text(
+        f"""
+backend: ray
+workers: 2
+shard_frames: 4
+defaults: {{encoder: "bridge:lite0", voxel: 0.05, device: cpu, max_frames: 8,
+           vocabulary: "{vocabulary_file}"}}
+captures:
+  - {{capture: "{capture}", space: kitchen}}
+  - {{capture: broken, space: hall}}
+  - {{capture: "{capture}", space: office, stride: 2}}
+"""
+    )
+    rc = main(["batch", str(batch), "--data", str(tmp_path / "data"), "--no-progress"])
+    out = capsys.readouterr().out
+    assert rc == 1, out
+    assert "3 captures on the ray backend" in out
+    assert "2 of 3 captures processed, 1 failed" in out
+    assert "FAILED: " in out and "shard 1, frame 5" in out
+    store = Store(tmp_path / "data")
+    assert sorted(s.name for s in store.list_spaces()) == ["kitchen", "office"]
+    office = store.get_version("office", "latest").manifest
+    assert office["timings"]["backend"] == "ray" and office["capture"]["frames_used"] == 8
