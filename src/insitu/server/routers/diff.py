@@ -10,7 +10,6 @@ from fastapi import APIRouter, Query, Response
 from insitu.server import learning
 from insitu.server.context import Ctx
 from insitu.server.routers.meshes import _MESH_RESPONSES, Format, mesh_response
-from insitu.server.scenes import encode_mesh
 from insitu.server.schemas import DiffPublic
 
 router = APIRouter(prefix="/spaces/{space}", tags=["diff"])
@@ -54,11 +53,6 @@ def missing_mesh(
     b = ctx.version(v.space, base) if base is not None else learning.previous_version(ctx, v)
     run = learning.compute_diff(ctx, v.space, b.name, v.name)
     mesh, keys = learning.missing_mesh(run)
-    response = mesh_response(
-        encode_mesh(mesh, format),
-        format,
-        f"{v.space}-{v.name}-missing-from-{b.name}",
-        mesh.n_vertices,
-    )
+    response = mesh_response(mesh, format, f"{v.space}-{v.name}-missing-from-{b.name}")
     response.headers["X-Missing-Keys"] = ",".join(keys)
     return response

@@ -35,20 +35,17 @@ _MESH_RESPONSES = {
 }
 
 
-def mesh_response(data: bytes, fmt: str, filename: str, n_vertices: int) -> Response:
+def mesh_response(
+    mesh: Mesh, fmt: str, filename: str, colors: np.ndarray | None = None
+) -> Response:
+    """``mesh`` encoded as ``fmt`` (with ``colors`` per vertex, if given), served inline as
+    ``filename.fmt`` with its vertex count in ``X-Vertex-Count``."""
     safe = re.sub(r"[^A-Za-z0-9._-]+", "_", filename)
     headers = {
         "Content-Disposition": f'inline; filename="{safe}.{fmt}"',
-        "X-Vertex-Count": str(n_vertices),
+        "X-Vertex-Count": str(mesh.n_vertices),
     }
-    return Response(data, media_type=MEDIA[fmt], headers=headers)
-
-
-def encoded_response(
-    mesh: Mesh, fmt: str, filename: str, colors: np.ndarray | None = None
-) -> Response:
-    """``mesh`` encoded as ``fmt`` (with ``colors`` per vertex, if given): :func:`mesh_response`."""
-    return mesh_response(encode_mesh(mesh, fmt, colors), fmt, filename, mesh.n_vertices)
+    return Response(encode_mesh(mesh, fmt, colors), media_type=MEDIA[fmt], headers=headers)
 
 
 def colors_for(ctx: ServerContext, v: Version, coloring: str, text: str | None) -> np.ndarray:
@@ -93,7 +90,7 @@ def version_mesh(
             headers=headers,
             content_disposition_type="inline",
         )
-    return encoded_response(scene.mesh, format, name, colors_for(ctx, v, color, text))
+    return mesh_response(scene.mesh, format, name, colors_for(ctx, v, color, text))
 
 
 @router.get(
@@ -119,4 +116,4 @@ def object_mesh(
     mesh = faces_mesh(scene, ids, colors_for(ctx, v, color, text))
     if mesh.n_faces == 0:
         raise NotFound(f"object {key!r} has no faces in the mesh (too small to mesh)")
-    return encoded_response(mesh, format, f"{v.space}-{v.name}-{key}")
+    return mesh_response(mesh, format, f"{v.space}-{v.name}-{key}")

@@ -12,7 +12,6 @@ from insitu.query import QueryResult
 from insitu.server.context import Ctx, ServerContext
 from insitu.server.labels import current_objects
 from insitu.server.routers.meshes import MEDIA, Format, mesh_response
-from insitu.server.scenes import encode_mesh
 from insitu.server.schemas import RankedObjectPublic, SearchPublic
 from insitu.store import Version
 
@@ -103,5 +102,4 @@ def heat_mesh(space: str, version: str, text: Text, ctx: Ctx, format: Format = "
     v, result = run_search(ctx, space, version, text)
     scene = ctx.scenes.scene(v)
     colors = result.heat_colors(np.asarray(scene.mesh.colors))
-    data = encode_mesh(scene.mesh, format, colors)
-    return mesh_response(data, format, f"{v.space}-{v.name}-heat", scene.mesh.n_vertices)
+    return mesh_response(scene.mesh, format, f"{v.space}-{v.name}-heat", colors)
