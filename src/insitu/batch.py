@@ -34,7 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from tqdm import tqdm
 
 from insitu.capture import CaptureOptions
-from insitu.errors import ConfigError, InsituError
+from insitu.errors import ConfigError, InsituError, describe
 from insitu.fusion import FusionConfig
 from insitu.spaces import DEFAULT_ENCODER, ProcessOptions, process_capture
 from insitu.store import Store
@@ -214,26 +214,16 @@ def run_batch(
             v = process_capture(
                 store, job.space, job.capture, job.options, backend=backend, progress=progress
             )
-        except InsituError as exc:
+        except Exception as exc:  # one capture's failure, expected or not, ends only it
+            if not isinstance(exc, InsituError):
+                log.debug("%s failed", job.space, exc_info=True)
+            error = describe(exc)
+            log.error("%s: %s", job.space, error)
             results.append(
                 BatchResult(
-                    job.space, str(job.capture), False, time.perf_counter() - t0, error=str(exc)
+                    job.space, str(job.capture), False, time.perf_counter() - t0, error=error
                 )
             )
-            log.error("%s: %s", job.space, exc)
-            continue
-        except Exception as exc:  # an unexpected failure of one capture must not end the batch
-            log.debug("%s failed", job.space, exc_info=True)
-            results.append(
-                BatchResult(
-                    job.space,
-                    str(job.capture),
-                    False,
-                    time.perf_counter() - t0,
-                    error=f"{type(exc).__name__}: {exc}",
-                )
-            )
-            log.error("%s: %s: %s", job.space, type(exc).__name__, exc)
             continue
         m = v.manifest
         results.append(

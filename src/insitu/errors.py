@@ -9,6 +9,12 @@ class InsituError(Exception):
     """Base class of every error that insitu raises on purpose."""
 
 
+def describe(exc: BaseException) -> str:
+    """One line for a report: an :class:`InsituError`'s own message (it names the file and
+    the problem), any other exception's type and message."""
+    return str(exc) if isinstance(exc, InsituError) else f"{type(exc).__name__}: {exc}"
+
+
 class CaptureError(InsituError):
     """A capture folder or one of its files is missing, unreadable or inconsistent.
 

@@ -7,7 +7,7 @@ from execution_helpers import N_FRAMES, assert_same_volume, broken_copy
 
 from insitu.capture import open_capture
 from insitu.errors import ConfigError, InsituError
-from insitu.execution import LocalBackend, ShardFuser, merge_partials, plan_shards
+from insitu.execution import LocalBackend, ShardFuser, plan_shards
 from insitu.fusion import ChannelSpec, FusionConfig, Volume
 from insitu.fusion.io import merge_volume_arrays, volume_from_arrays, volume_to_arrays
 from insitu.spaces import load_vocabulary
@@ -39,7 +39,7 @@ def test_reduced_shards_equal_the_local_volume(capture, options, oracle):
         assert report.frames == shard.n_frames and report.nbytes > 0
         partials.append(partial)
     # A tree: ((0 + 1) + 2), the order Ray's reduction may take.
-    total = merge_partials(merge_partials(partials[0], partials[1]), partials[2])
+    total = merge_volume_arrays(merge_volume_arrays(partials[0], partials[1]), partials[2])
     assert_same_volume(volume_from_arrays(*total), whole.volume)
 
 

@@ -8,7 +8,7 @@ the volume fused from all of them: that is what makes the Ray backend's reductio
 
 from insitu.execution.base import FuseBackend, FusedCapture, ShardError, make_backend
 from insitu.execution.local import LocalBackend
-from insitu.execution.shards import Shard, ShardFuser, merge_partials, plan_shards
+from insitu.execution.shards import Shard, ShardFuser, plan_shards
 
 __all__ = [
     "FuseBackend",
@@ -18,6 +18,5 @@ __all__ = [
     "ShardError",
     "ShardFuser",
     "make_backend",
-    "merge_partials",
     "plan_shards",
 ]

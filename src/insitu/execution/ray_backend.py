@@ -26,7 +26,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from insitu.capture import CaptureOptions, open_capture
-from insitu.errors import ConfigError, InsituError
+from insitu.errors import ConfigError, InsituError, describe
 from insitu.execution.base import FusedCapture, ShardError
 from insitu.execution.shards import Partial, Shard, ShardFuser, ShardReport, plan_shards
 from insitu.fusion import FusionConfig
@@ -98,9 +98,7 @@ class FuseWorker:
             encoder = load_encoder(encoder_spec, device=device, cache_dir=cache_dir)
             self.fuser = ShardFuser(encoder, vocabulary, device=device)
         except Exception as exc:  # reported whole by describe(), not as a dead actor
-            self.error = (
-                f"{type(exc).__name__}: {exc}" if not isinstance(exc, InsituError) else str(exc)
-            )
+            self.error = describe(exc)
 
     def describe(self) -> dict:
         """What this worker runs, or why it cannot (``error``: the encoder did not load)."""
@@ -269,11 +267,7 @@ class RayBackend:
             for a in actors:
                 self.ray.kill(a)
             raise InsituError(f"Ray workers could not load encoder {options.encoder!r}: {failed}")
-        info = infos[0] | {
-            "workers": n,
-            "gpus_per_worker": per_gpu,
-            "devices": sorted({i["device"] for i in infos}),
-        }
+        info = infos[0] | {"devices": sorted({i["device"] for i in infos})}
         log.info("ray: %d workers with %s on %s", n, info["encoder"], ", ".join(info["devices"]))
         self._pool = _Pool(key, actors, info, [0] * n)
         return self._pool

@@ -2,7 +2,8 @@
 
 A partial volume travels as ``(header, arrays)`` (:func:`insitu.fusion.io.volume_to_arrays`):
 plain numpy arrays of (weighted sum, weight) pairs and a JSON-able header, which Ray's object
-store holds without copies. Partials reduce by addition (:func:`merge_partials`).
+store holds without copies. Partials reduce by addition
+(:func:`~insitu.fusion.io.merge_volume_arrays`).
 
 Contiguous shards (rather than every N-th frame) keep each partial small: consecutive frames
 see the same part of the room, so a shard's partial covers one region, not the whole space.
@@ -10,7 +11,6 @@ see the same part of the room, so a shard's partial covers one region, not the w
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -63,7 +63,6 @@ class ShardReport:
     skipped: dict[str, list[int]] = field(default_factory=dict)
     encode_s: float = 0.0
     fuse_s: float = 0.0
-    seconds: float = 0.0
     nbytes: int = 0
     """Size of the partial volume produced (what moves between workers)."""
     error: str | None = None
@@ -72,11 +71,6 @@ class ShardReport:
 
 def partial_nbytes(partial: Partial) -> int:
     return sum(a.nbytes for a in partial[1].values())
-
-
-def merge_partials(a: Partial, b: Partial) -> Partial:
-    """The partial volume of both shards: sums and weights added voxel by voxel."""
-    return merge_volume_arrays(a, b)
 
 
 class ShardFuser:
@@ -116,7 +110,6 @@ class ShardFuser:
         frame and the cause, with no partial (so a driver can tell a bad frame from a lost
         worker, and report it without unwrapping remote tracebacks).
         """
-        t0 = time.perf_counter()
         report = ShardReport(shard)
         current = shard.start
         try:
@@ -148,16 +141,14 @@ class ShardFuser:
             except Exception:
                 pass
             report.error = f"{capture}: shard {shard.index}, {where}: {type(exc).__name__}: {exc}"
-            report.seconds = time.perf_counter() - t0
             return report, None
         report.frames = timings.frames
         report.skipped = reader.skipped.reasons
         report.encode_s, report.fuse_s = timings.encode_s, timings.fuse_s
         report.nbytes = partial_nbytes(partial)
-        report.seconds = time.perf_counter() - t0
         return report, partial
 
     def merge(self, a: Partial, b: Partial) -> tuple[ShardReport, Partial]:
-        t0 = time.perf_counter()
-        out = merge_partials(a, b)
-        return ShardReport(None, nbytes=partial_nbytes(out), seconds=time.perf_counter() - t0), out
+        """The partial of both (sums and weights added voxel by voxel), and its size."""
+        out = merge_volume_arrays(a, b)
+        return ShardReport(None, nbytes=partial_nbytes(out)), out

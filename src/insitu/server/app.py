@@ -91,9 +91,7 @@ def create_app(
                 from insitu.execution import make_backend
 
                 ctx.fuse_backend = make_backend(
-                    "ray",
-                    address=settings.ray_address,
-                    **({"workers": settings.ray_workers} if settings.ray_workers else {}),
+                    "ray", address=settings.ray_address, workers=settings.ray_workers
                 )
             app.state.ctx = ctx
             _clean_uploads(ctx)
