@@ -14,8 +14,9 @@ from tqdm import tqdm
 from insitu.capture.frame import Frame
 from insitu.fusion import COLOR, ChannelSpec, FusionConfig, Volume
 from insitu.models.base import Encoder
-from insitu.models.segment import Segmenter
+from insitu.models.segment import PROMPT_TEMPLATE, Segmenter
 from insitu.models.vocabulary import Vocabulary
+from insitu.scene.appearance import AppearanceConfig, add_object_features
 from insitu.scene.build import SceneConfig, build_scene
 from insitu.scene.scene import FEATURE, SEMANTIC, Scene
 
@@ -84,6 +85,35 @@ def fuse_semantic(
     return t
 
 
+class FrameSample:
+    """An evenly spread sample of at most ``size`` frames from a stream of unknown length:
+    every ``stride``-th frame is kept, and when the sample is full every other one is
+    dropped and the stride doubled (the views that object features are computed from)."""
+
+    def __init__(self, size: int) -> None:
+        self.size = max(1, size)
+        self.stride = 1
+        self.frames: list[Frame] = []
+        self._seen = 0
+
+    def add(self, frame: Frame) -> None:
+        if self._seen % self.stride == 0:
+            self.frames.append(frame)
+            if len(self.frames) > self.size:
+                self.frames = self.frames[::2]
+                self.stride *= 2
+        self._seen += 1
+
+
+def describe_objects(
+    scene: Scene, frames: list[Frame], encoder: Encoder, config: AppearanceConfig | None = None
+) -> int:
+    """Object features from object-centred views, and object names from them and the fused
+    evidence (:mod:`insitu.scene.appearance`); returns the number of objects viewed."""
+    text = encoder.encode_text([PROMPT_TEMPLATE.format(n) for n in scene.vocabulary.names])
+    return add_object_features(scene, frames, encoder, text_embeddings=text, config=config)
+
+
 def process_frames(
     frames: Iterable[Frame],
     encoder: Encoder,
@@ -96,10 +126,24 @@ def process_frames(
     progress: bool = True,
     on_progress: ProgressFn | None = None,
 ) -> tuple[Scene, Volume, Timings]:
-    """Everything from frames to a scene with objects."""
+    """Everything from frames to a scene with objects (and their object-centred features,
+    from an evenly spread sample of the frames)."""
     vol = semantic_volume(fusion or FusionConfig(), encoder, segmenter, device=device)
+    sample = FrameSample(AppearanceConfig().candidate_frames)
+
+    def kept(frames: Iterable[Frame]):
+        for f in frames:
+            sample.add(f)
+            yield f
+
     timings = fuse_semantic(
-        frames, vol, encoder, segmenter, total=total, progress=progress, on_progress=on_progress
+        kept(frames),
+        vol,
+        encoder,
+        segmenter,
+        total=total,
+        progress=progress,
+        on_progress=on_progress,
     )
     sc = scene_from_volume(
         vol,
@@ -109,6 +153,9 @@ def process_frames(
         timings=timings,
         on_progress=on_progress,
     )
+    t0 = time.perf_counter()
+    describe_objects(sc, sample.frames, encoder)
+    timings.scene_s += time.perf_counter() - t0
     return sc, vol, timings
 
 

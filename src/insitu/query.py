@@ -1,17 +1,24 @@
 """Natural-language search over a scene: per-vertex relevance and ranked objects.
 
-Method (the paper's, with its reference code's bugs fixed): the query is embedded with a prompt
-template and compared with every vertex's fused feature relative to negatives, the scene's own
-class names, by CLIP-Surgery "feature surgery". Surgery subtracts from each vertex/text
-similarity the part every text shares: with class weights ``w`` from the scene's global
-feature (the analogue of CLIP's class token; the reference took vertex 0 instead),
+Method (the paper's, with its reference code's bugs fixed, then calibrated): the query is
+embedded with the prompt template and compared with every vertex's fused feature relative to
+negatives, the scene vocabulary's class names, by CLIP-Surgery "feature surgery". Surgery
+subtracts from each vertex/text similarity the part every text shares: with class weights ``w``
+from the scene's global feature (the analogue of CLIP's class token; the reference took vertex
+0 instead),
 
     sim_q(v) = f_v . (w_q t_q - mean_k w_k t_k)
 
 which is one matrix-vector product per query (the reference built a V x T x D tensor, which
 is why it ran out of memory at 2 cm). The query's own text is never one of the negatives and
-nothing carries over from one query to the next. The heat map is ``sim_q`` min-max normalised
-over the vertices, drawn in the turbo colour map with alpha 0.5 * relevance (as the paper).
+nothing carries over from one query to the next.
+
+Each vertex's similarity is blended with its object's (the object's pooled feature), so a heat
+map follows objects rather than the noise of single cells, and the result is standardised over
+the scene's vertices: ``z = (sim - mean) / std``. A text that sits close to every feature (a
+"hub" of the embedding space) then no longer lights up the whole room; ``z`` says how unusual
+a vertex's evidence is in this scene. The heat map's relevance maps ``z`` = 0 (typical) to 0
+and ``z`` = ``QueryConfig.full_z`` to 1. Objects rank by their own calibrated score.
 """
 
 from __future__ import annotations
@@ -23,12 +30,13 @@ import torch
 
 from insitu.errors import ConfigError, InsituError
 from insitu.models.base import Encoder
+from insitu.models.segment import PROMPT_TEMPLATE
 from insitu.scene.scene import Scene
 
 
 @dataclass(frozen=True)
 class QueryConfig:
-    template: str = "a photo of {}"
+    template: str = PROMPT_TEMPLATE
     """Prompt template for the query and the negatives (the paper's single template)."""
     surgery: bool = True
     """Subtract the redundant similarity shared by all texts (CLIP Surgery)."""
@@ -37,9 +45,13 @@ class QueryConfig:
     include_stuff: bool = False
     """Rank background objects (walls, floor) too."""
     prior_vertices: int = 20
-    """An object's score is its mean vertex similarity shrunk towards the scene's mean as if
-    it had this many more vertices at that mean: a 7-vertex fragment needs far stronger
-    evidence than a 700-vertex chair to rank first."""
+    """An object's score is shrunk towards the scene's mean as if it had this many more
+    vertices at that mean: a 7-vertex fragment needs far stronger evidence than a 700-vertex
+    chair to rank first."""
+    object_blend: float = 0.5
+    """Share of a vertex's similarity taken from its object's pooled feature."""
+    full_z: float = 3.0
+    """Standardised similarity drawn at full relevance (1)."""
 
     def __post_init__(self) -> None:
         if "{}" not in self.template:
@@ -52,7 +64,8 @@ class RankedObject:
     label: str
     class_name: str
     score: float
-    """Mean raw surgery similarity over the object's vertices (shrunk by the size prior)."""
+    """Mean standardised similarity ``z`` over the object's vertices (shrunk towards the
+    scene's mean, 0, by the size prior)."""
     relevance: float
     """The same on the heat map's [0, 1] scale."""
 
@@ -65,6 +78,8 @@ class QueryResult:
     text: str
     relevance: np.ndarray
     """(V,) float32 in [0, 1] per mesh vertex."""
+    z: np.ndarray
+    """(V,) float32 similarity standardised over the scene's vertices (NaN: no feature)."""
     objects: list[RankedObject]
     negatives: list[str]
 
@@ -107,8 +122,15 @@ class SceneSearch:
         g = self.features[self.has_feature].mean(0)
         self.global_feature = g / g.norm().clamp(min=1e-12)
         self.vertex_object = np.asarray(scene.vertex_object)
+        self.object_features = _object_features(scene)  # (K + 1, D), row 0: no object
+        self.view_features = (
+            torch.from_numpy(np.asarray(scene.object_features, dtype=np.float32))
+            if scene.object_features is not None
+            and len(scene.object_features) == len(scene.objects) + 1
+            else None
+        )
         self._text_cache: dict[str, torch.Tensor] = {}
-        self.negatives = scene.class_names_present()
+        self.negatives = list(scene.vocabulary.names)
 
     def embed(self, texts: list[str]) -> torch.Tensor:
         """(N, D) prompt embeddings, cached per text."""
@@ -132,11 +154,24 @@ class SceneSearch:
             direction = Tw[0] - Tw.mean(0)
         else:
             direction = T[0]
-        sim = self.features @ direction  # (V,)
-        sim = torch.where(self.has_feature, sim, torch.full_like(sim, float("nan")))
-        relevance = _minmax(sim.numpy())
-        objects = self._rank(sim.numpy(), relevance)
-        return QueryResult(text, relevance, objects, negatives)
+        sim = (self.features @ direction).numpy()  # (V,)
+        obj_sim = (self.object_features @ direction).numpy()  # (K + 1,)
+        if self.view_features is not None:
+            # Objects seen in object-centred views: half their evidence from those views.
+            viewed = self.view_features.abs().sum(1) > 0
+            view_sim = (self.view_features @ direction).numpy()
+            obj_sim = np.where(viewed.numpy(), 0.5 * (obj_sim + view_sim), obj_sim)
+        has_obj = self.vertex_object > 0
+        a = self.config.object_blend
+        sim = np.where(has_obj, (1 - a) * sim + a * obj_sim[self.vertex_object], sim)
+        ok = self.has_feature.numpy()
+        sim = np.where(ok, sim, np.nan).astype(np.float32)
+        mu = float(np.nanmean(sim)) if ok.any() else 0.0
+        sd = float(np.nanstd(sim)) if ok.any() else 1.0
+        z = ((sim - mu) / max(sd, 1e-12)).astype(np.float32)
+        relevance = np.where(ok, np.clip(z / self.config.full_z, 0, 1), 0).astype(np.float32)
+        objects = self._rank(z, relevance)
+        return QueryResult(text, relevance, z, objects, negatives)
 
     def _rank(self, sim: np.ndarray, relevance: np.ndarray) -> list[RankedObject]:
         ok = np.isfinite(sim)
@@ -145,7 +180,7 @@ class SceneSearch:
         rsum = np.bincount(self.vertex_object[ok], weights=relevance[ok], minlength=n_obj)
         counts = np.bincount(self.vertex_object[ok], minlength=n_obj)
         m = self.config.prior_vertices
-        mu, mu_r = float(sim[ok].mean()), float(relevance[ok].mean())
+        mu, mu_r = 0.0, float(relevance[ok].mean()) if ok.any() else 0.0
         ranked = []
         for o in self.scene.objects:
             n = counts[o.object_id]
@@ -164,13 +199,15 @@ class SceneSearch:
         return ranked[: self.config.top_k]
 
 
-def _minmax(x: np.ndarray) -> np.ndarray:
-    ok = np.isfinite(x)
-    if not ok.any():
-        return np.zeros(len(x), dtype=np.float32)
-    lo, hi = float(x[ok].min()), float(x[ok].max())
-    out = (x - lo) / max(hi - lo, 1e-12)
-    return np.where(ok, out, 0).astype(np.float32)
+def _object_features(scene: Scene) -> torch.Tensor:
+    """(K + 1, D) float32 unit mean feature of each object's surface voxels (row 0 and
+    objects without features: zeros)."""
+    F = torch.from_numpy(np.asarray(scene.voxel_features, dtype=np.float32))
+    ids = torch.from_numpy(np.asarray(scene.voxel_object, dtype=np.int64))
+    out = torch.zeros((len(scene.objects) + 1, F.shape[1]), dtype=torch.float32)
+    out.index_add_(0, ids, F)
+    out[0] = 0
+    return torch.nn.functional.normalize(out, dim=1)
 
 
 def turbo(x: np.ndarray) -> np.ndarray:

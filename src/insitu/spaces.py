@@ -12,15 +12,18 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 
+import numpy as np
+
 from insitu import __version__
-from insitu.capture import CaptureOptions
+from insitu.capture import CaptureOptions, open_capture
 from insitu.errors import ConfigError
 from insitu.execution import FuseBackend, LocalBackend
 from insitu.fusion import FusionConfig, save_volume
 from insitu.models.registry import load_encoder
 from insitu.models.vocabulary import Vocabulary, coco_panoptic
-from insitu.pipeline import ProgressFn, scene_from_volume
+from insitu.pipeline import ProgressFn, describe_objects, scene_from_volume
 from insitu.query import QueryConfig, SceneSearch
+from insitu.scene.appearance import AppearanceConfig
 from insitu.scene.build import SceneConfig
 from insitu.scene.io import load_scene, save_scene
 from insitu.scene.scene import Scene
@@ -45,6 +48,9 @@ class ProcessOptions:
     """Feature-map cache (re-processing a capture then costs no re-encoding)."""
     save_volume: bool = True
     """Keep the fused volume in the version (needed to re-extract, larger on disk)."""
+    object_views: bool = True
+    """Encode each object's best object-centred views into its feature and name
+    (:mod:`insitu.scene.appearance`; re-reads a sample of the capture's frames)."""
 
 
 def load_vocabulary(path: str | None) -> Vocabulary:
@@ -86,6 +92,11 @@ def process_capture(
         timings=timings,
         on_progress=on_progress,
     )
+    if opts.object_views:
+        t1 = time.perf_counter()
+        enc = encoder or cached_encoder(opts.encoder, opts.device)
+        describe_objects(scene, _view_frames(capture, opts), enc)
+        timings.extra["views_s"] = round(time.perf_counter() - t1, 3)
     if not any(s.name == space for s in store.list_spaces()):
         store.create_space(space)
     with store.new_version(space, capture_name=Path(capture).name) as draft:
@@ -119,6 +130,15 @@ def process_capture(
             "software": f"insitu {__version__}",
         }
     return draft.version
+
+
+def _view_frames(capture: str | Path, opts: ProcessOptions) -> list:
+    """The frames object views are chosen from: an even sample of the selected frames."""
+    reader = open_capture(capture, opts.capture)
+    n = len(reader)
+    keep = AppearanceConfig().candidate_frames
+    picks = sorted({int(round(i)) for i in np.linspace(0, n - 1, min(n, keep))}) if n else []
+    return [f for f in (reader.frame(k) for k in picks) if f is not None]
 
 
 def open_scene(store: Store, space: str, version: str | int = "latest") -> tuple[Version, Scene]:

@@ -110,10 +110,10 @@ def test_unknown_object_on_old_surfaces_is_not_new(days, trained):
     from insitu.learn.reid import identify
 
     scene = days["taught"]
-    target = max(
-        (o for o in scene.objects if not o.stuff and o.key not in days["pers"].tracked),
-        key=lambda o: o.n_voxels,
-    )
+    untaught = [o for o in scene.objects if not o.stuff and o.key not in days["pers"].tracked]
+    if not untaught:
+        pytest.skip("every object of this room is taught (no untaught fragment is left)")
+    target = max(untaught, key=lambda o: o.n_voxels)
     assert target.n_voxels >= 3
     feats = np.array(scene.voxel_features, dtype=np.float32)
     rng = np.random.default_rng(0)

@@ -13,7 +13,7 @@ def query_metrics(scene: Scene, room: Room, encoder) -> dict:
     """For each GT object class used as the query text:
 
     - ``precision@top``: R-precision of the heat map, the share of the top-k vertices by
-      relevance that lie on that class, with k = the number of vertices that do;
+      standardised similarity that lie on that class, with k = the number of vertices that do;
     - ``top1``: whether the best-ranked object's voxels are mostly of that class.
     """
     inst = label_points(
@@ -34,7 +34,7 @@ def query_metrics(scene: Scene, room: Room, encoder) -> dict:
         if k == 0:
             continue  # never observed
         res = search(cls)
-        top = np.argsort(-res.relevance)[:k]
+        top = np.argsort(-np.nan_to_num(res.z, nan=-np.inf))[:k]
         precision = float(np.mean(vclass[top] == cls))
         top1 = False
         if res.objects:

@@ -17,6 +17,8 @@ from insitu.fusion.config import ChannelSpec, FusionConfig
 
 FORMAT = "insitu-volume"
 FORMAT_VERSION = 1
+VIEW_SUMS = ("view_down_sum", "view_origin_sum")
+"""Per-frame camera sums a volume keeps beside its voxels (added when volumes merge)."""
 
 
 def volume_to_arrays(vol) -> tuple[dict, dict[str, np.ndarray]]:
@@ -48,6 +50,8 @@ def volume_to_arrays(vol) -> tuple[dict, dict[str, np.ndarray]]:
         ],
         "n_blocks": n,
         "frames_integrated": vol.frames_integrated,
+        "view_down_sum": [float(v) for v in vol.view_down_sum],
+        "view_origin_sum": [float(v) for v in vol.view_origin_sum],
     }
     return header, arrays
 
@@ -87,6 +91,9 @@ def _volume_from_arrays(header: dict, arrays: dict[str, np.ndarray], *, device=N
             ch.sum[:n] = s
             ch.w[:n] = w
     vol.frames_integrated = int(header.get("frames_integrated", 0))
+    # Volumes written before the view priors existed have none (zeros: no prior).
+    for key in VIEW_SUMS:
+        setattr(vol, key, np.asarray(header.get(key, (0.0, 0.0, 0.0)), np.float64))
     return vol
 
 
@@ -167,6 +174,11 @@ def merge_volume_arrays(
         "frames_integrated": int(ha.get("frames_integrated", 0))
         + int(hb.get("frames_integrated", 0)),
     }
+    for key in VIEW_SUMS:
+        header[key] = [
+            float(u + v)
+            for u, v in zip(ha.get(key, (0.0,) * 3), hb.get(key, (0.0,) * 3), strict=True)
+        ]
     return header, out
 
 

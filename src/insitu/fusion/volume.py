@@ -62,6 +62,13 @@ class Volume:
         self.nvox = self.config.block_voxels**3
         self.n_blocks = 0
         self.frames_integrated = 0
+        self.view_down_sum = np.zeros(3, dtype=np.float64)
+        """Sum over integrated frames of the camera's image-down axis in world coordinates: a
+        hand-held or head-worn device is held roughly upright, so its normalised mean is a
+        prior for the gravity direction (refined on the surface by :mod:`insitu.scene`)."""
+        self.view_origin_sum = np.zeros(3, dtype=np.float64)
+        """Sum of the camera centres in world coordinates (their mean: where the device was
+        held, e.g. above the floor)."""
         self._cap = 0
         self._keys = torch.zeros(0, dtype=torch.int64, device=self.device)
         self._coords = torch.zeros((0, 3), dtype=torch.int32, device=self.device)
@@ -229,6 +236,8 @@ class Volume:
                     depth_tol_per_m=2.0 * spacing_px / float(frame.K_color[0, 0]),
                 )
         self.frames_integrated += 1
+        self.view_down_sum += T_world_cam[:3, 1]
+        self.view_origin_sum += T_world_cam[:3, 3]
         return len(rows)
 
     def _integrate_numba(self, frame, depth, T_world_cam, T_cam_world, view_w):
@@ -352,6 +361,8 @@ class Volume:
         for name, ch in self.channels.items():
             ch.merge_(other.channels[name], rows, other.n_blocks)
         self.frames_integrated += other.frames_integrated
+        self.view_down_sum += other.view_down_sum
+        self.view_origin_sum += other.view_origin_sum
         return self
 
     # ----------------------------------------------------------------------------- device

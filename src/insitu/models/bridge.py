@@ -234,6 +234,28 @@ class BridgeEncoder:
         logits, x, y, hw = self._dense_logits(rgb)
         return FeatureMap(self._mix(logits.float()).cpu(), x, y, hw)
 
+    @torch.inference_mode()
+    def encode_images(self, images: list[np.ndarray]) -> torch.Tensor:
+        """(N, 384) unit vectors, one classification per whole image (e.g. an object crop):
+        the class mix of its ImageNet probabilities, without the frame-context subtraction
+        that only makes sense between cells of one frame."""
+        side = VARIANTS[self.config.variant][4]
+        c = self.config
+        out = []
+        for i in range(0, len(images), c.batch_size):
+            batch = torch.cat(
+                [
+                    resize(to_tensor(check_rgb(im), self.device), (side, side))
+                    for im in images[i : i + c.batch_size]
+                ]
+            )
+            p = (self.net(self._normalize(batch)).float() / c.temperature).softmax(-1)
+            if c.top_k:
+                top = p.topk(c.top_k, dim=-1)
+                p = torch.zeros_like(p).scatter_(-1, top.indices, top.values)
+            out.append(F.normalize(p @ self.class_embeddings, dim=-1).cpu())
+        return torch.cat(out) if out else torch.zeros(0, self.dim)
+
     def _encode_tiled(self, rgb: np.ndarray) -> FeatureMap:
         c = self.config
         hw = rgb.shape[:2]

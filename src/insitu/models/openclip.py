@@ -354,6 +354,23 @@ class OpenClipEncoder:
             return self._encode_dense(rgb)
         return self._encode_tiled(rgb)
 
+    @torch.inference_mode()
+    def encode_images(self, images: list[np.ndarray]) -> torch.Tensor:
+        """(N, D) unit vectors from the image tower, one per whole image (e.g. an object
+        crop), resized to the model's input size."""
+        out = []
+        for i in range(0, len(images), self.config.batch_size):
+            batch = torch.cat(
+                [
+                    resize(to_tensor(check_rgb(im), self.device), self.image_size)
+                    for im in images[i : i + self.config.batch_size]
+                ]
+            )
+            out.append(
+                F.normalize(self.model.encode_image(self._prep(batch)).float(), dim=-1).cpu()
+            )
+        return torch.cat(out) if out else torch.zeros(0, self.dim)
+
     def _encode_tiled(self, rgb: np.ndarray) -> FeatureMap:
         c = self.config
         hw = rgb.shape[:2]

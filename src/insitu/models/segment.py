@@ -1,7 +1,7 @@
 """Per-pixel class probabilities over a vocabulary, behind one ``Segmenter`` protocol.
 
 The default, :class:`ZeroShotSegmenter`, classifies an encoder's dense features against text
-embeddings of the vocabulary ("a photo of a {name}"), softmax with a temperature: semantics
+embeddings of the vocabulary ("a photo of {name}"), softmax with a temperature: semantics
 need no extra network and no download, and follow the encoder's cell grid exactly.
 
 A real panoptic network (e.g. Mask2Former via ``transformers``) plugs in as another
@@ -22,7 +22,9 @@ from insitu.errors import ConfigError, ShapeError
 from insitu.models.base import Encoder, FeatureMap
 from insitu.models.vocabulary import Vocabulary, coco_panoptic
 
-DEFAULT_TEMPLATE = "a photo of a {}"
+PROMPT_TEMPLATE = "a photo of {}"
+"""The one prompt policy: class names for zero-shot semantics and search texts alike."""
+DEFAULT_TEMPLATE = PROMPT_TEMPLATE
 
 
 @runtime_checkable

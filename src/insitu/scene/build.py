@@ -3,17 +3,21 @@
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-import cc3d
 import numba as nb
 import numpy as np
 import torch
 
 from insitu.errors import ConfigError
 from insitu.models.vocabulary import Vocabulary
+from insitu.scene import calibrate as cal
+from insitu.scene.geometry import surface_normals, up_direction, voxel_edges
 from insitu.scene.mesh import extract_mesh
-from insitu.scene.scene import FEATURE, SEMANTIC, Scene, SceneObject
+from insitu.scene.objects import flood_objects, segment_objects
+from insitu.scene.scene import FEATURE, SEMANTIC, Scene
+from insitu.scene.segment import SegmentConfig
+from insitu.scene.structure import StructureConfig, find_structure
 
 
 @dataclass(frozen=True)
@@ -22,14 +26,30 @@ class SceneConfig:
 
     min_object_voxels: int = 3
     """Connected components smaller than this are dropped (the paper: 3)."""
+    min_object_area_m2: float = 0.01
+    """Geometry-first objects smaller than this surface area are dropped (fragments)."""
     min_object_faces: int = 10
     """Objects whose mesh has fewer faces are dropped (the paper: 10)."""
     surface_band_voxels: float = 1.0
     """Observed voxels within this many voxels of the surface are surface voxels."""
     min_mesh_weight: float = 0.0
     """Voxels with at most this weight count as unobserved when meshing."""
+    objects: str = "segments"
+    """``segments``: geometry first (structure planes, over-segmentation, calibrated class
+    per segment, same-class neighbours joined); ``flood``: the paper's per-voxel argmax and
+    connected components (see :mod:`insitu.scene.objects`)."""
+    calibrate: bool = True
+    """Divide the scene's class prior out of the fused class probabilities
+    (:mod:`insitu.scene.calibrate`)."""
+    min_class_ratio: float = 1.5
+    """A segment (or voxel) is named only if its best calibrated class is at least this many
+    times the uniform probability; weaker evidence stays unlabelled."""
+    segment: SegmentConfig = field(default_factory=SegmentConfig)
+    structure: StructureConfig = field(default_factory=StructureConfig)
 
     def __post_init__(self) -> None:
+        if self.objects not in ("segments", "flood"):
+            raise ConfigError(f"objects must be 'segments' or 'flood', got {self.objects!r}")
         if self.min_object_voxels < 1:
             raise ConfigError(f"min_object_voxels must be >= 1, got {self.min_object_voxels}")
         if not 0 < self.surface_band_voxels <= 5:
@@ -64,25 +84,45 @@ def build_scene(
     feats = torch.nn.functional.normalize(feats, dim=1)
     probs, pw = volume.channels[SEMANTIC].mean(flat)
     probs = probs / probs.sum(1, keepdim=True).clamp(min=1e-12)
-    voxel_class = torch.where(pw > 0, probs.argmax(1), torch.full_like(pw, -1, dtype=torch.int64))
     if "color" in volume.channels:
         col, _ = volume.channels["color"].mean(flat)
         voxel_color = col.clamp(0, 255).round().to(torch.uint8).cpu().numpy()
     else:
         voxel_color = np.full((len(flat), 3), 200, np.uint8)
-    voxel_class = voxel_class.cpu().numpy().astype(np.int16)
-    probs_np = probs.cpu().numpy()
-    voxel_object, objects = _objects(
-        coords, voxel_class, probs_np, voxel_color, vocabulary, vs, cfg
-    )
+    probs_np = probs.cpu().numpy().astype(np.float32)
+    probs_np[(pw <= 0).cpu().numpy()] = 0
+    if cfg.calibrate:
+        probs_np = cal.calibrate(probs_np, cal.class_prior(probs_np))
+    feats_np = feats.cpu().numpy().astype(np.float32)
+    points = coords.astype(np.float64) * vs
+    normals = surface_normals(volume, coords)
+    up = up_direction(normals, volume.view_down_sum if volume.view_down_sum.any() else None)
+    if cfg.objects == "segments":
+        n_views = max(volume.frames_integrated, 1)
+        camera = volume.view_origin_sum / n_views if volume.view_down_sum.any() else None
+        structure = find_structure(
+            points, normals, up, voxel_size_m=vs, camera_centre=camera, config=cfg.structure
+        )
+        voxel_object, voxel_class, objects = segment_objects(
+            coords, points, normals, voxel_color, feats_np, probs_np, structure, voxel_edges(coords),
+            vocabulary, vs, min_voxels=max(cfg.min_object_voxels, round(cfg.min_object_area_m2 / vs**2)), min_ratio=cfg.min_class_ratio,
+            config=cfg.segment,
+        )  # fmt: skip
+    else:
+        voxel_class = cal.confident_class(
+            probs_np, min_ratio=cfg.min_class_ratio if cfg.calibrate else 0
+        )
+        voxel_class = np.where(probs_np.sum(1) > 0, voxel_class, -1).astype(np.int16)
+        voxel_object, voxel_class, objects = flood_objects(
+            coords, voxel_class, probs_np, voxel_color, vocabulary, vs, cfg.min_object_voxels
+        )
 
     mesh = extract_mesh(volume, min_weight=cfg.min_mesh_weight)
-    corner_idx, corner_w, corner_d = _corner_table(mesh.vertices / vs, coords)
+    corner_idx, corner_w, corner_d = _vertex_sources(mesh.vertices / vs, coords, feats_np)
     vertex_index = _nearest_corner(corner_idx, corner_d)
     has = vertex_index >= 0
     vertex_class = np.where(has, voxel_class[np.maximum(vertex_index, 0)], -1).astype(np.int16)
     vertex_object = np.where(has, voxel_object[np.maximum(vertex_index, 0)], 0).astype(np.int32)
-    feats_np = feats.cpu().numpy().astype(np.float32)
     vertex_features = np.empty((mesh.n_vertices, feats_np.shape[1]), dtype=np.float32)
     _blend_rows(corner_idx, corner_w, feats_np, vertex_features)
     face_object = _face_objects(mesh.faces, vertex_object)
@@ -95,6 +135,7 @@ def build_scene(
         voxel_coords=coords,
         voxel_features=feats_np.astype(np.float16),
         voxel_probs=probs_np.astype(np.float16),
+        up=up,
         voxel_class=voxel_class,
         voxel_object=voxel_object,
         voxel_color=voxel_color,
@@ -108,61 +149,40 @@ def build_scene(
     )
 
 
-def _objects(coords, voxel_class, probs, colors, vocab: Vocabulary, vs: float, cfg: SceneConfig):
-    """26-connected components of same-class surface voxels; stuff classes one object each."""
-    n = len(coords)
-    voxel_object = np.zeros(n, dtype=np.int32)
-    labelled = voxel_class >= 0
-    if not labelled.any():
-        return voxel_object, []
-    lo = coords.min(0)
-    shape = tuple(coords.max(0) - lo + 1)
-    grid = np.zeros(shape, dtype=np.uint32)
-    idx = coords[labelled] - lo
-    grid[idx[:, 0], idx[:, 1], idx[:, 2]] = voxel_class[labelled].astype(np.uint32) + 1
-    comp_grid = cc3d.connected_components(grid, connectivity=26)
-    comp = np.zeros(n, dtype=np.int64)
-    comp[labelled] = comp_grid[idx[:, 0], idx[:, 1], idx[:, 2]]
-    del grid, comp_grid
-    # Group voxels: a stuff class is one group; a thing class one group per component.
-    group_key = np.where(
-        np.asarray(vocab.stuff)[np.maximum(voxel_class, 0)],
-        -(voxel_class.astype(np.int64) + 1),  # negative: per stuff class
-        comp,
-    )
-    group_key[~labelled] = 0
-    keys, inverse, counts = np.unique(group_key, return_inverse=True, return_counts=True)
-    order = np.argsort(inverse, kind="stable")
-    bounds = np.concatenate([[0], np.cumsum(counts)])
-    objects: list[SceneObject] = []
-    per_class = Counter()
-    # Largest first, so ids and keys follow size within a class.
-    for g in np.argsort(-counts, kind="stable"):
-        if keys[g] == 0 or counts[g] < cfg.min_object_voxels:
-            continue
-        members = order[bounds[g] : bounds[g + 1]]
-        cls = int(voxel_class[members[0]])
-        name = vocab.names[cls]
-        oid = len(objects) + 1
-        voxel_object[members] = oid
-        pts = coords[members].astype(np.float64) * vs
-        objects.append(
-            SceneObject(
-                key=f"{name}:{per_class[name]}",
-                object_id=oid,
-                class_index=cls,
-                class_name=name,
-                stuff=bool(vocab.stuff[cls]),
-                n_voxels=len(members),
-                bbox_min=pts.min(0),
-                bbox_max=pts.max(0),
-                centroid=pts.mean(0),
-                mean_color=colors[members].mean(0),
-                score=float(probs[members, cls].mean()),
-            )
-        )
-        per_class[name] += 1
-    return voxel_object, objects
+def _vertex_sources(p: np.ndarray, coords: np.ndarray, feats: np.ndarray):
+    """Which surface voxels each vertex takes its attributes from: the corners of its cell
+    that carry a feature (trilinear weights), else the nearest such voxel within
+    ``_REACH_VOXELS``. Feature, class and object all come from this one set, so a vertex
+    with a class always has a feature too.
+
+    Returns ``(idx (V, 8), weights (V, 8), distances (V, 8))`` with -1 for unused slots.
+    """
+    from scipy.spatial import cKDTree
+
+    idx, w, dist = _corner_table(p, coords)
+    has_feature = np.abs(feats).sum(1) > 0
+    idx = np.where((idx >= 0) & has_feature[np.maximum(idx, 0)], idx, -1)
+    # A vertex on a corner without a feature has zero weight on every valid corner: those
+    # then count equally.
+    valid = idx >= 0
+    stuck = valid.any(1) & (np.where(valid, w, 0).sum(1) <= 1e-6)
+    w[stuck] = valid[stuck].astype(w.dtype)
+    orphan = np.flatnonzero((idx < 0).all(1))
+    sources = np.flatnonzero(has_feature)
+    if len(orphan) and len(sources):
+        d, j = cKDTree(coords[sources]).query(p[orphan], distance_upper_bound=_REACH_VOXELS)
+        found = np.isfinite(d)
+        rows = orphan[found]
+        idx[rows] = -1
+        idx[rows, 0] = sources[j[found]]
+        w[rows] = 0
+        w[rows, 0] = 1
+        dist[rows, 0] = d[found]
+    return idx, w, dist
+
+
+_REACH_VOXELS = 2.0
+"""A vertex farther than this (in voxels) from every surface voxel with a feature gets none."""
 
 
 def _corner_table(p: np.ndarray, coords: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

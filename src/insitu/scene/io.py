@@ -40,6 +40,8 @@ def save_scene(scene: Scene, folder: str | Path) -> Path:
     np.save(folder / "mesh_colors.npy", scene.mesh.colors)
     for name in ARRAYS:
         np.save(folder / f"{name}.npy", getattr(scene, name))
+    if scene.object_features is not None:
+        np.save(folder / "object_features.npy", np.asarray(scene.object_features, np.float16))
     (folder / "objects.json").write_text(json.dumps([o.to_dict() for o in scene.objects], indent=1))
     header = {
         "format": FORMAT,
@@ -50,6 +52,7 @@ def save_scene(scene: Scene, folder: str | Path) -> Path:
         "voxel_size_m": scene.voxel_size_m,
         "vocabulary": list(scene.vocabulary.names),
         "stuff": list(scene.vocabulary.stuff),
+        "up": None if scene.up is None else [round(float(v), 6) for v in scene.up],
         "counts": {
             "surface_voxels": len(scene.voxel_coords),
             "vertices": scene.mesh.n_vertices,
@@ -95,5 +98,9 @@ def load_scene(folder: str | Path, *, mmap: bool = True) -> Scene:
         objects=objects,
         vocabulary=vocab,
         encoder_name=header["encoder"],
+        object_features=arr("object_features")
+        if (folder / "object_features.npy").is_file()
+        else None,
+        up=None if header.get("up") is None else np.asarray(header["up"], dtype=np.float64),
         meta=header.get("meta", {}),
     )

@@ -111,6 +111,7 @@ class Scene:
         objects: object records, by object id order.
         vocabulary: the classes of ``voxel_probs``.
         encoder_name: the embedding space of the features (queries must match it).
+        up: the gravity-aligned up direction.
     """
 
     mesh: Mesh
@@ -128,6 +129,12 @@ class Scene:
     objects: list[SceneObject]
     vocabulary: Vocabulary
     encoder_name: str
+    object_features: np.ndarray | None = None
+    """(K + 1, D) float16 unit embedding of each object's best object-centred views (row =
+    object id; zeros for row 0, stuff and objects never seen well); None when not computed."""
+    up: np.ndarray | None = None
+    """(3,) unit vector against gravity, estimated from the cameras and the surface (None in
+    scenes written before it was recorded)."""
     meta: dict = field(default_factory=dict)
 
     @property

@@ -1,0 +1,204 @@
+"""Object-level features from object-centred views (as ConceptGraphs does).
+
+A dense feature map's cell sees a patch of a whole-room image; an ImageNet classifier or CLIP
+recognises an object far better from an image centred on it, which is what they were trained
+on. For every object (not stuff) this module
+
+1. picks its best few frames: the object's voxels are projected into candidate frames and
+   depth-tested (a voxel hidden behind something nearer does not count); a view scores by
+   how much of the object it sees, how large and how central it appears;
+2. crops each view around the visible voxels with a margin, and encodes the crop whole
+   (:func:`insitu.models.crops.encode_regions`);
+3. averages the crop embeddings into the object's feature, stored with the scene
+   (``Scene.object_features``), and names the object again from both kinds of evidence.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from insitu.capture.frame import Frame
+from insitu.models.crops import encode_regions
+from insitu.scene import calibrate as cal
+from insitu.scene.scene import Scene
+
+
+@dataclass(frozen=True)
+class AppearanceConfig:
+    """How objects are viewed and encoded."""
+
+    views_per_object: int = 3
+    """Best views encoded per object."""
+    candidate_frames: int = 60
+    """At most this many frames, evenly spread over the capture, are considered."""
+    points_per_object: int = 96
+    """Voxels sampled per object for the visibility test."""
+    min_visible: float = 0.3
+    """A view must see at least this share of the object's sampled voxels."""
+    margin: float = 0.2
+    """Crop margin, as a share of the visible box's side, on every side."""
+    min_crop_px: int = 32
+    """Crops are at least this many pixels wide and high."""
+    depth_tolerance_m: float = 0.06
+    """A voxel is visible where the depth image is no nearer than this in front of it."""
+    evidence_weight: float = 0.5
+    """Weight of the crop evidence against the fused per-voxel evidence when naming objects
+    (log-probabilities added with this factor)."""
+
+
+@dataclass
+class View:
+    frame: int
+    """Index into the candidate frames."""
+    box: tuple[int, int, int, int]
+    """(x0, y0, x1, y1) crop in colour pixels, end exclusive."""
+    score: float
+
+
+def select_views(
+    scene: Scene, frames: Sequence[Frame], config: AppearanceConfig | None = None
+) -> dict[int, list[View]]:
+    """Best views per thing object id (objects never seen well enough have none)."""
+    cfg = config or AppearanceConfig()
+    rng = np.random.default_rng(0)
+    samples = {}
+    vs = scene.voxel_size_m
+    for o in scene.objects:
+        if o.stuff:
+            continue
+        idx = np.flatnonzero(np.asarray(scene.voxel_object) == o.object_id)
+        if len(idx) > cfg.points_per_object:
+            idx = rng.choice(idx, cfg.points_per_object, replace=False)
+        samples[o.object_id] = np.asarray(scene.voxel_coords)[idx].astype(np.float64) * vs
+    scored: dict[int, list[View]] = {oid: [] for oid in samples}
+    for fi, frame in enumerate(frames):
+        for oid, pts in samples.items():
+            view = _view(frame, pts, fi, cfg)
+            if view is not None:
+                scored[oid].append(view)
+    return {
+        oid: sorted(views, key=lambda v: -v.score)[: cfg.views_per_object]
+        for oid, views in scored.items()
+        if views
+    }
+
+
+def _view(frame: Frame, pts: np.ndarray, fi: int, cfg: AppearanceConfig) -> View | None:
+    T_cam_world = np.linalg.inv(frame.T_world_cam)
+    cam = pts @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    z = cam[:, 2]
+    front = z > 0.05
+    if front.sum() < cfg.min_visible * len(pts):
+        return None
+    # Depth test in the depth image.
+    dh, dw = frame.depth.shape
+    uvd = cam[front] @ frame.K_depth.T
+    ud, vd = uvd[:, 0] / uvd[:, 2], uvd[:, 1] / uvd[:, 2]
+    inside = (ud >= 0) & (ud <= dw - 1) & (vd >= 0) & (vd <= dh - 1)
+    d = np.zeros(len(ud), np.float32)
+    d[inside] = frame.depth[np.rint(vd[inside]).astype(int), np.rint(ud[inside]).astype(int)]
+    visible = inside & (d > 0) & (d >= z[front] - cfg.depth_tolerance_m)
+    share = visible.sum() / len(pts)
+    if share < cfg.min_visible:
+        return None
+    # Where the visible voxels fall in the colour image.
+    cc = cam[front][visible] @ frame.T_color_depth[:3, :3].T + frame.T_color_depth[:3, 3]
+    uvc = cc @ frame.K_color.T
+    u, v = uvc[:, 0] / uvc[:, 2], uvc[:, 1] / uvc[:, 2]
+    H, W = frame.rgb.shape[:2]
+    x0, x1, y0, y1 = u.min(), u.max(), v.min(), v.max()
+    side = max(x1 - x0, y1 - y0)
+    m = cfg.margin * side
+    box = _clip_box(x0 - m, y0 - m, x1 + m, y1 + m, W, H, cfg.min_crop_px)
+    if box is None:
+        return None
+    # Larger and more central views are better; a box cut by the image border less so.
+    area = (box[2] - box[0]) * (box[3] - box[1]) / (W * H)
+    centre = np.array([(x0 + x1) / 2 / W - 0.5, (y0 + y1) / 2 / H - 0.5])
+    central = 1.0 - min(1.0, 2 * float(np.abs(centre).max()))
+    score = share * min(area, 0.5) ** 0.5 * (0.5 + 0.5 * central)
+    return View(fi, box, float(score))
+
+
+def _clip_box(x0, y0, x1, y1, W, H, min_px):
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    w, h = max(x1 - x0, min_px), max(y1 - y0, min_px)
+    x0, x1 = int(max(0, np.floor(cx - w / 2))), int(min(W, np.ceil(cx + w / 2)))
+    y0, y1 = int(max(0, np.floor(cy - h / 2))), int(min(H, np.ceil(cy + h / 2)))
+    if x1 - x0 < min_px // 2 or y1 - y0 < min_px // 2:
+        return None
+    return x0, y0, x1, y1
+
+
+def add_object_features(
+    scene: Scene,
+    frames: Sequence[Frame],
+    encoder,
+    *,
+    text_embeddings: torch.Tensor | None = None,
+    config: AppearanceConfig | None = None,
+) -> int:
+    """Encode each thing object's best views into ``scene.object_features`` and name the
+    objects from crop and fused evidence together; returns the number of objects viewed.
+
+    ``text_embeddings``: (C, D) prompts of the scene's vocabulary in the encoder's space (for
+    naming); without them, names stay as they are.
+    """
+    cfg = config or AppearanceConfig()
+    views = select_views(scene, frames, cfg)
+    images, boxes, owners = [], [], []
+    for oid, vs in views.items():
+        for v in vs:
+            images.append(frames[v.frame].rgb)
+            boxes.append(v.box)
+            owners.append(oid)
+    K = len(scene.objects)
+    feats = np.zeros((K + 1, encoder.dim), np.float32)
+    if images:
+        emb = encode_regions(encoder, images, boxes).float().numpy()
+        np.add.at(feats, np.asarray(owners), emb)
+        norm = np.linalg.norm(feats, axis=1, keepdims=True)
+        feats = np.where(norm > 0, feats / np.maximum(norm, 1e-12), 0).astype(np.float32)
+    scene.object_features = feats.astype(np.float16)
+    if text_embeddings is not None and views:
+        _rename(scene, feats, text_embeddings, list(views), cfg)
+    return len(views)
+
+
+def _rename(scene: Scene, feats, text_embeddings, viewed: list[int], cfg) -> None:
+    """Name viewed thing objects by the product of crop and fused class evidence."""
+    vocab = scene.vocabulary
+    things = ~np.asarray(vocab.stuff)
+    T = text_embeddings.float().numpy()
+    temperature = 0.05  # cosine similarities of unit vectors, spread to probabilities
+    logits = feats[viewed] @ T.T / temperature
+    logits[:, ~things] = -np.inf
+    p = np.exp(logits - logits.max(1, keepdims=True))
+    p /= p.sum(1, keepdims=True)
+    q_crop = cal.calibrate(p, cal.class_prior(p))
+    probs = np.asarray(scene.voxel_probs, dtype=np.float32)
+    vo = np.asarray(scene.voxel_object)
+    for row, oid in enumerate(viewed):
+        o = scene.objects[oid - 1]
+        fused = probs[vo == oid].mean(0)
+        score = np.log(np.maximum(fused, 1e-9)) + cfg.evidence_weight * np.log(
+            np.maximum(q_crop[row], 1e-9)
+        )
+        score[~things] = -np.inf
+        cls = int(np.argmax(score))
+        o.class_index, o.class_name = cls, vocab.names[cls]
+        o.score = float(q_crop[row, cls])
+    # Keys follow the new names, largest first within a class (as at build time).
+    per_class: Counter = Counter()
+    for o in sorted(scene.objects, key=lambda o: -o.n_voxels):
+        o.key = f"{o.class_name}:{per_class[o.class_name]}"
+        per_class[o.class_name] += 1
+    cls_of = np.array([-1] + [o.class_index for o in scene.objects], dtype=np.int16)
+    scene.voxel_class = np.where(vo > 0, cls_of[vo], scene.voxel_class).astype(np.int16)
+    vobj = np.asarray(scene.vertex_object)
+    scene.vertex_class = np.where(vobj > 0, cls_of[vobj], scene.vertex_class).astype(np.int16)

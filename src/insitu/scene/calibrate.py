@@ -1,0 +1,50 @@
+"""Calibrated zero-shot class probabilities: the scene's own class prior divided out.
+
+A zero-shot classifier's probabilities carry a class prior that has nothing to do with the
+scene: some prompts sit close to every image feature (in the offline bridge's space "a photo
+of a picture" scores highest on 81 % of the cells of a room that has no picture), so a plain
+argmax hands most of the room to one "hub" class. Dividing each class's probability by its
+mean over the scene's surface,
+
+    q(c | v) = p(c | v) / pi_c / sum_k p(k | v) / pi_k,    pi_c = mean_v p(c | v),
+
+is Bayes' rule with the classifier's effective prior ``pi`` replaced by a uniform one (the
+label-shift correction of Saerens et al., 2002): a class wins a voxel only where it is more
+likely than it is on average, so a hub no longer wins everywhere, and evidence that is the
+same for every class stays flat (and unlabelled, see :func:`confident_class`). It needs no
+ground truth, no constant per scene, and works for any encoder or segmenter.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def class_prior(probs: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """(C,) mean class probability over rows (weighted), the classifier's effective prior."""
+    p = np.asarray(probs, dtype=np.float64)
+    w = np.ones(len(p)) if weights is None else np.asarray(weights, dtype=np.float64)
+    has = p.sum(1) > 0
+    if not has.any():
+        return np.full(p.shape[1], 1.0 / p.shape[1])
+    prior = (p[has] * w[has, None]).sum(0) / max(w[has].sum(), 1e-12)
+    return np.maximum(prior, 1e-6)
+
+
+def calibrate(probs: np.ndarray, prior: np.ndarray) -> np.ndarray:
+    """(N, C) float32 probabilities with ``prior`` divided out and rows renormalised (rows
+    that were all zero stay zero)."""
+    q = np.asarray(probs, dtype=np.float64) / prior[None, :]
+    s = q.sum(1, keepdims=True)
+    return np.where(s > 0, q / np.maximum(s, 1e-30), 0.0).astype(np.float32)
+
+
+def confident_class(q: np.ndarray, *, min_ratio: float, allowed: np.ndarray | None = None):
+    """(N,) int64 argmax class of calibrated rows, -1 where the best allowed class is not at
+    least ``min_ratio`` times the uniform level ``1 / C`` (evidence too weak to name)."""
+    q = np.asarray(q, dtype=np.float64)
+    if allowed is not None:
+        q = np.where(allowed[None, :], q, -1.0)
+    best = q.argmax(1)
+    top = q[np.arange(len(q)), best]
+    return np.where(top >= min_ratio / q.shape[1], best, -1).astype(np.int64)

@@ -1,0 +1,215 @@
+"""Objects from surface voxels, two ways.
+
+- ``segments`` (default): geometry first. The room's structure (floor, walls, ceiling) is found
+  as planes (:mod:`insitu.scene.structure`); the rest of the surface is over-segmented
+  (:mod:`insitu.scene.segment`); each segment is named by its calibrated class evidence pooled
+  over all its voxels; adjacent segments with the same name become one object. Objects follow
+  surfaces, and one voxel's noisy argmax no longer starts an object of its own.
+- ``flood``: the paper's method, per-voxel argmax then 26-connected components of one class.
+
+Both return ``(voxel_object (N,) int32, voxel_class (N,) int16, objects)``; a stuff class is
+one object holding all its voxels.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import cc3d
+import numpy as np
+
+from insitu.models.vocabulary import Vocabulary
+from insitu.scene.calibrate import confident_class
+from insitu.scene.scene import SceneObject
+from insitu.scene.segment import SegmentConfig, edge_weights, felzenszwalb
+from insitu.scene.structure import NONE, ROLES, Structure
+
+
+def flood_objects(
+    coords, voxel_class, probs, colors, vocab: Vocabulary, vs: float, min_voxels: int
+):
+    """26-connected components of same-class voxels (``voxel_class`` -1: none)."""
+    n = len(coords)
+    labelled = voxel_class >= 0
+    comp = np.zeros(n, dtype=np.int64)
+    if labelled.any():
+        lo = coords.min(0)
+        grid = np.zeros(tuple(coords.max(0) - lo + 1), dtype=np.uint32)
+        idx = coords[labelled] - lo
+        grid[idx[:, 0], idx[:, 1], idx[:, 2]] = voxel_class[labelled].astype(np.uint32) + 1
+        comp_grid = cc3d.connected_components(grid, connectivity=26)
+        comp[labelled] = comp_grid[idx[:, 0], idx[:, 1], idx[:, 2]]
+    return _objects_from_groups(comp, voxel_class, coords, probs, colors, vocab, vs, min_voxels)
+
+
+def segment_objects(
+    coords, points, normals, colors, features, q, structure: Structure, edges, vocab: Vocabulary, vs: float,
+    *, min_voxels: int, min_ratio: float, config: SegmentConfig,
+):  # fmt: skip
+    """Geometry-first objects (see the module docstring).
+
+    Args:
+        q: (N, C) calibrated class probabilities; structure: the room's planes and roles;
+        edges: (E, 2) 26-adjacent voxel pairs; min_ratio: see
+        :func:`~insitu.scene.calibrate.confident_class`.
+    """
+    n = len(coords)
+    role = structure.role.copy()
+    voxel_class = np.full(n, -1, np.int64)
+    group = np.zeros(n, np.int64)
+    role_class = _role_classes(vocab)
+    # Over-segment what is not structure; segments lying on a structure plane and touching
+    # its voxels are structure too (corners, clutter-occluded strips, noisy normals).
+    free = role == NONE
+    same = free[edges[:, 0]] & free[edges[:, 1]]
+    e = edges[same]
+    w = edge_weights(points, normals, colors, features, e, config)
+    min_size = max(2, int(round(config.min_segment_area_m2 / vs**2)))
+    seg = felzenszwalb(n, e, w, k=config.k, min_size=min_size)
+    _absorb_into_structure(role, seg, points, normals, edges, structure)
+    # Structure: each role one group, named by the best of its vocabulary classes.
+    for r, classes in role_class.items():
+        members = role == r
+        if classes.size and members.any():
+            best = classes[np.argmax(q[members][:, classes].sum(0))]
+            voxel_class[members] = best
+    # The rest: segments, named by their pooled evidence, then same-named neighbours joined.
+    free = role == NONE
+    e = e[free[e[:, 0]] & free[e[:, 1]]]
+    n_seg = int(seg.max()) + 1 if n else 0
+    pooled = np.zeros((n_seg, q.shape[1]))
+    np.add.at(pooled, seg[free], q[free])
+    size = np.bincount(seg[free], minlength=n_seg)
+    pooled /= np.maximum(size, 1)[:, None]
+    seg_class = confident_class(pooled, min_ratio=min_ratio)
+    voxel_class[free] = seg_class[seg[free]]
+    # Join adjacent segments of one class, then same-class pieces a gap apart (an object cut
+    # in two by occlusion or by the structure between its parts).
+    comp = _same_class_components(n, e, seg, seg_class)
+    comp = _join_nearby(comp, voxel_class, points, free, gap_m=max(1.5 * vs, 0.05))
+    group[free] = comp[free] + 1
+    for r, classes in role_class.items():
+        # Structure: one group per role, with the segments its classes won.
+        group[(role == r) | (free & np.isin(voxel_class, classes))] = -(r + 1)
+    group[voxel_class < 0] = 0
+    return _objects_from_groups(
+        group, voxel_class, coords, q, colors, vocab, vs, min_voxels, stuff_override=True
+    )
+
+
+def _absorb_into_structure(
+    role, seg, points, normals, edges, structure: Structure, share=0.6
+) -> None:
+    """Segments with at least ``share`` of their voxels on a plane of a role, that touch
+    voxels of that role, take the role (``role`` updated in place)."""
+    free = role == NONE
+    n_seg = int(seg.max()) + 1 if len(seg) else 0
+    size = np.bincount(seg[free], minlength=n_seg)
+    for r in ROLES:
+        near = structure.near(points, normals, r) & free
+        on = np.bincount(seg[near], minlength=n_seg)
+        a, b = edges[:, 0], edges[:, 1]
+        touch = np.zeros(n_seg, bool)
+        cross = free[a] & (role[b] == r)
+        touch[seg[a[cross]]] = True
+        cross = free[b] & (role[a] == r)
+        touch[seg[b[cross]]] = True
+        absorb = touch & (on >= share * np.maximum(size, 1)) & (size > 0)
+        role[free & absorb[seg]] = r
+        free = role == NONE
+
+
+def _join_nearby(comp, voxel_class, points, free, *, gap_m: float) -> np.ndarray:
+    """Components of one class whose voxels come within ``gap_m`` of each other, joined."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    idx = np.flatnonzero(free & (voxel_class >= 0))
+    if len(idx) == 0:
+        return comp
+    pairs = cKDTree(points[idx]).query_pairs(gap_m, output_type="ndarray")
+    a, b = idx[pairs[:, 0]], idx[pairs[:, 1]]
+    keep = (voxel_class[a] == voxel_class[b]) & (comp[a] != comp[b])
+    n_comp = int(comp.max()) + 1
+    graph = coo_matrix(
+        (np.ones(int(keep.sum())), (comp[a[keep]], comp[b[keep]])), shape=(n_comp, n_comp)
+    )
+    _, joined = connected_components(graph, directed=False)
+    return joined[comp]
+
+
+def _role_classes(vocab: Vocabulary) -> dict[int, np.ndarray]:
+    """Vocabulary classes per structure role: names that are the role word or start with it
+    (COCO's "floor-wood", "wall-brick", "ceiling-merged")."""
+    out = {}
+    for r, word in ROLES.items():
+        out[r] = np.array(
+            [
+                i
+                for i, name in enumerate(vocab.names)
+                if name.lower().split("-")[0].split(" ")[0] == word
+            ],
+            dtype=np.int64,
+        )
+    return out
+
+
+def _same_class_components(n, edges, seg, seg_class) -> np.ndarray:
+    """(N,) component id per voxel over edges whose ends are in segments of one class."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    a, b = seg[edges[:, 0]], seg[edges[:, 1]]
+    keep = (seg_class[a] == seg_class[b]) & (seg_class[a] >= 0)
+    n_seg = len(seg_class)
+    graph = coo_matrix((np.ones(int(keep.sum())), (a[keep], b[keep])), shape=(n_seg, n_seg))
+    _, seg_comp = connected_components(graph, directed=False)
+    return seg_comp[seg]
+
+
+def _objects_from_groups(
+    group, voxel_class, coords, probs, colors, vocab, vs, min_voxels, *, stuff_override=False
+):
+    """Object records from voxel groups (0 = none; a stuff class is one object whatever its
+    groups; largest first within a class so keys follow size)."""
+    n = len(coords)
+    voxel_object = np.zeros(n, dtype=np.int32)
+    labelled = (voxel_class >= 0) & (group != 0)
+    stuff = np.asarray(vocab.stuff)[np.maximum(voxel_class, 0)]
+    key = np.where(stuff, -(voxel_class.astype(np.int64) + 1) - 10, group)
+    if stuff_override:
+        key = np.where(group < 0, group, key)
+    key[~labelled] = 0
+    keys, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    order = np.argsort(inverse, kind="stable")
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    objects: list[SceneObject] = []
+    per_class: Counter = Counter()
+    for g in np.argsort(-counts, kind="stable"):
+        if keys[g] == 0 or counts[g] < min_voxels:
+            continue
+        members = order[bounds[g] : bounds[g + 1]]
+        cls = int(voxel_class[members[0]])
+        name = vocab.names[cls]
+        oid = len(objects) + 1
+        voxel_object[members] = oid
+        pts = coords[members].astype(np.float64) * vs
+        objects.append(
+            SceneObject(
+                key=f"{name}:{per_class[name]}",
+                object_id=oid,
+                class_index=cls,
+                class_name=name,
+                stuff=bool(vocab.stuff[cls]) or bool(keys[g] < 0),
+                n_voxels=len(members),
+                bbox_min=pts.min(0),
+                bbox_max=pts.max(0),
+                centroid=pts.mean(0),
+                mean_color=colors[members].mean(0),
+                score=float(probs[members, cls].mean()),
+            )
+        )
+        per_class[name] += 1
+    voxel_class = np.where(voxel_object > 0, voxel_class, -1)
+    return voxel_object, voxel_class.astype(np.int16), objects
