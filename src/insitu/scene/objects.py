@@ -66,7 +66,9 @@ def segment_objects(
     w = edge_weights(points, normals, colors, features, e, config)
     min_size = max(2, int(round(config.min_segment_area_m2 / vs**2)))
     seg = felzenszwalb(n, e, w, k=config.k, min_size=min_size)
-    _absorb_into_structure(role, seg, points, normals, edges, structure)
+    _absorb_into_structure(
+        role, seg, points, normals, edges, structure, small_voxels=round(SMALL_SEGMENT_M2 / vs**2)
+    )
     # Structure: each role one group, named by the best of its vocabulary classes.
     for r, classes in role_class.items():
         members = role == r
@@ -82,11 +84,15 @@ def segment_objects(
     size = np.bincount(seg[free], minlength=n_seg)
     pooled /= np.maximum(size, 1)[:, None]
     seg_class = confident_class(pooled, min_ratio=min_ratio)
+    small = size < round(SMALL_SEGMENT_M2 / vs**2)
+    seg_class = _smooth_small_segments(seg_class, pooled, small, seg[e[:, 0]], seg[e[:, 1]])
     voxel_class[free] = seg_class[seg[free]]
     # Join adjacent segments of one class, then same-class pieces a gap apart (an object cut
     # in two by occlusion or by the structure between its parts).
     comp = _same_class_components(n, e, seg, seg_class)
-    comp = _join_nearby(comp, voxel_class, points, free, gap_m=max(1.5 * vs, 0.05))
+    comp = _join_fragments(
+        comp, voxel_class, points, free, gap_m=max(2 * vs, 0.15), small_voxels=round(0.05 / vs**2)
+    )
     group[free] = comp[free] + 1
     for r, classes in role_class.items():
         # Structure: one group per role, with the segments its classes won.
@@ -98,10 +104,12 @@ def segment_objects(
 
 
 def _absorb_into_structure(
-    role, seg, points, normals, edges, structure: Structure, share=0.6
+    role, seg, points, normals, edges, structure: Structure, *, small_voxels: int, share=0.6
 ) -> None:
-    """Segments with at least ``share`` of their voxels on a plane of a role, that touch
-    voxels of that role, take the role (``role`` updated in place)."""
+    """Segments with at least ``share`` of their voxels on a plane of a role (normals
+    agreeing), that touch voxels of that role, take the role; so do small islands whose
+    boundary is almost all that role's and that lie partly on its plane (``role`` updated in
+    place)."""
     free = role == NONE
     n_seg = int(seg.max()) + 1 if len(seg) else 0
     size = np.bincount(seg[free], minlength=n_seg)
@@ -117,26 +125,94 @@ def _absorb_into_structure(
         absorb = touch & (on >= share * np.maximum(size, 1)) & (size > 0)
         role[free & absorb[seg]] = r
         free = role == NONE
+    # Islands: small segments whose boundary is almost all structure (a scrap in a corner),
+    # lying mostly on its planes whatever their normals, join the role they share most boundary with.
+    a, b = edges[:, 0], edges[:, 1]
+    to_role = np.zeros((len(ROLES) + 1, n_seg))
+    for r in ROLES:
+        to_role[r] = np.bincount(seg[a[free[a] & (role[b] == r)]], minlength=n_seg)
+        to_role[r] += np.bincount(seg[b[free[b] & (role[a] == r)]], minlength=n_seg)
+    inner = free[a] & free[b] & (seg[a] != seg[b])
+    to_free = np.bincount(seg[a[inner]], minlength=n_seg) + np.bincount(
+        seg[b[inner]], minlength=n_seg
+    )
+    structural = to_role.sum(0)
+    near = np.zeros(len(points), bool)
+    for r in ROLES:
+        near |= structure.near(points, None, r)
+    on_any = np.bincount(seg[near & free], minlength=n_seg)
+    island = (size < small_voxels) & (structural > 0) & (structural >= 9 * to_free)
+    island &= on_any >= share * np.maximum(size, 1)
+    best = to_role.argmax(0)
+    take = free & island[seg]
+    role[take] = best[seg[take]]
 
 
-def _join_nearby(comp, voxel_class, points, free, *, gap_m: float) -> np.ndarray:
-    """Components of one class whose voxels come within ``gap_m`` of each other, joined."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+SMALL_SEGMENT_M2 = 0.05
+"""Segments and object pieces smaller than this are fragments unless their evidence says
+otherwise (see :func:`_smooth_small_segments`, :func:`_join_fragments`)."""
+
+
+def _smooth_small_segments(
+    seg_class, pooled, small, a, b, *, keep_ratio: float = 2.0, rounds: int = 3
+):
+    """Small segments take the class of the neighbour they share most boundary with, unless
+    their own evidence for their class is ``keep_ratio`` times their evidence for that one: a
+    cup on a table keeps its name (its evidence says cup, not table), a patch of noise on a
+    chair's back whose evidence is flat becomes chair. Unnamed small segments join too."""
+    seg_class = seg_class.copy()
+    cross = a != b
+    a, b = a[cross], b[cross]
+    pairs, counts = np.unique(np.stack([np.r_[a, b], np.r_[b, a]], 1), axis=0, return_counts=True)
+    for _ in range(rounds):
+        nb_class = seg_class[pairs[:, 1]]
+        ok = small[pairs[:, 0]] & (nb_class >= 0)
+        if not ok.any():
+            break
+        src, cls, cnt = pairs[ok, 0], nb_class[ok], counts[ok]
+        # Boundary per (segment, neighbour class); the best class per segment.
+        keys, inv = np.unique(np.stack([src, cls], 1), axis=0, return_inverse=True)
+        total = np.bincount(inv.ravel(), weights=cnt)
+        order = np.lexsort((-total, keys[:, 0]))
+        first = np.r_[True, keys[order[1:], 0] != keys[order[:-1], 0]]
+        s, c = keys[order[first], 0], keys[order[first], 1]
+        own = seg_class[s]
+        own_q = np.where(own >= 0, pooled[s, np.maximum(own, 0)], 0.0)
+        change = (c != own) & (own_q < keep_ratio * pooled[s, c])
+        if not change.any():
+            break
+        seg_class[s[change]] = c[change]
+    return seg_class
+
+
+def _join_fragments(comp, voxel_class, points, free, *, gap_m: float, small_voxels: int):
+    """Each small component (fewer than ``small_voxels``: a leg cut off where the seat's
+    underside was never seen, a strip behind an occluder) joins the largest component of its
+    class that comes within ``gap_m``; large components never join by proximity, so two
+    chairs side by side stay two."""
     from scipy.spatial import cKDTree
 
     idx = np.flatnonzero(free & (voxel_class >= 0))
     if len(idx) == 0:
         return comp
-    pairs = cKDTree(points[idx]).query_pairs(gap_m, output_type="ndarray")
-    a, b = idx[pairs[:, 0]], idx[pairs[:, 1]]
-    keep = (voxel_class[a] == voxel_class[b]) & (comp[a] != comp[b])
     n_comp = int(comp.max()) + 1
-    graph = coo_matrix(
-        (np.ones(int(keep.sum())), (comp[a[keep]], comp[b[keep]])), shape=(n_comp, n_comp)
-    )
-    _, joined = connected_components(graph, directed=False)
-    return joined[comp]
+    size = np.bincount(comp[idx], minlength=n_comp)
+    tree = cKDTree(points[idx])
+    order = np.argsort(comp[idx], kind="stable")
+    bounds = np.searchsorted(comp[idx][order], np.arange(n_comp + 1))
+    target = np.arange(n_comp)
+    for c in np.flatnonzero((size > 0) & (size < small_voxels)):
+        members = idx[order[bounds[c] : bounds[c + 1]]]
+        near = np.unique(np.concatenate(tree.query_ball_point(points[members], gap_m)))
+        other = idx[near]
+        other = other[(comp[other] != c) & (voxel_class[other] == voxel_class[members[0]])]
+        if len(other):
+            cand = np.unique(comp[other])
+            target[c] = cand[np.argmax(size[cand])]
+    # Follow chains (a fragment joined to a fragment joined to a body).
+    for _ in range(8):
+        target = target[target]
+    return target[comp]
 
 
 def _role_classes(vocab: Vocabulary) -> dict[int, np.ndarray]:

@@ -67,14 +67,15 @@ class Structure:
     tolerance_m: float
     """Half thickness of the planes."""
 
-    def near(self, points: np.ndarray, normals: np.ndarray, role: int) -> np.ndarray:
+    def near(self, points: np.ndarray, normals: np.ndarray | None, role: int) -> np.ndarray:
         """(N,) bool: points within twice the tolerance of a plane of ``role`` whose normals
-        agree with the plane's (within 35 degrees; a vase's side next to the floor does not)."""
+        (when given) agree with the plane's within 60 degrees (a vase's side next to the
+        floor does not)."""
         out = np.zeros(len(points), bool)
         for p in self.planes:
             if p.role == role:
                 on = np.abs(points @ p.normal - p.offset) <= 2 * self.tolerance_m
-                out |= on & (normals @ p.normal > np.cos(np.radians(35)))
+                out |= on if normals is None else on & (normals @ p.normal > np.cos(np.radians(60)))
         return out
 
 
