@@ -69,6 +69,9 @@ class BridgeConfig:
     """Tiled mode: stride between tiles in resized pixels."""
     batch_size: int = 16
     """Tiles per forward pass."""
+    crop_px: int = 192
+    """Whole images (object crops, :meth:`BridgeEncoder.encode_images`) are classified at
+    this side length."""
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -87,6 +90,8 @@ class BridgeConfig:
             raise ConfigError(f"top_k must be in [0, 1000], got {self.top_k}")
         if self.dense_long_side and self.dense_long_side < 64:
             raise ConfigError(f"dense_long_side must be 0 or >= 64, got {self.dense_long_side}")
+        if self.crop_px < 32:
+            raise ConfigError(f"crop_px must be >= 32, got {self.crop_px}")
         if "{}" not in self.class_template:
             raise ConfigError(f"class_template must contain '{{}}', got {self.class_template!r}")
 
@@ -187,7 +192,9 @@ class BridgeEncoder:
     def cache_key(self) -> str:
         """Identifies everything that changes the image features (for the feature cache)."""
         c = dataclasses.asdict(self.config)
-        return f"{self.name}?" + "&".join(f"{k}={c[k]}" for k in sorted(c) if k != "batch_size")
+        # Batch size and the crop side do not change the dense feature maps.
+        skip = ("batch_size", "crop_px")
+        return f"{self.name}?" + "&".join(f"{k}={c[k]}" for k in sorted(c) if k not in skip)
 
     def encode_text(self, texts: list[str]) -> torch.Tensor:
         """(N, 384) float32 unit vectors (MiniLM sentence embeddings), on the CPU."""
@@ -239,8 +246,8 @@ class BridgeEncoder:
         """(N, 384) unit vectors, one classification per whole image (e.g. an object crop):
         the class mix of its ImageNet probabilities, without the frame-context subtraction
         that only makes sense between cells of one frame."""
-        side = VARIANTS[self.config.variant][4]
         c = self.config
+        side = c.crop_px
         out = []
         for i in range(0, len(images), c.batch_size):
             batch = torch.cat(

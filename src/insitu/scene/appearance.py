@@ -32,8 +32,11 @@ from insitu.scene.scene import Scene
 class AppearanceConfig:
     """How objects are viewed and encoded."""
 
-    views_per_object: int = 3
+    views_per_object: int = 2
     """Best views encoded per object."""
+    max_views: int = 128
+    """At most this many views are encoded per scene (larger objects first): each costs a
+    forward pass of the encoder (about 60 ms for the bridge on this project's 2-core CPU)."""
     candidate_frames: int = 60
     """At most this many frames, evenly spread over the capture, are considered."""
     points_per_object: int = 96
@@ -66,63 +69,84 @@ def select_views(
     """Best views per thing object id (objects never seen well enough have none)."""
     cfg = config or AppearanceConfig()
     rng = np.random.default_rng(0)
-    samples = {}
-    vs = scene.voxel_size_m
+    vo = np.asarray(scene.voxel_object)
+    ids, pts = [], []
     for o in scene.objects:
         if o.stuff:
             continue
-        idx = np.flatnonzero(np.asarray(scene.voxel_object) == o.object_id)
+        idx = np.flatnonzero(vo == o.object_id)
         if len(idx) > cfg.points_per_object:
             idx = rng.choice(idx, cfg.points_per_object, replace=False)
-        samples[o.object_id] = np.asarray(scene.voxel_coords)[idx].astype(np.float64) * vs
-    scored: dict[int, list[View]] = {oid: [] for oid in samples}
+        ids.append(np.full(len(idx), o.object_id))
+        pts.append(np.asarray(scene.voxel_coords)[idx].astype(np.float64) * scene.voxel_size_m)
+    if not ids:
+        return {}
+    owner, points = np.concatenate(ids), np.concatenate(pts)
+    n_obj = len(scene.objects) + 1
+    sampled = np.bincount(owner, minlength=n_obj)
+    scored: dict[int, list[View]] = {}
     for fi, frame in enumerate(frames):
-        for oid, pts in samples.items():
-            view = _view(frame, pts, fi, cfg)
-            if view is not None:
-                scored[oid].append(view)
-    return {
+        for oid, view in _frame_views(frame, points, owner, sampled, fi, cfg).items():
+            scored.setdefault(oid, []).append(view)
+    best = {
         oid: sorted(views, key=lambda v: -v.score)[: cfg.views_per_object]
         for oid, views in scored.items()
-        if views
     }
+    size = {o.object_id: o.n_voxels for o in scene.objects}
+    kept, budget = {}, cfg.max_views
+    for oid in sorted(best, key=lambda k: -size[k]):
+        if budget < len(best[oid]):
+            break
+        kept[oid] = best[oid]
+        budget -= len(best[oid])
+    return kept
 
 
-def _view(frame: Frame, pts: np.ndarray, fi: int, cfg: AppearanceConfig) -> View | None:
+def _frame_views(frame: Frame, pts, owner, sampled, fi: int, cfg: AppearanceConfig) -> dict:
+    """The views one frame gives of every object it sees well enough."""
     T_cam_world = np.linalg.inv(frame.T_world_cam)
     cam = pts @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
     z = cam[:, 2]
-    front = z > 0.05
-    if front.sum() < cfg.min_visible * len(pts):
-        return None
-    # Depth test in the depth image.
     dh, dw = frame.depth.shape
-    uvd = cam[front] @ frame.K_depth.T
-    ud, vd = uvd[:, 0] / uvd[:, 2], uvd[:, 1] / uvd[:, 2]
-    inside = (ud >= 0) & (ud <= dw - 1) & (vd >= 0) & (vd <= dh - 1)
-    d = np.zeros(len(ud), np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uvd = cam @ frame.K_depth.T
+        ud, vd = uvd[:, 0] / uvd[:, 2], uvd[:, 1] / uvd[:, 2]
+    inside = (z > 0.05) & (ud >= 0) & (ud <= dw - 1) & (vd >= 0) & (vd <= dh - 1)
+    d = np.zeros(len(pts), np.float32)
     d[inside] = frame.depth[np.rint(vd[inside]).astype(int), np.rint(ud[inside]).astype(int)]
-    visible = inside & (d > 0) & (d >= z[front] - cfg.depth_tolerance_m)
-    share = visible.sum() / len(pts)
-    if share < cfg.min_visible:
-        return None
-    # Where the visible voxels fall in the colour image.
-    cc = cam[front][visible] @ frame.T_color_depth[:3, :3].T + frame.T_color_depth[:3, 3]
+    # Depth test: nothing nearer than the voxel (beyond the tolerance) along its ray.
+    visible = inside & (d > 0) & (d >= z - cfg.depth_tolerance_m)
+    n_obj = len(sampled)
+    share = np.bincount(owner[visible], minlength=n_obj) / np.maximum(sampled, 1)
+    good = np.flatnonzero(share >= cfg.min_visible)
+    if len(good) == 0:
+        return {}
+    # Where the visible voxels fall in the colour image: per-object boxes.
+    sel = visible & np.isin(owner, good)
+    cc = cam[sel] @ frame.T_color_depth[:3, :3].T + frame.T_color_depth[:3, 3]
     uvc = cc @ frame.K_color.T
-    u, v = uvc[:, 0] / uvc[:, 2], uvc[:, 1] / uvc[:, 2]
+    u, v, o = uvc[:, 0] / uvc[:, 2], uvc[:, 1] / uvc[:, 2], owner[sel]
+    lo_u, lo_v = np.full(n_obj, np.inf), np.full(n_obj, np.inf)
+    hi_u, hi_v = np.full(n_obj, -np.inf), np.full(n_obj, -np.inf)
+    np.minimum.at(lo_u, o, u)
+    np.minimum.at(lo_v, o, v)
+    np.maximum.at(hi_u, o, u)
+    np.maximum.at(hi_v, o, v)
     H, W = frame.rgb.shape[:2]
-    x0, x1, y0, y1 = u.min(), u.max(), v.min(), v.max()
-    side = max(x1 - x0, y1 - y0)
-    m = cfg.margin * side
-    box = _clip_box(x0 - m, y0 - m, x1 + m, y1 + m, W, H, cfg.min_crop_px)
-    if box is None:
-        return None
-    # Larger and more central views are better; a box cut by the image border less so.
-    area = (box[2] - box[0]) * (box[3] - box[1]) / (W * H)
-    centre = np.array([(x0 + x1) / 2 / W - 0.5, (y0 + y1) / 2 / H - 0.5])
-    central = 1.0 - min(1.0, 2 * float(np.abs(centre).max()))
-    score = share * min(area, 0.5) ** 0.5 * (0.5 + 0.5 * central)
-    return View(fi, box, float(score))
+    out = {}
+    for oid in good:
+        x0, x1, y0, y1 = lo_u[oid], hi_u[oid], lo_v[oid], hi_v[oid]
+        m = cfg.margin * max(x1 - x0, y1 - y0)
+        box = _clip_box(x0 - m, y0 - m, x1 + m, y1 + m, W, H, cfg.min_crop_px)
+        if box is None:
+            continue
+        # Larger and more central views are better; a box cut by the image border less so.
+        area = (box[2] - box[0]) * (box[3] - box[1]) / (W * H)
+        centre = np.array([(x0 + x1) / 2 / W - 0.5, (y0 + y1) / 2 / H - 0.5])
+        central = 1.0 - min(1.0, 2 * float(np.abs(centre).max()))
+        score = share[oid] * min(area, 0.5) ** 0.5 * (0.5 + 0.5 * central)
+        out[int(oid)] = View(fi, box, float(score))
+    return out
 
 
 def _clip_box(x0, y0, x1, y1, W, H, min_px):

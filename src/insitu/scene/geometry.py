@@ -76,14 +76,26 @@ def up_direction(normals: np.ndarray, view_down_sum: np.ndarray | None) -> np.nd
     """(3,) unit vector against gravity.
 
     The prior is the mean image-down axis of the cameras (a device is held roughly upright);
-    without one, +z. It is refined to the mean normal of the surfaces that face it within
-    30, then 15 degrees (floors, table tops, and ceilings with their sign flipped), which are
-    level to within the scanner's pose accuracy, where the hand is only roughly upright.
+    without one, +z. Level surfaces (floors, table tops, ceilings with their sign flipped)
+    are the densest direction of surface normals within 45 degrees of the prior, found on a
+    histogram over the sphere; the estimate is then refined to the mean normal of the
+    surfaces within 15 degrees of it. The hand is only roughly upright (and a roll-pitch-yaw
+    sweep less so); level surfaces are level to the scanner's pose accuracy.
     """
     prior = np.asarray(view_down_sum if view_down_sum is not None else (0, 0, 0), np.float64)
     up = -prior / np.linalg.norm(prior) if np.linalg.norm(prior) > 0 else np.array([0, 0, 1.0])
     n = np.asarray(normals, dtype=np.float64)
-    for max_deg in (30.0, 15.0):
+    n = n[np.linalg.norm(n, axis=1) > 0.5]
+    if len(n) >= 50:
+        dirs = _sphere_points(600)
+        sample = n[:: max(1, len(n) // 20000)]  # an even subsample bounds the memory
+        counts = np.bincount(np.argmax(sample @ dirs.T, axis=1), minlength=len(dirs))
+        near = dirs @ dirs.T > np.cos(np.radians(10))
+        density = near.astype(np.float64) @ counts
+        density[dirs @ up < np.cos(np.radians(45))] = -1
+        if density.max() > 0:
+            up = dirs[int(np.argmax(density))]
+    for max_deg in (15.0, 10.0):
         cos = n @ up
         facing = np.abs(cos) > np.cos(np.radians(max_deg))
         if facing.sum() < 50:
@@ -91,3 +103,12 @@ def up_direction(normals: np.ndarray, view_down_sum: np.ndarray | None) -> np.nd
         m = (n[facing] * np.sign(cos[facing])[:, None]).sum(0)
         up = m / np.linalg.norm(m)
     return up
+
+
+def _sphere_points(n: int) -> np.ndarray:
+    """(n, 3) nearly uniform unit vectors (a Fibonacci lattice)."""
+    i = np.arange(n) + 0.5
+    z = 1 - 2 * i / n
+    r = np.sqrt(1 - z**2)
+    phi = np.pi * (1 + 5**0.5) * i
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
