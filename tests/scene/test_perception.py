@@ -102,9 +102,11 @@ def test_segments_beat_the_flood_fill_on_fragments(oracle_scene):
     )
     seg_things = [o for o in scene.objects if not o.stuff]
     flood_things = [o for o in flood.objects if not o.stuff]
+    # The paper's flood fill fragments even exact features; geometry-first objects do not.
+    assert len(flood_things) > 2 * len(room.objects)
     assert len(seg_things) <= 2 * len(room.objects)
-    assert len(flood_things) > len(seg_things)
-    assert segmentation_metrics(scene, room)["mean_iou"] >= 0.9
+    m = segmentation_metrics(scene, room)
+    assert m["mean_iou"] >= 0.9 and m["precision@0.5"] >= 0.8 and m["recall@0.5"] == 1.0, m
 
 
 def test_every_vertex_near_the_surface_has_a_feature_and_a_class(oracle_scene):

@@ -26,7 +26,7 @@ class SceneConfig:
 
     min_object_voxels: int = 3
     """Connected components smaller than this are dropped (the paper: 3)."""
-    min_object_area_m2: float = 0.01
+    min_object_area_m2: float = 0.02
     """Geometry-first objects smaller than this surface area are dropped (fragments)."""
     min_object_faces: int = 10
     """Objects whose mesh has fewer faces are dropped (the paper: 10)."""

@@ -93,6 +93,15 @@ def segment_objects(
     comp = _join_fragments(
         comp, voxel_class, points, free, gap_m=max(2 * vs, 0.15), small_voxels=round(0.05 / vs**2)
     )
+    # A joined object is named by the evidence pooled over all of it.
+    named = free & (voxel_class >= 0)
+    ids, inv = np.unique(comp[named], return_inverse=True)
+    sums = np.zeros((len(ids), q.shape[1]))
+    np.add.at(sums, inv, q[named])
+    best = confident_class(
+        sums / np.bincount(inv, minlength=len(ids))[:, None], min_ratio=min_ratio
+    )
+    voxel_class[named] = np.where(best[inv] >= 0, best[inv], voxel_class[named])
     group[free] = comp[free] + 1
     for r, classes in role_class.items():
         # Structure: one group per role, with the segments its classes won.
@@ -154,7 +163,7 @@ otherwise (see :func:`_smooth_small_segments`, :func:`_join_fragments`)."""
 
 
 def _smooth_small_segments(
-    seg_class, pooled, small, a, b, *, keep_ratio: float = 2.0, rounds: int = 3
+    seg_class, pooled, small, a, b, *, keep_ratio: float = 4.0, rounds: int = 3
 ):
     """Small segments take the class of the neighbour they share most boundary with, unless
     their own evidence for their class is ``keep_ratio`` times their evidence for that one: a
