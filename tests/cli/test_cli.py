@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from insitu.cli import main
@@ -57,3 +58,22 @@ def test_bad_options_are_rejected(redkitchen, flag, capsys):
 def test_no_command_prints_help(capsys):
     assert main([]) == 2
     assert "fuse" in capsys.readouterr().out
+
+
+def test_process_objects_and_views_options(redkitchen, tmp_path, capsys):
+    """The default keeps object-centred features; --objects flood and --no-object-views
+    give the paper's objects without them."""
+    from insitu.scene.io import load_scene
+    from insitu.store import Store
+
+    base = ["process", str(redkitchen), "--max-frames", "3", "--stride", "10", "--voxel", "0.08"]
+    base += ["--data", str(tmp_path / "data"), "--space", "k", "--encoder", "bridge:lite0"]
+    base += ["--cache", str(tmp_path / "cache"), "--no-progress"]
+    assert main(base) == 0
+    assert main([*base, "--objects", "flood", "--no-object-views"]) == 0
+    store = Store(tmp_path / "data")
+    default, flood = (load_scene(store.get_version("k", v).path) for v in ("v000", "v001"))
+    assert default.object_features is not None
+    assert default.object_features.shape == (len(default.objects) + 1, 384)
+    assert flood.object_features is None
+    assert default.up is not None and abs(np.linalg.norm(default.up) - 1) < 1e-6

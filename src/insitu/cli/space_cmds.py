@@ -12,6 +12,7 @@ from insitu.errors import ConfigError
 from insitu.execution import make_backend
 from insitu.execution.ray_backend import DEFAULT_SHARD_FRAMES
 from insitu.query import QueryConfig
+from insitu.scene.build import SceneConfig
 from insitu.spaces import DEFAULT_ENCODER, ProcessOptions, open_scene, process_capture, search
 from insitu.store import Store
 
@@ -86,6 +87,18 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="per-view weights (default uniform, as the paper: quality weights did not help on "
         "synthetic rooms, see benchmarks/view_weights.py)",
     )
+    p.add_argument(
+        "--objects",
+        choices=("segments", "flood"),
+        default="segments",
+        help="segments: geometry first (structure planes, surface segments, calibrated names; "
+        "default); flood: the paper's per-voxel argmax and connected components",
+    )
+    p.add_argument(
+        "--no-object-views",
+        action="store_true",
+        help="skip encoding each object's best views (faster; objects keep their fused names)",
+    )
     add_backend_arguments(p)
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run_process)
@@ -131,6 +144,8 @@ def run_process(args: argparse.Namespace) -> int:
         vocabulary_file=args.vocabulary,
         device=args.device,
         cache_dir=args.cache,
+        scene=SceneConfig(objects=args.objects),
+        object_views=not args.no_object_views,
     )
     store = Store(args.data)
     with backend_from_args(args) as backend:
