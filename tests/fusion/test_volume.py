@@ -98,6 +98,13 @@ class TestMerge:
         want = np.array([dw[k] for k in dw])
         np.testing.assert_allclose(got, want, atol=1e-4)
         assert a.frames_integrated == whole.frames_integrated
+        # The camera sums behind the gravity prior merge by addition too, as arrays also.
+        np.testing.assert_allclose(a.view_down_sum, whole.view_down_sum, atol=1e-9)
+        np.testing.assert_allclose(a.view_origin_sum, whole.view_origin_sum, atol=1e-9)
+        from insitu.fusion.io import merge_volume_arrays, volume_to_arrays
+
+        header, _ = merge_volume_arrays(volume_to_arrays(b), volume_to_arrays(b))
+        np.testing.assert_allclose(header["view_down_sum"], 2 * b.view_down_sum)
 
     def test_merge_rejects_other_voxel_size(self):
         with pytest.raises(ConfigError, match="cannot merge"):
@@ -228,6 +235,8 @@ class TestIO:
                 back.channels[name].mean(flat), vol.channels[name].mean(flat)
             )
         # Integration continues after loading (the index is rebuilt).
+        np.testing.assert_array_equal(back.view_down_sum, vol.view_down_sum)
+        np.testing.assert_array_equal(back.view_origin_sum, vol.view_origin_sum)
         back.integrate(plane_frame(1.0), maps={"feat": fmap})
         assert back.frames_integrated == 3
 

@@ -34,6 +34,20 @@ class TestZeroShot:
         query = lite0.encode_text(["a cup of coffee"])[0]
         assert int((feats @ query).argmax()) == 1
 
+    def test_whole_crops_match_their_text(self, lite0):
+        """Object-centred crops are classified whole: each photo's crop finds its caption."""
+        photos = [skdata.chelsea(), skdata.coffee(), skdata.rocket(), skdata.astronaut()]
+        crops = [
+            p[p.shape[0] // 8 : -p.shape[0] // 8, p.shape[1] // 8 : -p.shape[1] // 8]
+            for p in photos
+        ]
+        emb = lite0.encode_images(crops)
+        assert emb.shape == (4, 384)
+        torch.testing.assert_close(emb.norm(dim=1), torch.ones(4))
+        text = lite0.encode_text(TEXTS)
+        assert int((emb[1] @ text.T).argmax()) == 1  # the coffee crop: "a cup of coffee"
+        assert int((emb @ text[1]).argmax()) == 1  # "a cup of coffee": the coffee crop
+
     def test_cat_cells_are_cat_classes(self, lite0):
         logits = lite0.class_logits_dense(skdata.chelsea()).features
         top = logits.mean((0, 1)).topk(3).indices.tolist()

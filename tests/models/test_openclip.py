@@ -131,6 +131,17 @@ class TestDense:
             is v.positional_embedding
         )
 
+    def test_whole_images_use_the_image_tower(self, dense):
+        """encode_images is open_clip's own encode_image at the model's input size."""
+        img = random_rgb(40, 56)
+        emb = dense.encode_images([img, random_rgb(32, 32)])
+        assert emb.shape == (2, dense.dim)
+        torch.testing.assert_close(emb.norm(dim=1), torch.ones(2))
+        x = oc.resize(oc.to_tensor(img, torch.device("cpu")), dense.image_size)
+        with torch.no_grad():
+            ref = F.normalize(dense.model.encode_image(dense._prep(x)).float(), dim=-1)[0]
+        torch.testing.assert_close(emb[0], ref, atol=1e-5, rtol=1e-5)
+
     def test_non_square_grid(self, dense):
         fm = dense.encode_image_dense(random_rgb(48, 64))
         assert fm.features.shape == (6, 8, 32)  # 64 px long side, 8 px patches

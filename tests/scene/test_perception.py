@@ -172,3 +172,16 @@ def test_scene_config_rejects_unknown_objects_method():
 
     with pytest.raises(ConfigError, match="objects must be"):
         SceneConfig(objects="argmax")
+
+
+def test_frame_sample_is_even_and_bounded():
+    from insitu.pipeline import FrameSample
+
+    sample = FrameSample(60)
+    for i in range(1000):
+        sample.add(i)  # any item stands in for a frame
+    kept = sample.frames
+    assert 30 <= len(kept) <= 60
+    gaps = np.diff(kept)
+    assert kept[0] == 0 and gaps.min() == gaps.max()  # evenly spread
+    assert kept[-1] >= 1000 - gaps[0]  # reaches the end of the stream

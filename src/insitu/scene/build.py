@@ -98,15 +98,17 @@ def build_scene(
     normals = surface_normals(volume, coords)
     up = up_direction(normals, volume.view_down_sum if volume.view_down_sum.any() else None)
     if cfg.objects == "segments":
-        n_views = max(volume.frames_integrated, 1)
-        camera = volume.view_origin_sum / n_views if volume.view_down_sum.any() else None
+        # The cameras' mean position bounds the floor (below) and the ceiling (above).
+        has_views = bool(volume.view_down_sum.any())
+        camera = volume.view_origin_sum / max(volume.frames_integrated, 1) if has_views else None
         structure = find_structure(
             points, normals, up, voxel_size_m=vs, camera_centre=camera, config=cfg.structure
         )
+        min_voxels = max(cfg.min_object_voxels, round(cfg.min_object_area_m2 / vs**2))
         voxel_object, voxel_class, objects = segment_objects(
-            coords, points, normals, voxel_color, feats_np, probs_np, structure, voxel_edges(coords),
-            vocabulary, vs, min_voxels=max(cfg.min_object_voxels, round(cfg.min_object_area_m2 / vs**2)), min_ratio=cfg.min_class_ratio,
-            config=cfg.segment,
+            coords, points, normals, voxel_color, feats_np, probs_np, structure,
+            voxel_edges(coords), vocabulary, vs,
+            min_voxels=min_voxels, min_ratio=cfg.min_class_ratio, config=cfg.segment,
         )  # fmt: skip
     else:
         voxel_class = cal.confident_class(

@@ -3,8 +3,10 @@
 - ``segments`` (default): geometry first. The room's structure (floor, walls, ceiling) is found
   as planes (:mod:`insitu.scene.structure`); the rest of the surface is over-segmented
   (:mod:`insitu.scene.segment`); each segment is named by its calibrated class evidence pooled
-  over all its voxels; adjacent segments with the same name become one object. Objects follow
-  surfaces, and one voxel's noisy argmax no longer starts an object of its own.
+  over all its voxels, small segments with weak evidence take their neighbours' name, adjacent
+  segments with the same name become one object, and small pieces join the nearby object of
+  their name. Objects follow surfaces, and one voxel's noisy argmax no longer starts an object
+  of its own.
 - ``flood``: the paper's method, per-voxel argmax then 26-connected components of one class.
 
 Both return ``(voxel_object (N,) int32, voxel_class (N,) int16, objects)``; a stuff class is
@@ -91,7 +93,12 @@ def segment_objects(
     # in two by occlusion or by the structure between its parts).
     comp = _same_class_components(n, e, seg, seg_class)
     comp = _join_fragments(
-        comp, voxel_class, points, free, gap_m=max(2 * vs, 0.15), small_voxels=round(0.05 / vs**2)
+        comp,
+        voxel_class,
+        points,
+        free,
+        gap_m=max(2 * vs, 0.15),
+        small_voxels=round(SMALL_SEGMENT_M2 / vs**2),
     )
     # A joined object is named by the evidence pooled over all of it.
     named = free & (voxel_class >= 0)
@@ -117,7 +124,7 @@ def _absorb_into_structure(
 ) -> None:
     """Segments with at least ``share`` of their voxels on a plane of a role (normals
     agreeing), that touch voxels of that role, take the role; so do small islands whose
-    boundary is almost all that role's and that lie partly on its plane (``role`` updated in
+    boundary is almost all structure and that lie mostly on its planes (``role`` updated in
     place)."""
     free = role == NONE
     n_seg = int(seg.max()) + 1 if len(seg) else 0
@@ -135,7 +142,8 @@ def _absorb_into_structure(
         role[free & absorb[seg]] = r
         free = role == NONE
     # Islands: small segments whose boundary is almost all structure (a scrap in a corner),
-    # lying mostly on its planes whatever their normals, join the role they share most boundary with.
+    # lying mostly on its planes whatever their normals, join the role they share most
+    # boundary with.
     a, b = edges[:, 0], edges[:, 1]
     to_role = np.zeros((len(ROLES) + 1, n_seg))
     for r in ROLES:
