@@ -110,10 +110,22 @@ def test_unknown_object_on_old_surfaces_is_not_new(days, trained):
     from insitu.learn.reid import identify
 
     scene = days["taught"]
-    untaught = [o for o in scene.objects if not o.stuff and o.key not in days["pers"].tracked]
-    if not untaught:
-        pytest.skip("every object of this room is taught (no untaught fragment is left)")
-    target = max(untaught, key=lambda o: o.n_voxels)
+    pers, model = days["pers"], trained.model
+    untaught = [o for o in scene.objects if not o.stuff and o.key not in pers.tracked]
+    if untaught:
+        target = max(untaught, key=lambda o: o.n_voxels)
+    else:
+        # Geometry-first objects leave no untaught fragment here: hold the smallest taught
+        # object out of a quickly trained model instead.
+        from insitu.learn.actions import Personalization
+        from insitu.learn.train import TrainConfig, TrainingSource, train_model
+
+        target = min((o for o in scene.objects if o.key in pers.tracked), key=lambda o: o.n_voxels)
+        pers = Personalization({k: t for k, t in pers.tracked.items() if k != target.key})
+        cfg = TrainConfig(
+            seed=0, device="cpu", progress=False, graphs_per_class=32, cooldown_epochs=5
+        )
+        model = train_model(TrainingSource(scene, pers, "v000"), config=cfg).model
     assert target.n_voxels >= 3
     feats = np.array(scene.voxel_features, dtype=np.float32)
     rng = np.random.default_rng(0)
@@ -121,14 +133,14 @@ def test_unknown_object_on_old_surfaces_is_not_new(days, trained):
     m = scene.voxel_object == target.object_id
     feats[m] = v / np.linalg.norm(v)
     changed = dataclasses.replace(scene, voxel_features=feats.astype(np.float16))
-    (ident,) = identify(trained.model, changed, keys=[target.key])
+    (ident,) = identify(model, changed, keys=[target.key])
     assert not ident.known
     # The untaught objects left after teaching are small fragments: count them as candidates,
     # so that only the old-surface rule tells the two configurations apart.
     strict = DiffConfig(min_new_voxels=target.n_voxels)
-    d = diff_versions(scene, changed, trained.model, days["pers"], config=strict)
+    d = diff_versions(scene, changed, model, pers, config=strict)
     assert target.key not in [n.key for n in d.new]
     assert {o.state for o in d.objects} == {"unchanged"}
     loose = DiffConfig(min_new_voxels=target.n_voxels, max_old_surface_fraction=1.0)
-    d2 = diff_versions(scene, changed, trained.model, days["pers"], config=loose)
+    d2 = diff_versions(scene, changed, model, pers, config=loose)
     assert target.key in [n.key for n in d2.new]
