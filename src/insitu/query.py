@@ -123,12 +123,6 @@ class SceneSearch:
         self.global_feature = g / g.norm().clamp(min=1e-12)
         self.vertex_object = np.asarray(scene.vertex_object)
         self.object_features = _object_features(scene)  # (K + 1, D), row 0: no object
-        self.view_features = (
-            torch.from_numpy(np.asarray(scene.object_features, dtype=np.float32))
-            if scene.object_features is not None
-            and len(scene.object_features) == len(scene.objects) + 1
-            else None
-        )
         self._text_cache: dict[str, torch.Tensor] = {}
         self.negatives = list(scene.vocabulary.names)
 
@@ -156,11 +150,6 @@ class SceneSearch:
             direction = T[0]
         sim = (self.features @ direction).numpy()  # (V,)
         obj_sim = (self.object_features @ direction).numpy()  # (K + 1,)
-        if self.view_features is not None:
-            # Objects seen in object-centred views: half their evidence from those views.
-            viewed = self.view_features.abs().sum(1) > 0
-            view_sim = (self.view_features @ direction).numpy()
-            obj_sim = np.where(viewed.numpy(), 0.5 * (obj_sim + view_sim), obj_sim)
         has_obj = self.vertex_object > 0
         a = self.config.object_blend
         sim = np.where(has_obj, (1 - a) * sim + a * obj_sim[self.vertex_object], sim)
@@ -200,14 +189,22 @@ class SceneSearch:
 
 
 def _object_features(scene: Scene) -> torch.Tensor:
-    """(K + 1, D) float32 unit mean feature of each object's surface voxels (row 0 and
-    objects without features: zeros)."""
+    """(K + 1, D) float32 object vectors, row 0 and objects without features zero: the unit
+    mean feature of each object's surface voxels, averaged half and half with its
+    object-centred views' feature where it has one (similarity is linear, so this is the
+    mean of the two similarities)."""
     F = torch.from_numpy(np.asarray(scene.voxel_features, dtype=np.float32))
     ids = torch.from_numpy(np.asarray(scene.voxel_object, dtype=np.int64))
     out = torch.zeros((len(scene.objects) + 1, F.shape[1]), dtype=torch.float32)
     out.index_add_(0, ids, F)
     out[0] = 0
-    return torch.nn.functional.normalize(out, dim=1)
+    out = torch.nn.functional.normalize(out, dim=1)
+    views = scene.object_features
+    if views is not None and len(views) == len(out):
+        views = torch.from_numpy(np.asarray(views, dtype=np.float32))
+        viewed = (views.abs().sum(1) > 0)[:, None]
+        out = torch.where(viewed, 0.5 * (out + views), out)
+    return out
 
 
 def turbo(x: np.ndarray) -> np.ndarray:

@@ -205,9 +205,11 @@ class BridgeEncoder:
         # The TF EfficientNet-Lite models were trained on (x - 127) / 128 inputs.
         return (x - 127.0) / 128.0
 
-    def _mix(self, logits: torch.Tensor) -> torch.Tensor:
-        """(h, w, 1000) logits of one frame -> (h, w, 384) unit vectors."""
-        if self.config.context_subtraction:
+    def _mix(self, logits: torch.Tensor, *, frame_context: bool = True) -> torch.Tensor:
+        """(h, w, 1000) logits of one frame -> (h, w, 384) unit vectors; with
+        ``frame_context=False`` any (..., 1000) logits of separate images (no frame mean to
+        subtract)."""
+        if frame_context and self.config.context_subtraction:
             logits = logits - self.config.context_subtraction * logits.mean((0, 1), keepdim=True)
         p = (logits / self.config.temperature).softmax(-1)
         if self.config.top_k:
@@ -256,11 +258,8 @@ class BridgeEncoder:
                     for im in images[i : i + c.batch_size]
                 ]
             )
-            p = (self.net(self._normalize(batch)).float() / c.temperature).softmax(-1)
-            if c.top_k:
-                top = p.topk(c.top_k, dim=-1)
-                p = torch.zeros_like(p).scatter_(-1, top.indices, top.values)
-            out.append(F.normalize(p @ self.class_embeddings, dim=-1).cpu())
+            logits = self.net(self._normalize(batch)).float()
+            out.append(self._mix(logits, frame_context=False).cpu())
         return torch.cat(out) if out else torch.zeros(0, self.dim)
 
     def _encode_tiled(self, rgb: np.ndarray) -> FeatureMap:

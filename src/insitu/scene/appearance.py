@@ -15,7 +15,6 @@ on. For every object (not stuff) this module
 
 from __future__ import annotations
 
-from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -25,7 +24,7 @@ import torch
 from insitu.capture.frame import Frame
 from insitu.models.crops import encode_regions
 from insitu.scene import calibrate as cal
-from insitu.scene.scene import Scene
+from insitu.scene.scene import Scene, assign_keys
 
 
 @dataclass(frozen=True)
@@ -70,11 +69,14 @@ def select_views(
     cfg = config or AppearanceConfig()
     rng = np.random.default_rng(0)
     vo = np.asarray(scene.voxel_object)
+    # Each object's voxels, in index order, from one sort.
+    order = np.argsort(vo, kind="stable")
+    bounds = np.searchsorted(vo[order], np.arange(len(scene.objects) + 2))
     ids, pts = [], []
     for o in scene.objects:
         if o.stuff:
             continue
-        idx = np.flatnonzero(vo == o.object_id)
+        idx = order[bounds[o.object_id] : bounds[o.object_id + 1]]
         if len(idx) > cfg.points_per_object:
             idx = rng.choice(idx, cfg.points_per_object, replace=False)
         ids.append(np.full(len(idx), o.object_id))
@@ -205,11 +207,19 @@ def _rename(scene: Scene, feats, text_embeddings, viewed: list[int], cfg) -> Non
     p = np.exp(logits - logits.max(1, keepdims=True))
     p /= p.sum(1, keepdims=True)
     q_crop = cal.calibrate(p, cal.class_prior(p))
-    probs = np.asarray(scene.voxel_probs, dtype=np.float32)
     vo = np.asarray(scene.voxel_object)
+    sums = torch.zeros((len(scene.objects) + 1, len(vocab)), dtype=torch.float64)
+    sums.index_add_(
+        0,
+        torch.from_numpy(vo.astype(np.int64)),
+        torch.from_numpy(np.asarray(scene.voxel_probs, dtype=np.float64)),
+    )
+    fused_all = (
+        sums / torch.from_numpy(np.bincount(vo, minlength=len(sums))).clamp(min=1)[:, None]
+    ).numpy()
     for row, oid in enumerate(viewed):
         o = scene.objects[oid - 1]
-        fused = probs[vo == oid].mean(0)
+        fused = fused_all[oid]
         score = np.log(np.maximum(fused, 1e-9)) + cfg.evidence_weight * np.log(
             np.maximum(q_crop[row], 1e-9)
         )
@@ -217,11 +227,7 @@ def _rename(scene: Scene, feats, text_embeddings, viewed: list[int], cfg) -> Non
         cls = int(np.argmax(score))
         o.class_index, o.class_name = cls, vocab.names[cls]
         o.score = float(q_crop[row, cls])
-    # Keys follow the new names, largest first within a class (as at build time).
-    per_class: Counter = Counter()
-    for o in sorted(scene.objects, key=lambda o: -o.n_voxels):
-        o.key = f"{o.class_name}:{per_class[o.class_name]}"
-        per_class[o.class_name] += 1
+    assign_keys(scene.objects)  # keys follow the new names
     cls_of = np.array([-1] + [o.class_index for o in scene.objects], dtype=np.int16)
     scene.voxel_class = np.where(vo > 0, cls_of[vo], scene.voxel_class).astype(np.int16)
     vobj = np.asarray(scene.vertex_object)

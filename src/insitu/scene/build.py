@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections import Counter
 from dataclasses import dataclass, field
 
 import numba as nb
@@ -15,7 +14,7 @@ from insitu.scene import calibrate as cal
 from insitu.scene.geometry import surface_normals, up_direction, voxel_edges
 from insitu.scene.mesh import extract_mesh
 from insitu.scene.objects import flood_objects, segment_objects
-from insitu.scene.scene import FEATURE, SEMANTIC, Scene
+from insitu.scene.scene import FEATURE, SEMANTIC, Scene, assign_keys
 from insitu.scene.segment import SegmentConfig
 from insitu.scene.structure import StructureConfig, find_structure
 
@@ -96,10 +95,10 @@ def build_scene(
     feats_np = feats.cpu().numpy().astype(np.float32)
     points = coords.astype(np.float64) * vs
     normals = surface_normals(volume, coords)
-    up = up_direction(normals, volume.view_down_sum if volume.view_down_sum.any() else None)
+    has_views = bool(volume.view_down_sum.any())  # volumes written before the sums: none
+    up = up_direction(normals, volume.view_down_sum if has_views else None)
     if cfg.objects == "segments":
         # The cameras' mean position bounds the floor (below) and the ceiling (above).
-        has_views = bool(volume.view_down_sum.any())
         camera = volume.view_origin_sum / max(volume.frames_integrated, 1) if has_views else None
         structure = find_structure(
             points, normals, up, voxel_size_m=vs, camera_centre=camera, config=cfg.structure
@@ -260,10 +259,8 @@ def _drop_small_meshes(voxel_object, vertex_object, face_object, objects, min_fa
     faces_per = np.bincount(face_object, minlength=len(objects) + 1)
     keep = [o for o in objects if faces_per[o.object_id] >= min_faces]
     remap = np.zeros(len(objects) + 1, dtype=np.int32)
-    per_class = Counter()
     for new_id, o in enumerate(keep, 1):
         remap[o.object_id] = new_id
         o.object_id = new_id
-        o.key = f"{o.class_name}:{per_class[o.class_name]}"
-        per_class[o.class_name] += 1
+    assign_keys(keep)
     return remap[voxel_object], remap[vertex_object], remap[face_object], keep

@@ -41,7 +41,8 @@ def flood_objects(
         grid[idx[:, 0], idx[:, 1], idx[:, 2]] = voxel_class[labelled].astype(np.uint32) + 1
         comp_grid = cc3d.connected_components(grid, connectivity=26)
         comp[labelled] = comp_grid[idx[:, 0], idx[:, 1], idx[:, 2]]
-    return _objects_from_groups(comp, voxel_class, coords, probs, colors, vocab, vs, min_voxels)
+    group = _stuff_classes_whole(comp, voxel_class, vocab)
+    return _objects_from_groups(group, voxel_class, coords, probs, colors, vocab, vs, min_voxels)
 
 
 def segment_objects(
@@ -68,9 +69,8 @@ def segment_objects(
     w = edge_weights(points, normals, colors, features, e, config)
     min_size = max(2, int(round(config.min_segment_area_m2 / vs**2)))
     seg = felzenszwalb(n, e, w, k=config.k, min_size=min_size)
-    _absorb_into_structure(
-        role, seg, points, normals, edges, structure, small_voxels=round(SMALL_SEGMENT_M2 / vs**2)
-    )
+    small_voxels = round(SMALL_SEGMENT_M2 / vs**2)
+    _absorb_into_structure(role, seg, points, normals, edges, structure, small_voxels=small_voxels)
     # Structure: each role one group, named by the best of its vocabulary classes.
     for r, classes in role_class.items():
         members = role == r
@@ -81,42 +81,44 @@ def segment_objects(
     free = role == NONE
     e = e[free[e[:, 0]] & free[e[:, 1]]]
     n_seg = int(seg.max()) + 1 if n else 0
-    pooled = np.zeros((n_seg, q.shape[1]))
-    np.add.at(pooled, seg[free], q[free])
-    size = np.bincount(seg[free], minlength=n_seg)
-    pooled /= np.maximum(size, 1)[:, None]
+    pooled, size = _pooled(q, seg, free, n_seg)
     seg_class = confident_class(pooled, min_ratio=min_ratio)
-    small = size < round(SMALL_SEGMENT_M2 / vs**2)
+    small = size < small_voxels
     seg_class = _smooth_small_segments(seg_class, pooled, small, seg[e[:, 0]], seg[e[:, 1]])
     voxel_class[free] = seg_class[seg[free]]
     # Join adjacent segments of one class, then same-class pieces a gap apart (an object cut
     # in two by occlusion or by the structure between its parts).
     comp = _same_class_components(n, e, seg, seg_class)
     comp = _join_fragments(
-        comp,
-        voxel_class,
-        points,
-        free,
-        gap_m=max(2 * vs, 0.15),
-        small_voxels=round(SMALL_SEGMENT_M2 / vs**2),
+        comp, voxel_class, points, free, gap_m=max(2 * vs, 0.15), small_voxels=small_voxels
     )
     # A joined object is named by the evidence pooled over all of it.
     named = free & (voxel_class >= 0)
-    ids, inv = np.unique(comp[named], return_inverse=True)
-    sums = np.zeros((len(ids), q.shape[1]))
-    np.add.at(sums, inv, q[named])
-    best = confident_class(
-        sums / np.bincount(inv, minlength=len(ids))[:, None], min_ratio=min_ratio
-    )
-    voxel_class[named] = np.where(best[inv] >= 0, best[inv], voxel_class[named])
+    pooled, _ = _pooled(q, comp, named, int(comp.max()) + 1 if n else 0)
+    best = confident_class(pooled, min_ratio=min_ratio)[comp]
+    voxel_class[named] = np.where(best[named] >= 0, best[named], voxel_class[named])
     group[free] = comp[free] + 1
+    group = _stuff_classes_whole(group, voxel_class, vocab)
     for r, classes in role_class.items():
-        # Structure: one group per role, with the segments its classes won.
-        group[(role == r) | (free & np.isin(voxel_class, classes))] = -(r + 1)
+        # Structure: one stuff object per role, with the segments its classes won (keys past
+        # the stuff classes' own).
+        group[(role == r) | (free & np.isin(voxel_class, classes))] = -(len(vocab) + r)
     group[voxel_class < 0] = 0
-    return _objects_from_groups(
-        group, voxel_class, coords, q, colors, vocab, vs, min_voxels, stuff_override=True
-    )
+    return _objects_from_groups(group, voxel_class, coords, q, colors, vocab, vs, min_voxels)
+
+
+def _pooled(q, labels, mask, n_labels):
+    """(n_labels, C) mean of ``q`` rows over the voxels in ``mask`` per label, and the counts."""
+    sums = np.zeros((n_labels, q.shape[1]))
+    np.add.at(sums, labels[mask], q[mask])
+    size = np.bincount(labels[mask], minlength=n_labels)
+    return sums / np.maximum(size, 1)[:, None], size
+
+
+def _stuff_classes_whole(group, voxel_class, vocab: Vocabulary) -> np.ndarray:
+    """Groups where every voxel of a stuff class is in one group ``-(class + 1)``."""
+    stuff = np.asarray(vocab.stuff)[np.maximum(voxel_class, 0)] & (voxel_class >= 0)
+    return np.where(stuff, -(voxel_class.astype(np.int64) + 1), group)
 
 
 def _absorb_into_structure(
@@ -129,26 +131,24 @@ def _absorb_into_structure(
     free = role == NONE
     n_seg = int(seg.max()) + 1 if len(seg) else 0
     size = np.bincount(seg[free], minlength=n_seg)
+    a, b = edges[:, 0], edges[:, 1]
+
+    def edges_to(r: int) -> np.ndarray:
+        """(n_seg,) edges from each free segment to voxels of role ``r``."""
+        out = np.bincount(seg[a[free[a] & (role[b] == r)]], minlength=n_seg)
+        return out + np.bincount(seg[b[free[b] & (role[a] == r)]], minlength=n_seg)
+
     for r in ROLES:
-        near = structure.near(points, normals, r) & free
-        on = np.bincount(seg[near], minlength=n_seg)
-        a, b = edges[:, 0], edges[:, 1]
-        touch = np.zeros(n_seg, bool)
-        cross = free[a] & (role[b] == r)
-        touch[seg[a[cross]]] = True
-        cross = free[b] & (role[a] == r)
-        touch[seg[b[cross]]] = True
-        absorb = touch & (on >= share * np.maximum(size, 1)) & (size > 0)
+        on = np.bincount(seg[structure.near(points, normals, r) & free], minlength=n_seg)
+        absorb = (edges_to(r) > 0) & (on >= share * np.maximum(size, 1)) & (size > 0)
         role[free & absorb[seg]] = r
         free = role == NONE
     # Islands: small segments whose boundary is almost all structure (a scrap in a corner),
     # lying mostly on its planes whatever their normals, join the role they share most
     # boundary with.
-    a, b = edges[:, 0], edges[:, 1]
     to_role = np.zeros((len(ROLES) + 1, n_seg))
     for r in ROLES:
-        to_role[r] = np.bincount(seg[a[free[a] & (role[b] == r)]], minlength=n_seg)
-        to_role[r] += np.bincount(seg[b[free[b] & (role[a] == r)]], minlength=n_seg)
+        to_role[r] = edges_to(r)
     inner = free[a] & free[b] & (seg[a] != seg[b])
     to_free = np.bincount(seg[a[inner]], minlength=n_seg) + np.bincount(
         seg[b[inner]], minlength=n_seg
@@ -261,19 +261,13 @@ def _same_class_components(n, edges, seg, seg_class) -> np.ndarray:
     return seg_comp[seg]
 
 
-def _objects_from_groups(
-    group, voxel_class, coords, probs, colors, vocab, vs, min_voxels, *, stuff_override=False
-):
-    """Object records from voxel groups (0 = none; a stuff class is one object whatever its
-    groups; largest first within a class so keys follow size)."""
+def _objects_from_groups(group, voxel_class, coords, probs, colors, vocab, vs, min_voxels):
+    """Object records from voxel groups: each non-zero group one object, negative groups
+    stuff (0 = none); largest first, so keys follow size within a class."""
     n = len(coords)
     voxel_object = np.zeros(n, dtype=np.int32)
     labelled = (voxel_class >= 0) & (group != 0)
-    stuff = np.asarray(vocab.stuff)[np.maximum(voxel_class, 0)]
-    key = np.where(stuff, -(voxel_class.astype(np.int64) + 1) - 10, group)
-    if stuff_override:
-        key = np.where(group < 0, group, key)
-    key[~labelled] = 0
+    key = np.where(labelled, group, 0)
     keys, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
     order = np.argsort(inverse, kind="stable")
     bounds = np.concatenate([[0], np.cumsum(counts)])
@@ -294,7 +288,7 @@ def _objects_from_groups(
                 object_id=oid,
                 class_index=cls,
                 class_name=name,
-                stuff=bool(vocab.stuff[cls]) or bool(keys[g] < 0),
+                stuff=bool(keys[g] < 0),
                 n_voxels=len(members),
                 bbox_min=pts.min(0),
                 bbox_max=pts.max(0),

@@ -89,6 +89,16 @@ class SceneObject:
         )
 
 
+def assign_keys(objects: list[SceneObject]) -> None:
+    """Give ``objects`` their keys ``"<class>:<n>"``, numbered in list order within a class
+    (objects are listed largest first, so ``chair:0`` is the largest chair)."""
+    per_class: dict[str, int] = {}
+    for o in objects:
+        n = per_class.get(o.class_name, 0)
+        o.key = f"{o.class_name}:{n}"
+        per_class[o.class_name] = n + 1
+
+
 @dataclass(eq=False)
 class Scene:
     """A processed capture.

@@ -175,7 +175,6 @@ def _walls(points, normals, up, h, role, tol, cell_area, cfg: StructureConfig) -
     tb = np.floor((theta + np.pi) / ang_bin).astype(np.int64)
     rb = np.floor(rho / tol).astype(np.int64)
     free = np.ones(len(idx), bool)
-    all_h = h
     for _ in range(64):
         if free.sum() * cell_area < cfg.min_wall_area_m2:
             break
@@ -194,7 +193,7 @@ def _walls(points, normals, up, h, role, tol, cell_area, cfg: StructureConfig) -
             if peak.sum() * cell_area * 4 < cfg.min_wall_area_m2:
                 break
             continue
-        lo, hi = np.percentile(all_h[members], [2, 98])
+        lo, hi = np.percentile(h[members], [2, 98])
         if hi - lo < cfg.min_wall_height_m:
             continue
         # Bounding: surface within the wall's horizontal extent lying behind its plane.
