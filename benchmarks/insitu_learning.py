@@ -19,7 +19,11 @@ Sections (all on this machine's CPU unless ``--device cuda``):
 5. Re-identification: precision / recall / F1 per state (unchanged, moved, missing, new)
    per room and pooled, and the displacement error of moved objects.
 6. The same with the bridge encoder (``bridge:lite0``) when it loads; skipped with a note
-   otherwise.
+   otherwise. Without ``--quick``, also what each node input adds with that encoder
+   (features only, + colour, + normals, + offsets with the 3D neighbour graph).
+
+F1 is counted per state from tp / fp / fn; a state with nothing to count in a room (not in
+the truth, not predicted) has no F1 ("-") and adds nothing to the pooled counts.
 
 Usage: ``python benchmarks/insitu_learning.py [--seeds 21 7] [--threads N] [--quick] [--skip-bridge]``
 """
@@ -171,18 +175,33 @@ def train_section(days10: dict, days40: dict | None, device: str, quick: bool) -
     return out
 
 
-def reid_section(all_days: dict, device: str, label: str, mc: dict | None = None) -> None:
+NODE_INPUTS = {
+    "features only": dict(use_color=False, use_normal=False, use_offset=False),
+    "+ colour": dict(use_color=True, use_normal=False, use_offset=False),
+    "+ colour + normals": dict(use_color=True, use_normal=True, use_offset=False),
+    "+ colour + normals + offsets, 3D graph (default)": {},
+}
+"""Node attribute sets compared by :func:`ablation_section`."""
+
+
+def reid_section(
+    all_days: dict, device: str, label: str, mc: dict | None = None, tc: dict | None = None
+) -> dict:
+    """Re-identification per room and pooled; returns the pooled per-state scores."""
     from insitu.learn.diff import diff_versions
-    from insitu.learn.evaluate import score_diff
+    from insitu.learn.evaluate import pooled_prf, score_diff
     from insitu.learn.reid import identify
     from insitu.learn.train import TrainConfig, TrainingSource, train_model
 
     print(f"\n== Re-identification, {label}")
-    pooled = {s: [0, 0, 0] for s in STATES}
+    scores = []
+    fmt = lambda v: "  -" if v is None else f"{v:.2f}"  # noqa: E731
     for seed, days in all_days.items():
         sc, pers, tracked = teach(days)
-        cfg = TrainConfig(seed=0, device=device, progress=False)
+        cfg = TrainConfig(seed=0, device=device, progress=False, **(tc or {}))
+        t0 = time.perf_counter()
         model = train_model(TrainingSource(sc, pers, "v000"), config=cfg, model_config=mc).model
+        t_train = time.perf_counter() - t0
         t0 = time.perf_counter()
         ids = identify(model, days["scene2"])
         t_id = time.perf_counter() - t0
@@ -192,27 +211,43 @@ def reid_section(all_days: dict, device: str, label: str, mc: dict | None = None
         score = score_diff(
             d, days["changes"], tracked, days["scene2"], days["room1"], days["room2"]
         )
-        f1 = "  ".join(f"{s} {score[s]['f1']:.2f}" for s in STATES)
+        scores.append(score)
+        f1 = "  ".join(
+            f"{s} {fmt(score[s]['f1'])} ({score[s]['tp']}/{score[s]['fp']}/{score[s]['fn']})"
+            for s in STATES
+        )
         err = score["displacement_error_m"]
         print(
             f"  room {seed}: {len(tracked)} remembered, {len(days['scene2'].objects)} objects on "
-            f"day 2; inference {1000 * t_id / len(ids):.1f} ms/object, diff {t_diff:.2f} s "
-            f"(registration residual {1000 * d.registration.residual_m:.1f} mm)"
+            f"day 2; training {t_train:.1f} s, inference {1000 * t_id / len(ids):.1f} ms/object, "
+            f"diff {t_diff:.2f} s (registration residual {1000 * d.registration.residual_m:.1f} mm)"
         )
-        print(f"    F1: {f1}")
+        print(f"    F1 (tp/fp/fn): {f1}")
         if err:
             print(
                 f"    moved: displacement error {', '.join(f'{1000 * v:.0f} mm' for v in err.values())}"
             )
-        for s in STATES:
-            for i, k in enumerate(("tp", "fp", "fn")):
-                pooled[s][i] += score[s][k]
-    parts = []
-    for s, (tp, fp, fn) in pooled.items():
-        p = tp / (tp + fp) if tp + fp else 1.0
-        r = tp / (tp + fn) if tp + fn else 1.0
-        parts.append(f"{s} P {p:.2f} R {r:.2f} F1 {2 * p * r / (p + r) if p + r else 0:.2f}")
-    print("  pooled: " + "; ".join(parts))
+    pooled = pooled_prf(scores, STATES)
+    parts = [
+        f"{s} P {fmt(v['precision'])} R {fmt(v['recall'])} F1 {fmt(v['f1'])} "
+        f"({v['tp']}/{v['fp']}/{v['fn']})"
+        for s, v in pooled.items()
+    ]
+    print("  pooled (tp/fp/fn; '-' = nothing to count): " + "; ".join(parts))
+    return pooled
+
+
+def ablation_section(all_days: dict, device: str, label: str) -> None:
+    """What each node input adds: pooled F1 per state for each attribute set."""
+    print(f"\n== Node inputs, {label} (pooled F1 per state)")
+    rows = {}
+    for name, tc in NODE_INPUTS.items():
+        rows[name] = reid_section(all_days, device, f"{label}, nodes: {name}", tc=tc)
+    print(f"\n  {'nodes':50s} " + " ".join(f"{s:>9s}" for s in STATES))
+    for name, pooled in rows.items():
+        f1s = [pooled[s]["f1"] for s in STATES]
+        vals = " ".join(f"{'-' if v is None else format(v, '.2f'):>9s}" for v in f1s)
+        print(f"  {name:50s} {vals}")
 
 
 def main() -> None:
@@ -257,6 +292,8 @@ def main() -> None:
             print(f"\n== bridge encoder: skipped ({type(exc).__name__}: {exc})")
             return
         reid_section(bridge, args.device, "bridge:lite0 encoder")
+        if not args.quick:
+            ablation_section(bridge, args.device, "bridge:lite0")
 
 
 if __name__ == "__main__":

@@ -168,3 +168,102 @@ def search(
     if enc.name != scene.encoder_name:
         raise ConfigError(f"version {v.name} was made with encoder {scene.encoder_name!r}")
     return v, scene, SceneSearch(scene, enc, config)(text)
+
+
+def carry_over(store: Store, space: str, base: str, version: str, diff) -> list:
+    """Log on ``version`` what the user taught on ``base`` for every remembered object the
+    ``diff`` (of ``version`` against ``base``) found: fragments merged, the object
+    remembered under its label, its personal name
+    (:meth:`insitu.learn.diff.Diff.carry_forward`). Objects the user already taught on
+    ``version`` keep what the user did; running it again adds nothing. Returns the labels
+    added."""
+    from insitu.learn.actions import replay_applicable
+
+    _, new_scene = open_scene(store, space, version)
+    _, taught = replay_applicable(new_scene, store.list_labels(space, version))
+    added = []
+    for action in diff.carry_forward(taught, base=base):
+        payload = {k: v for k, v in action.items() if k != "action"}
+        added.append(store.add_label(space, version, action["action"], payload))
+    return added
+
+
+def model_folder(store: Store, space: str) -> Path:
+    """Where a space's in-situ model lives (``<space folder>/.model``; the server's too)."""
+    from insitu.learn.persist import MODEL_DIR
+
+    return store.get_space(space).path / MODEL_DIR
+
+
+def learn_space(
+    store: Store,
+    space: str,
+    versions: list[str] | None = None,
+    *,
+    fresh: bool = False,
+    config=None,
+):
+    """Train (or fine-tune) the space's in-situ model on what the user taught on
+    ``versions`` (default: all) and install it (atomically); returns the
+    :class:`~insitu.learn.train.TrainResult`. A model of another encoder is not fine-tuned
+    but replaced.
+
+    Raises:
+        Conflict: nothing is remembered on those versions.
+    """
+    from insitu.errors import Conflict
+    from insitu.learn.persist import install_model, load_model
+    from insitu.learn.train import TrainConfig, train_model, training_sources
+
+    names = versions or [v.name for v in store.list_versions(space)]
+
+    def logs():
+        for name in names:
+            v, scene = open_scene(store, space, name)
+            yield v.name, scene, store.list_labels(space, v.name)
+
+    sources = training_sources(logs())
+    if not sources:
+        raise Conflict(f"nothing to learn in {space!r}: remember objects first (insitu label)")
+    cfg = config or TrainConfig()
+    folder = model_folder(store, space)
+    init = None
+    if not fresh and (folder / "labels.json").is_file():
+        init = load_model(folder, device=cfg.device)
+        try:
+            for src in sources:
+                init.check_scene(src.scene)
+        except ConfigError:
+            init = None  # another encoder now: start afresh
+    result = train_model(sources, init=init, config=cfg)
+    result.model.meta = {
+        **result.model.meta,
+        "space": space,
+        "trained_at": time.strftime("%Y-%m-%dT%H:%M:%S+00:00", time.gmtime()),
+        "fine_tuned": init is not None,
+    }
+    install_model(result.model, folder)
+    return result
+
+
+def diff_space(store: Store, space: str, base: str, version: str, *, device: str | None = None):
+    """The diff of ``version`` against ``base`` with the space's model, each scene with its
+    own version's merges applied; returns ``(diff, old scene, new scene)``.
+
+    Raises:
+        NotFound: no model yet, or an unknown version.
+    """
+    from insitu.errors import NotFound
+    from insitu.learn.actions import replay_applicable
+    from insitu.learn.diff import diff_versions
+    from insitu.learn.persist import load_model
+
+    folder = model_folder(store, space)
+    if not (folder / "labels.json").is_file():
+        raise NotFound(f"space {space!r} has no in-situ model: run `insitu learn` first")
+    model = load_model(folder, device=device)
+    b, old_scene = open_scene(store, space, base)
+    v, new_scene = open_scene(store, space, version)
+    old, pers = replay_applicable(old_scene, store.list_labels(space, b.name))
+    new, _ = replay_applicable(new_scene, store.list_labels(space, v.name))
+    return diff_versions(old, new, model, pers), old, new

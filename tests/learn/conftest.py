@@ -65,4 +65,7 @@ def days(tmp_path_factory):
 def trained(days):
     """The in-situ model trained on day 1 with the default settings (seed 0, CPU)."""
     src = TrainingSource(days["taught"], days["pers"], "v000")
-    return train_model(src, config=TrainConfig(seed=0, device="cpu", progress=False))
+    # No time budget: the stop rule alone ends training, so the model does not depend on how
+    # busy the machine is.
+    cfg = TrainConfig(seed=0, device="cpu", progress=False, time_budget_s=None)
+    return train_model(src, config=cfg)

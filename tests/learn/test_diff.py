@@ -144,3 +144,19 @@ def test_unknown_object_on_old_surfaces_is_not_new(days, trained):
     loose = DiffConfig(min_new_voxels=target.n_voxels, max_old_surface_fraction=1.0)
     d2 = diff_versions(scene, changed, model, pers, config=loose)
     assert target.key in [n.key for n in d2.new]
+
+
+def test_a_state_with_nothing_to_count_has_no_f1():
+    from insitu.learn.evaluate import pooled_prf, prf
+
+    assert prf(0, 0, 0)["f1"] is None  # absent from truth and prediction: not a perfect score
+    assert prf(0, 0, 2)["f1"] == 0.0 and prf(0, 0, 2)["precision"] is None
+    assert prf(0, 3, 0)["f1"] == 0.0 and prf(0, 3, 0)["recall"] is None
+    assert prf(2, 0, 0)["f1"] == 1.0
+    rooms = [
+        {s: prf(0, 0, 0) for s in ("unchanged", "moved", "missing", "new")},
+        {**{s: prf(0, 0, 0) for s in ("unchanged", "moved", "new")}, "missing": prf(1, 1, 0)},
+    ]
+    pooled = pooled_prf(rooms)
+    assert pooled["moved"]["f1"] is None
+    assert pooled["missing"]["f1"] == prf(1, 1, 0)["f1"] == 2 / 3

@@ -49,3 +49,37 @@ def test_label_learn_diff(store_dir, days, capsys, tmp_path):
     assert {o["key"] for o in res["objects"]} == {merges[0]["keys"][0], *keys}
     assert all(o["state"] in ("unchanged", "moved", "missing") for o in res["objects"])
     assert out.is_file() and out.stat().st_size > 0
+
+
+def test_diff_carries_names_merges_and_labels_over(days, tmp_path, capsys):
+    """`insitu diff` gives each object found on v001 the name, label and merge it had on
+    v000; `insitu objects` shows them; running the diff again adds nothing."""
+    data = tmp_path / "data"
+    with Store(data) as store:
+        store.create_space("room")
+        for scene in (days["scene1"], days["scene2"]):
+            with store.new_version("room", capture_name="synthetic") as draft:
+                save_scene(scene, draft.path)
+                draft.manifest = {"encoder": scene.encoder_name}
+    d = ["--data", str(data)]
+    truth = {c.instance_id: c.state for c in days["changes"]}
+    stay = [k for k, i in days["tracked"].items() if truth[i] == "unchanged"]
+    assert main(["label", *d, "room", "rename", stay[0], "Joe's chair", "--version", "v000"]) == 0
+    assert main(["label", *d, "room", "remember", *stay[1:3], "--version", "v000"]) == 0
+    assert main(["learn", *d, "room", "--device", "cpu", "--no-progress"]) == 0
+    capsys.readouterr()
+    assert main(["diff", *d, "room", "v000", "v001", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    joe = next(o for o in res["objects"] if o["key"] == stay[0])
+    assert joe["state"] == "unchanged" and joe["name"] == "Joe's chair", joe
+    carried = res["carried_over"]
+    assert {"action": "rename", "key": joe["matched"], "name": "Joe's chair"}.items() <= next(
+        a for a in carried if a["action"] == "rename"
+    ).items()
+    assert main(["objects", *d, "room", "--version", "v001", "--json"]) == 0
+    objs = {o["key"]: o for o in json.loads(capsys.readouterr().out)}
+    assert objs[joe["matched"]]["name"] == "Joe's chair" and objs[joe["matched"]]["remembered"]
+    assert main(["objects", *d, "room", "--version", "v001"]) == 0
+    assert f"Joe's chair ({joe['matched']})" in capsys.readouterr().out
+    assert main(["diff", *d, "room", "v000", "v001", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["carried_over"] == []

@@ -57,12 +57,21 @@ class TestDeterminism:
         assert fracs == sorted(fracs) and 0 <= fracs[0] and fracs[-1] == 1.0
         assert seen[-1][1] == "done" and {s for _, s in seen[:-1]} == {"train"}
 
-    def test_colour_and_offset_attributes(self, days):
+    def test_node_attributes(self, days):
+        """By default a node carries its feature, colour, normal and offset, and the first
+        graph is the 3D neighbourhood; each part can be left out."""
         src = TrainingSource(days["taught"], _subset(days, 3))
-        cfg = TrainConfig(**SMALL, use_color=True, use_offset=True)
+        D = days["taught"].feature_dim
+        model = train_model(src, config=TrainConfig(**SMALL)).model
+        assert model.nodes.in_dim == D + 9 and model.net.config.spatial_graph
+        assert len(identify(model, days["taught"], keys=_subset(days, 3).keys)) == 3
+        cfg = TrainConfig(**SMALL, use_color=True, use_normal=False, use_offset=True)
         model = train_model(src, config=cfg).model
-        assert model.nodes.in_dim == days["taught"].feature_dim + 6
+        assert model.nodes.in_dim == D + 6
         assert model.net.config.in_dim == model.nodes.in_dim
+        cfg = TrainConfig(**SMALL, use_color=False, use_normal=False, use_offset=False)
+        model = train_model(src, config=cfg).model
+        assert model.nodes.in_dim == D and not model.net.config.spatial_graph
         assert len(identify(model, days["taught"], keys=_subset(days, 3).keys)) == 3
 
     def test_nothing_tracked(self, days):

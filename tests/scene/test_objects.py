@@ -118,6 +118,8 @@ def test_evaluation_of_reidentification(oracle_scene, tmp_path):
     assert reid["remembered"] >= 4
     # The per-state F1 >= 0.9 targets are asserted in tests/learn; here the report's plumbing.
     for state in ("unchanged", "moved", "missing", "new"):
-        assert 0.0 <= reid[f"{state}_f1"] <= 1.0, reid
+        f1 = reid[f"{state}_f1"]
+        assert f1 is None or 0.0 <= f1 <= 1.0, reid
+        assert "tp" in reid[f"{state}_counts"], reid
     assert reid["unchanged_f1"] >= 0.8, reid
     assert "unchanged_f1" in rep.table()

@@ -149,3 +149,32 @@ def test_fine_tuning_keeps_the_classes(trained):
     model = c.get(f"{HOME}/model").json()
     assert {m["label"] for m in model["classes"]} == set(keys)
     assert model["versions"] == ["v000", "v001"]
+
+
+def test_carry_over_gives_the_found_objects_their_names(trained):
+    """After a diff, the objects found on v001 take what was taught on v000: their labels,
+    names and merges, each label saying where it came from; a second call adds nothing and
+    what the user taught on v001 itself is left as it is."""
+    c, keys, _ = trained
+    d = c.get(f"{HOME}/diff?base=v000&version=v001").json()
+    named = next(o for o in d["objects"] if o["key"] == keys[0])
+    assert named["name"] == "my thing" and named["matched"], named
+    r = c.post(f"{HOME}/diff/carry-over?base=v000&version=v001")
+    assert r.status_code == 200, r.text
+    added = r.json()["added"]
+    assert added and all(a["version"] == "v001" for a in added)
+    assert all(a["payload"]["carried_from"]["version"] == "v000" for a in added)
+    # the object remembered on v001 by hand (the fine-tuning test) keeps its own label only
+    by_key = {a["payload"].get("key") for a in added}
+    now = {o["key"]: o for o in c.get(f"{HOME}/versions/v001/objects").json()["data"]}
+    found = [o for o in d["objects"] if o["matched"]]
+    for o in found:
+        assert now[o["matched"]]["remembered"], o
+    mine = now[named["matched"]]
+    if named["matched"] in by_key:  # carried over (not the one taught by hand on v001)
+        assert mine["name"] == "my thing"
+        assert mine["carried_from"] == {"version": "v000", "key": keys[0]}
+    again = c.post(f"{HOME}/diff/carry-over?base=v000&version=v001").json()
+    assert again["added"] == []
+    assert c.post(f"{HOME}/diff/carry-over?base=v000&version=v000").status_code == 422
+    assert c.post(f"{API}/spaces/nowhere/diff/carry-over?base=v000").status_code == 404

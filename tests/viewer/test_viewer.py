@@ -143,54 +143,73 @@ def test_rename_and_remember_persist(page, live_viewer):
     assert not page.errors, page.errors
 
 
-def test_diff_view(page):
+def _teach_and_train(c: httpx.Client) -> dict:
+    """Play a user on v000 through the API: remember its larger objects, name the largest;
+    then train the space's model and wait for the job. Returns ``{v000 key: name}``."""
+    import time
+
+    objs = c.get("/spaces/demo/versions/v000/objects", params={"stuff": False}).json()["data"]
+    big = sorted((o for o in objs if o["n_voxels"] >= 30), key=lambda o: -o["n_voxels"])
+    names = {big[0]["key"]: "grandpa's chair"}
+    c.post(
+        f"/spaces/demo/versions/v000/objects/{big[0]['key']}/rename",
+        json={"name": names[big[0]["key"]]},
+    )
+    for o in big[1:]:
+        c.post(f"/spaces/demo/versions/v000/objects/{o['key']}/remember")
+    job = c.post("/spaces/demo/learn", json={"versions": ["v000"]}).json()
+    deadline = time.monotonic() + 300
+    while not job["finished"] and time.monotonic() < deadline:
+        time.sleep(0.2)
+        job = c.get(f"/jobs/{job['id']}").json()
+    assert job["state"] == "done", job
+    return names
+
+
+@pytest.fixture(scope="module")
+def taught(live_viewer):
+    with httpx.Client(base_url=live_viewer.url, headers=AUTH, timeout=60) as c:
+        return _teach_and_train(c)
+
+
+def test_diff_view_shows_the_servers_diff_and_carries_names_over(page, live_viewer, taught):
+    """Against the live server's real diff: every remembered object is listed with the
+    server's state, nothing fails, the missing one is drawn as a red contour, and the
+    objects found on v001 keep their names from v000."""
+    with httpx.Client(base_url=live_viewer.url, headers=AUTH, timeout=60) as c:
+        truth = c.get("/spaces/demo/diff", params={"base": "v000", "version": "v001"}).json()
     login(page)
+    before = canvas_pixels(page)
     page.select_option("#diff-base", "v000")
     page.select_option("#diff-version", "v001")
     page.click("#diff-go")
+    n_rows = len(truth["objects"]) + len(truth["new"])
     page.wait_for_function(
-        "document.body.dataset.busy === '0' && (document.querySelectorAll('#diff-list li').length"
-        " > 0 || document.querySelector('.msg.error') !== null)",
-        timeout=30_000,
+        f"document.querySelectorAll('#diff-list li.item').length === {n_rows}"
+        " && document.body.dataset.busy === '0' || document.querySelector('.msg.error') !== null",
+        timeout=60_000,
     )
-    errors = page.locator(".msg.error")
-    if errors.count():  # no in-situ model trained yet: the page says so readably (HTTP 409)
-        assert "no in-situ model yet" in errors.first.text_content()
-    else:
-        assert page.locator("#diff-legend").is_visible()
-    page.wait_for_timeout(300)
-    page.screenshot(path=str(ARTIFACTS / "viewer-diff.png"))
-
-
-def test_diff_drawing(page, live_viewer):
-    """The diff view's drawing, with a diff answer made up in the browser from the two
-    versions' real objects (the server may not compute diffs yet)."""
-    with httpx.Client(base_url=live_viewer.url, headers=AUTH) as c:
-        old = c.get("/spaces/demo/versions/v000/objects", params={"stuff": False}).json()["data"]
-        new = c.get("/spaces/demo/versions/v001/objects", params={"stuff": False}).json()["data"]
-    entries = [
-        {"state": "unchanged", "base_key": old[0]["key"], "key": new[0]["key"]},
-        {"state": "moved", "base_key": old[1]["key"], "key": new[1]["key"]},
-        {"state": "missing", "base_key": old[2]["key"], "key": None},
-        {"state": "new", "base_key": None, "key": new[-1]["key"]},
-    ]
-    body = {"space": "demo", "base": "v000", "version": "v001", "data": entries, "count": 4}
-    page.route("**/api/v1/spaces/demo/diff?*", lambda route: route.fulfill(json=body))
-    login(page)
-    before = canvas_pixels(page)
-    page.click("#diff-go")
-    page.wait_for_function(
-        "document.querySelectorAll('#diff-list li.item').length === 4 && document.body.dataset.busy === '0'"
-    )
-    page.wait_for_timeout(300)
+    assert page.locator(".msg.error").count() == 0, page.locator(".msg.error").all_text_contents()
+    assert page.locator("#diff-legend").is_visible()
     states = page.locator("#diff-list li.item").evaluate_all("els => els.map(e => e.dataset.state)")
-    assert states == ["missing", "moved", "new", "unchanged"]
+    expected = [o["state"] for o in truth["objects"]] + ["new"] * len(truth["new"])
+    assert sorted(states) == sorted(expected)
+    assert {"unchanged", "missing"} <= set(states), states  # the room lost one object
+    ((named_key, name),) = taught.items()
+    found = next(o for o in truth["objects"] if o["key"] == named_key)
+    assert found["state"] in ("unchanged", "moved"), found
+    assert name in page.locator("#diff-list").text_content()
+    page.wait_for_timeout(300)
     overlays = page.evaluate("window.insitu.view.overlays.children.map(c => c.type)")
     assert "LineSegments" in overlays  # the missing object's hollow contour (or its box)
     after = canvas_pixels(page)
     red = (after[..., 0] > 200) & (after[..., 1] < 80) & (after[..., 2] < 110)
     assert red.sum() > 20 and not np.array_equal(before, after)
-    page.screenshot(path=str(ARTIFACTS / "viewer-diff-drawn.png"))
+    page.screenshot(path=str(ARTIFACTS / "viewer-diff.png"))
+    with httpx.Client(base_url=live_viewer.url, headers=AUTH) as c:
+        now = c.get(f"/spaces/demo/versions/v001/objects/{found['matched']}").json()
+    assert now["name"] == name and now["remembered"], now
+    assert now["carried_from"] == {"version": "v000", "key": named_key}
     page.click("#diff-exit")
     page.wait_for_function("document.querySelectorAll('#diff-list li').length === 0")
     assert not page.errors, page.errors

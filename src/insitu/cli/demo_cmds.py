@@ -106,6 +106,8 @@ def run_demo(args: argparse.Namespace) -> int:
         _, _, res = search(store, DEMO_SPACE, text, version=first.name)
         top = ", ".join(f"{o.key} ({o.relevance:.2f})" for o in res.objects[:3])
         print(f'  query "{text}": {top}')
+    if len(versions) == 2:
+        _teach_and_diff(store, DEMO_SPACE, versions[0].name, versions[1].name)
     if args.capture is None:
         from insitu.evaluation import evaluate
 
@@ -120,8 +122,41 @@ def run_demo(args: argparse.Namespace) -> int:
     )
     if args.serve:
         return _serve(store.data_dir, args.port, args.encoder)
-    print(f"to search, label and diff it in the browser: insitu serve --data {store.data_dir}")
+    print(f"to search, label and see the diff in the browser: insitu serve --data {store.data_dir}")
     return 0
+
+
+DEMO_REMEMBERED = 5
+"""Objects the demo's user remembers on day 1 (the largest things)."""
+
+
+def _teach_and_diff(store, space: str, day1: str, day2: str) -> None:
+    """Play a user on day 1 (remember the largest objects, name one), train the space's
+    in-situ model, diff day 2 against day 1 and carry the names over."""
+    from insitu.cli.learn_cmds import print_diff
+    from insitu.learn.train import TrainConfig
+    from insitu.spaces import carry_over, diff_space, learn_space, open_scene
+
+    _, scene = open_scene(store, space, day1)
+    things = sorted(
+        (o for o in scene.objects if not o.stuff), key=lambda o: o.n_voxels, reverse=True
+    )[:DEMO_REMEMBERED]
+    if not things:
+        print("  day 1 has no objects to remember: no in-situ learning in this demo")
+        return
+    first = things[0]
+    store.add_label(space, day1, "rename", {"key": first.key, "name": f"my {first.class_name}"})
+    for o in things[1:]:
+        store.add_label(space, day1, "remember", {"key": o.key})
+    print(
+        f"remembering {len(things)} objects of {space}/{day1}: "
+        f"{', '.join(o.key for o in things)} (and naming {first.key} 'my {first.class_name}')"
+    )
+    res = learn_space(store, space, [day1], config=TrainConfig(progress=False))
+    print(f"  in-situ model trained in {res.seconds:.1f} s ({res.epochs} epochs)")
+    diff, _, _ = diff_space(store, space, day1, day2)
+    carried = carry_over(store, space, day1, day2, diff)
+    print_diff(diff, space, day1, day2, carried)
 
 
 def _viewer_settings(data_dir: Path, port: int, encoder: str):

@@ -13,12 +13,10 @@ from pathlib import Path
 import numpy as np
 
 from insitu.cli.space_cmds import add_data_argument
-from insitu.errors import Conflict, NotFound
-from insitu.learn.actions import applicable, check_action, replay, replay_applicable
-from insitu.learn.diff import COLORS, diff_colors, diff_versions
-from insitu.learn.persist import MODEL_DIR, install_model, load_model
-from insitu.learn.train import TrainConfig, train_model, training_sources
-from insitu.spaces import open_scene
+from insitu.learn.actions import applicable, check_action, replay
+from insitu.learn.diff import COLORS, diff_colors
+from insitu.learn.train import TrainConfig
+from insitu.spaces import carry_over, diff_space, learn_space, model_folder, open_scene
 from insitu.store import Store
 
 
@@ -44,6 +42,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--out", type=Path, help="coloured mesh of the new version (.glb or .ply)")
     d.add_argument("--device", default="auto")
     d.add_argument("--json", action="store_true")
+    d.add_argument(
+        "--no-carry-over",
+        action="store_true",
+        help="do not give the objects found in VERSION their names, merges and labels from BASE",
+    )
     d.set_defaults(func=run_diff)
 
 
@@ -109,26 +112,8 @@ def run_label(args: argparse.Namespace) -> int:
     return 0
 
 
-def model_dir(store: Store, space: str) -> Path:
-    return store.get_space(space).path / MODEL_DIR
-
-
 def run_learn(args: argparse.Namespace) -> int:
     store = Store(args.data)
-    versions = args.versions or [v.name for v in store.list_versions(args.space)]
-
-    def logs():
-        for name in versions:
-            v, scene = open_scene(store, args.space, name)
-            yield v.name, scene, store.list_labels(args.space, v.name)
-
-    sources = training_sources(logs())
-    if not sources:
-        raise Conflict(f"nothing to learn in {args.space!r}: remember objects first (insitu label)")
-    folder = model_dir(store, args.space)
-    init = None
-    if not args.fresh and (folder / "labels.json").is_file():
-        init = load_model(folder, device=args.device)
     cfg = TrainConfig(
         max_epochs=args.max_epochs,
         time_budget_s=args.budget,
@@ -136,49 +121,61 @@ def run_learn(args: argparse.Namespace) -> int:
         device=args.device,
         progress=not args.no_progress,
     )
-    res = train_model(sources, init=init, config=cfg)
-    install_model(res.model, folder)
-    names = ", ".join(e.display for e in res.model.labels.positives)
+    res = learn_space(store, args.space, args.versions, fresh=args.fresh, config=cfg)
+    model = res.model
+    names = ", ".join(e.display for e in model.labels.positives)
     print(
-        f"{args.space}: {'fine-tuned' if init else 'trained'} on {', '.join(s.version for s in sources)}"
-        f" in {res.seconds:.1f} s ({res.epochs} epochs, accuracy {res.accuracy:.3f}, "
-        f"stop: {res.stopped}); {len(res.model.labels.positives)} objects: {names} -> {folder}"
+        f"{args.space}: {'fine-tuned' if model.meta.get('fine_tuned') else 'trained'} on "
+        f"{', '.join(str(v) for v in model.meta.get('versions', []))} in {res.seconds:.1f} s "
+        f"({res.epochs} epochs, accuracy {res.accuracy:.3f}, stop: {res.stopped}); "
+        f"{len(model.labels.positives)} objects: {names} -> {model_folder(store, args.space)}"
     )
     return 0
 
 
 def run_diff(args: argparse.Namespace) -> int:
     store = Store(args.data)
-    folder = model_dir(store, args.space)
-    if not (folder / "labels.json").is_file():
-        raise NotFound(f"space {args.space!r} has no in-situ model: run `insitu learn` first")
-    model = load_model(folder, device=args.device)
-    b, old_scene = open_scene(store, args.space, args.base)
-    v, new_scene = open_scene(store, args.space, args.version)
-    old, pers = replay_applicable(old_scene, store.list_labels(args.space, b.name))
-    new, _ = replay_applicable(new_scene, store.list_labels(args.space, v.name))
-    diff = diff_versions(old, new, model, pers)
+    b, v = store.get_version(args.space, args.base), store.get_version(args.space, args.version)
+    diff, old, new = diff_space(store, args.space, b.name, v.name, device=args.device)
+    carried = [] if args.no_carry_over else carry_over(store, args.space, b.name, v.name, diff)
     if args.out:
         _write_view(diff, old, new, args.out)
     if args.json:
-        print(json.dumps({"base": b.name, "version": v.name, **diff.to_dict()}, indent=2))
+        carried_json = [{"id": lab.id, "action": lab.action, **lab.payload} for lab in carried]
+        out = {"base": b.name, "version": v.name, **diff.to_dict(), "carried_over": carried_json}
+        print(json.dumps(out, indent=2))
         return 0
+    print_diff(diff, args.space, b.name, v.name, carried)
+    if args.out:
+        print(f"mesh -> {args.out}")
+    return 0
+
+
+def print_diff(diff, space: str, base: str, version: str, carried: list) -> None:
+    """The diff as the user reads it: one line per remembered object, then the new ones."""
     reg = diff.registration
     print(
-        f"{args.space}: {v.name} against {b.name} (registration residual "
+        f"{space}: {version} against {base} (registration residual "
         f"{1000 * reg.residual_m:.1f} mm, moved above {100 * diff.move_threshold_m:.0f} cm)"
     )
     for o in diff.objects:
         where = f" -> {o.matched}" if o.matched else ""
+        if o.parts:
+            where += f" (+ {len(o.parts)} pieces)"
         extra = ""
         if o.state == "moved":
             extra = f"  moved {100 * float(np.linalg.norm(o.displacement_m)):.0f} cm"
-        print(f"  {o.state:<9} {o.name or o.key:<28}{where}{extra}")
+        shown = f"{o.name} ({o.key})" if o.name else o.key
+        print(f"  {o.state:<9} {shown:<32}{where}{extra}")
     for n in diff.new:
-        print(f"  {'new':<9} {n.key:<28} {n.n_voxels} voxels")
-    if args.out:
-        print(f"mesh -> {args.out}")
-    return 0
+        parts = f" (+ {len(n.parts)} pieces)" if n.parts else ""
+        print(f"  {'new':<9} {n.key:<32} {n.n_voxels} voxels{parts}")
+    if carried:
+        kept = sum(lab.action == "remember" for lab in carried)
+        print(
+            f"{version}: {kept} objects keep their names and labels from {base} "
+            f"({len(carried)} labels; `insitu label {space} list --version {version}`)"
+        )
 
 
 def _write_view(diff, old, new, out: Path) -> None:

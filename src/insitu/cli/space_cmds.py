@@ -196,19 +196,31 @@ def run_query(args: argparse.Namespace) -> int:
 def run_objects(args: argparse.Namespace) -> int:
     store = Store(args.data)
     v, scene = open_scene(store, args.space, args.version)
+    from insitu.learn.actions import replay_applicable
+
+    # The objects as the user made them: merges, names and remembered objects applied.
+    scene, pers = replay_applicable(scene, store.list_labels(args.space, v.name))
     objs = scene.objects_where(class_name=args.class_name, things_only=args.things)
     if args.export:
         args.export.mkdir(parents=True, exist_ok=True)
         for o in objs:
             scene.object_mesh(o.key).save(args.export / f"{o.key.replace(':', '_')}.glb")
     if args.json:
-        print(json.dumps([o.to_dict() for o in objs], indent=2))
+        out = []
+        for o in objs:
+            t = pers.tracked.get(o.key)
+            merged = pers.merged.get(o.key, [])
+            out.append({**o.to_dict(), "remembered": t is not None, "merged": merged})
+        print(json.dumps(out, indent=2))
         return 0
     print(f"{args.space}/{v.name}: {len(objs)} objects")
     for o in objs:
         size = "x".join(f"{s:.2f}" for s in o.size_m)
+        mark = "  remembered" if o.key in pers.tracked else ""
+        shown = f"{o.name} ({o.key})" if o.name else o.key
         print(
-            f"  {o.label:<28} {o.class_name:<18} {o.n_voxels:>7} voxels  {size} m  score {o.score:.2f}"
+            f"  {shown:<28} {o.class_name:<18} {o.n_voxels:>7} voxels  {size} m  score {o.score:.2f}"
+            f"{mark}"
         )
     return 0
 

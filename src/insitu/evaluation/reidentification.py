@@ -37,7 +37,9 @@ def reid_metrics(
     out = {"available": True, "remembered": len(tracked), "training_s": round(trained.seconds, 2)}
     for state, s in scores.items():
         if isinstance(s, dict) and "f1" in s:
-            out[f"{state}_f1"] = float(s["f1"])
+            # Counts beside F1; a state absent from truth and prediction has no F1 (None).
+            out[f"{state}_f1"] = None if s["f1"] is None else float(s["f1"])
+            out[f"{state}_counts"] = f"{s['tp']} tp / {s['fp']} fp / {s['fn']} fn"
     errors = list((scores.get("displacement_error_m") or {}).values())
     if errors:
         out["moved_displacement_error_mm"] = 1000 * float(sum(errors) / len(errors))

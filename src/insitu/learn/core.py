@@ -15,10 +15,13 @@ NULL_LABEL = "__null__"
 
 @dataclass(frozen=True)
 class NodeSpec:
-    """What a graph node carries: the voxel's fused feature, optionally colour and offset.
+    """What a graph node carries: the voxel's fused feature, and optionally its geometry.
 
-    The attribute vector is ``[feature (D), colour (3, RGB / 255 - 0.5), offset (3, metres
-    from the object's centroid)]``, the optional parts only when enabled.
+    The attribute vector is ``[feature (D), colour (3, RGB / 255 - 0.5), normal (3, unit),
+    offset (3, metres from the object's centroid)]``, the optional parts only when enabled.
+    Normal and offset are the geometric parts: training rotates both by the same random
+    rotation (an object keeps its shape, not its pose), and with an offset the first
+    EdgeConv's graph is the voxels' 3D neighbourhood (DGCNN's first layer on point clouds).
     """
 
     feature_dim: int
@@ -27,21 +30,39 @@ class NodeSpec:
     """Append the voxel's colour."""
     use_offset: bool = False
     """Append the voxel's offset to its object's centroid (randomly rotated in training)."""
+    use_normal: bool = False
+    """Append the voxel's surface normal (rotated with the offset in training)."""
 
     @property
     def in_dim(self) -> int:
-        return self.feature_dim + 3 * self.use_color + 3 * self.use_offset
+        return self.feature_dim + 3 * (self.use_color + self.use_normal + self.use_offset)
+
+    @property
+    def geometry_slice(self) -> slice:
+        """The columns that training rotates: normal and offset (empty when neither)."""
+        return slice(self.in_dim - 3 * (self.use_normal + self.use_offset), self.in_dim)
+
+    @property
+    def offset_slice(self) -> slice | None:
+        """The offset's columns (the node positions), or None."""
+        return slice(self.in_dim - 3, self.in_dim) if self.use_offset else None
 
     def to_dict(self) -> dict:
         return {
             "feature_dim": self.feature_dim,
             "use_color": self.use_color,
             "use_offset": self.use_offset,
+            "use_normal": self.use_normal,
         }
 
     @staticmethod
     def from_dict(d: dict) -> NodeSpec:
-        return NodeSpec(int(d["feature_dim"]), bool(d["use_color"]), bool(d["use_offset"]))
+        return NodeSpec(
+            int(d["feature_dim"]),
+            bool(d["use_color"]),
+            bool(d["use_offset"]),
+            bool(d.get("use_normal", False)),  # models saved before normals were a part
+        )
 
 
 @dataclass

@@ -16,6 +16,7 @@ import torch
 
 from insitu.errors import ConfigError
 from insitu.learn.core import NodeSpec
+from insitu.scene.geometry import voxel_normals
 from insitu.scene.scene import Scene
 
 
@@ -31,6 +32,8 @@ def node_attributes(scene: Scene, members: np.ndarray, nodes: NodeSpec) -> np.nd
     parts = [np.asarray(scene.voxel_features)[members].astype(np.float32)]
     if nodes.use_color:
         parts.append(np.asarray(scene.voxel_color)[members].astype(np.float32) / 255.0 - 0.5)
+    if nodes.use_normal:
+        parts.append(voxel_normals(scene)[members])
     if nodes.use_offset:
         p = np.asarray(scene.voxel_coords)[members].astype(np.float64) * scene.voxel_size_m
         parts.append((p - p.mean(0)).astype(np.float32))
@@ -147,14 +150,48 @@ class GraphSampler:
         self.gen = torch.Generator().manual_seed(seed)
 
     def draw(self, groups: torch.Tensor, *, augment: bool = False) -> torch.Tensor:
-        """(B, n_points, A) float32 graphs, one from each group index in ``groups`` (B,)."""
-        u = torch.rand(len(groups), self.n_points, generator=self.gen, dtype=torch.float64)
+        """(B, n_points, A) float32 graphs, one from each group index in ``groups`` (B,).
+
+        With node offsets, each graph covers its object: ``CANDIDATES_PER_POINT * n_points``
+        voxels drawn at random, then farthest-point sampling from a random one of them (a
+        uniform draw of 30 voxels leaves parts of a large object out and repeats others).
+        Without offsets the draw is uniform. ``augment``: a random rotation of the normals
+        and offsets (one per graph).
+        """
+        n = self.n_points
+        m = n * CANDIDATES_PER_POINT if self.nodes.use_offset else n
+        u = torch.rand(len(groups), m, generator=self.gen, dtype=torch.float64)
         rows = self.starts[groups, None] + (u * self.counts[groups, None]).long()
         x = self.attrs[rows.to(self.device)].float()
-        if augment and self.nodes.use_offset:
+        if m > n:
+            pick = farthest_points(x[..., self.nodes.offset_slice], n, self.gen)
+            x = torch.gather(x, 1, pick[..., None].expand(-1, -1, x.shape[2]))
+        geo = self.nodes.geometry_slice
+        if augment and geo.stop > geo.start:
             rot = random_rotations(len(groups), self.gen).to(self.device)
-            x[..., -3:] = x[..., -3:] @ rot.transpose(1, 2)
+            g = x[..., geo].reshape(len(groups), -1, 3) @ rot.transpose(1, 2)
+            x[..., geo] = g.reshape(len(groups), n, -1)
         return x
+
+
+CANDIDATES_PER_POINT = 4
+"""Voxels drawn per graph node before farthest-point sampling picks the spread-out ones."""
+
+
+def farthest_points(p: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tensor:
+    """(B, n) indices into the M points of each (B, M, 3) set: farthest-point sampling from
+    a random start (each point the farthest from those already picked)."""
+    B, M, _ = p.shape
+    pick = torch.empty(B, n, dtype=torch.long, device=p.device)
+    cur = torch.randint(M, (B,), generator=gen).to(p.device)
+    dist = torch.full((B, M), float("inf"), device=p.device)
+    rows = torch.arange(B, device=p.device)
+    for t in range(n):
+        pick[:, t] = cur
+        d = ((p - p[rows, cur][:, None, :]) ** 2).sum(2)
+        dist = torch.minimum(dist, d)
+        cur = dist.argmax(1)
+    return pick
 
 
 def random_rotations(n: int, gen: torch.Generator) -> torch.Tensor:

@@ -1,63 +1,68 @@
 """The diff between two versions of a space: remembered objects unchanged, moved or missing,
 and new objects.
 
-For every object the user remembered on the old version:
+For the objects the user remembered on the old version (each with a trained class):
 
-1. **Found?** The in-situ model classifies every object of the new version
-   (:func:`insitu.learn.reid.identify`, with its open-set rule). New-version objects that
-   take the remembered object's class are its candidates. Candidates within the object's
-   *reach* of each other (half its old bounding-box diagonal, at least
-   ``attach_gap_voxels``) form groups; the group holding the candidate closest to the
-   training data (open-set distance; among candidates of at least ``min_new_voxels`` if
-   any) is the object, its largest member the *anchor*, the others its fragments (a
-   segmentation can cut an object differently on another day). Candidates of other groups
-   are *look-alikes*: a second object the model takes for it. No candidate: *missing*.
-   Unknown pieces also count as fragments when they are within reach, at most
-   ``max_fragment_fraction`` of the object's old size, nearest to its training draws, and
-   within ``sqrt(threshold * d_between)`` of them (halfway, on a log scale, between the
-   open-set threshold and the distance that separates two different objects): thin parts
-   such as legs carry features mixed with the floor's.
-2. **Where?** The new version is registered to the old (:mod:`insitu.learn.register`), and
-   the object's old voxels are compared with the found voxels in the old frame:
-   ``surface_distance`` = the smaller of the two directed median nearest-voxel distances
-   (the smaller one, so an object seen only partly on one day still matches itself). It
-   is *unchanged* when ``surface_distance <= move threshold``, else *moved*. The threshold
-   is ``max(move_threshold_voxels * voxel, 2 * registration residual)``: 2 voxels by
-   default, because both scans quantise a surface to a voxel and fusion shifts it by up to
-   about one, so smaller motions are not measurable; a poor registration raises it.
-3. **How far?** For a moved object its rigid motion is estimated (trimmed ICP of the old
-   voxels onto the found ones, from 12 turns about the floor normal); ``displacement_m``
-   is where that motion takes the old centroid, minus the old centroid (old frame).
+1. **Evidence.** The new version is registered to the old (:mod:`insitu.learn.register`).
+   For every pair (remembered object, thing object of the new version) four distances are
+   weighed (:mod:`insitu.learn.evidence`): the in-situ model's (the new object's embedding
+   against the remembered object's training draws), the fused features', the colours' and
+   the extents', each scaled by how different two different objects of the old version
+   are by that cue, and averaged (``combined``: 0 = identical, 1 = as different as two
+   objects of this room usually are). A weak encoder thus does not decide alone, and the
+   thresholds below hold for any encoder: the scales are read off the scan.
+2. **Where it was.** A new object is *in place* for a remembered one when at least
+   ``in_place_fraction`` of its voxels lie on the remembered object's old surface or
+   it covers that fraction of it (both within ``surface_voxels``, old frame).
+3. **Matching.** Remembered and new objects are paired one to one (Hungarian, scipy's
+   ``linear_sum_assignment``) on the combined distance divided by its bar: ``match_in_place``
+   for an in-place pair (an object where it was needs little more to be itself),
+   ``match_elsewhere`` otherwise (it must look like itself). Pairs over their bar are not
+   matched; a remembered object without a match is *missing*.
+4. **Fragments.** Other unmatched new objects that lie mostly (``in_place_fraction``) on
+   the matched object's surface, as the remembered object would be after its estimated
+   motion, are its fragments (a segmentation can cut an object differently on another day).
+5. **Unchanged or moved.** The remembered object's old voxels are compared with the found
+   voxels in the old frame: ``surface_distance`` = the smaller of the two directed median
+   nearest-voxel distances (the smaller one, so an object seen only partly on one day still
+   matches itself). It is *unchanged* when ``surface_distance <= move threshold``, else
+   *moved*. The threshold is ``max(move_threshold_voxels * voxel, 2 * registration
+   residual)``: both scans quantise a surface to a voxel and fusion shifts it by up to
+   about one, so smaller motions are not measurable; a poor registration raises it. A moved
+   object's rigid motion is estimated (trimmed ICP of the old voxels onto the found ones,
+   from 12 turns about the floor normal); ``displacement_m`` is where that motion takes the
+   old centroid, minus the old centroid (old frame).
 
-**New objects**: thing objects of the new version that the open-set rule rejects (unknown
-to the model) or that are look-alikes, that are not fragments of a found object, of at
-least ``min_new_voxels`` voxels (a graph of 30 draws from fewer distinct voxels is mostly
-repeats: such pieces are below what the model resolves), and that pass the space check.
-
-**Space check**: a new object takes space that was free before. An object most of whose
-voxels (``max_old_surface_fraction``) lie within ``old_surface_voxels`` of surfaces the
-old version still has (its surfaces minus those of remembered objects found missing or
-moved) is not new: it was there, and the model does not recognise it because it was never
-taught (non-personalised objects are one broad null class; the paper names telling them
-from new objects as a limitation) or because its features changed with the views (a
-view-dependent encoder, a segment cut differently). It needs the registration, and it
-only filters what the model already calls unknown.
+**New objects**: unmatched thing objects of the new version, not fragments, of at least
+``min_new_voxels`` voxels (a graph of 30 draws from fewer distinct voxels is mostly
+repeats), that pass the space check: a new object takes space that was free before. An
+object most of whose voxels (``max_old_surface_fraction``) lie within ``surface_voxels``
+of surfaces the old version still has (its surfaces minus those of remembered objects
+found missing or moved) is not new: it was there, never taught (non-personalised objects
+are one broad null class; the paper names telling them from new objects as a limitation),
+or cut differently. **Look-alikes** are unmatched objects the model classifies as a
+remembered object that was found elsewhere or is missing; they are reported separately.
 """
 
 from __future__ import annotations
 
-import math
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from insitu.errors import ConfigError
 from insitu.learn.actions import Personalization
 from insitu.learn.core import InsituModel
 from insitu.learn.data import object_members
+from insitu.learn.evidence import ObjectShape, describe, gather_evidence, merged_shape
 from insitu.learn.register import Registration, register_scenes, transform_points, trimmed_icp
-from insitu.learn.reid import Identification, identify
+from insitu.learn.reid import Identification, between_object_distance, identify_with_distances
+from insitu.scene.geometry import voxel_edges
 from insitu.scene.scene import Scene
 
 STATES = ("unchanged", "moved", "missing")
@@ -71,15 +76,24 @@ class DiffConfig:
     """Surface distance above which a found object counts as moved, in voxels."""
     min_new_voxels: int = 15
     """Smallest object reported as new (half a 30-voxel graph)."""
-    attach_gap_voxels: float = 2.0
-    """Smallest reach for fragments of a found object, in voxels."""
-    max_fragment_fraction: float = 0.5
-    """An unknown piece is a fragment of a found object only if at most this fraction of
-    the object's old size (a piece is smaller than the whole)."""
-    old_surface_voxels: float = 1.5
-    """A new-version voxel within this many voxels of an old surface lies on that surface."""
+    surface_voxels: float = 1.5
+    """A voxel within this many voxels of a surface lies on that surface."""
+    in_place_fraction: float = 0.5
+    """Share of a new object on a remembered object's old surface (or of the remembered
+    object covered by it) that makes the pair in place; also what makes a fragment."""
+    match_in_place: float = 0.5
+    """Largest combined distance of an in-place pair that is still the same object."""
+    match_elsewhere: float = 0.33
+    """Largest combined distance of a pair that is not in place (a moved object).
+
+    Both bars are calibrated on eight synthetic day-1 / day-2 rooms (four with the oracle
+    encoder, four with ``bridge:lite0``; ``benchmarks/insitu_learning.py``): the same
+    object where it was came within 0.39, anything else in its place no closer than 0.60;
+    a moved object within 0.26 of itself, the nearest object to a missing one no closer
+    than 0.41. The distances are scaled by the scan's own object differences (see
+    :mod:`insitu.learn.evidence`), so the bars do not depend on the encoder."""
     max_old_surface_fraction: float = 0.5
-    """An unknown object is new only if at most this fraction of it lies on old surfaces
+    """An unmatched object is new only if at most this fraction of it lies on old surfaces
     (a new object takes space that was free; see the module docstring)."""
     n_graphs: int = 16
     """Graphs drawn per object for classification."""
@@ -106,6 +120,8 @@ class ObjectDiff:
             frame (None when missing).
         motion: (4, 4) estimated rigid motion in the old frame (identity unless moved).
         identification: the model's output for the matched object.
+        evidence: the scaled cue distances of the match (see :mod:`insitu.learn.evidence`).
+        in_place: the match was found where the object was (see the module docstring).
         occupied_fraction: for a missing object, the fraction of its old voxels that have a
             surface of the new version within ``old_surface_voxels``: high means something
             is still where it was that the model does not recognise (a different object,
@@ -127,6 +143,8 @@ class ObjectDiff:
     motion: np.ndarray = field(default_factory=lambda: np.eye(4))
     identification: Identification | None = None
     occupied_fraction: float | None = None
+    evidence: dict | None = None
+    in_place: bool = False
 
     def to_dict(self) -> dict:
         r = lambda a: None if a is None else [round(float(v), 5) for v in np.ravel(a)]  # noqa: E731
@@ -153,6 +171,8 @@ class ObjectDiff:
             "identification": None
             if self.identification is None
             else self.identification.to_dict(),
+            "evidence": self.evidence,
+            "in_place": self.in_place,
         }
 
 
@@ -168,10 +188,13 @@ class NewObject:
     identification: Identification | None = None
     old_surface_fraction: float = 0.0
     """Fraction of its voxels lying on surfaces the old version already had."""
+    parts: list[str] = field(default_factory=list)
+    """Further new-version keys adjacent to it, reported with it as one new object."""
 
     def to_dict(self) -> dict:
         return {
             "key": self.key,
+            "parts": list(self.parts),
             "class_name": self.class_name,
             "n_voxels": self.n_voxels,
             "centroid_m": [round(float(v), 5) for v in self.centroid_m],
@@ -210,18 +233,33 @@ class Diff:
         c["new"] = len(self.new)
         return c
 
-    def carry_forward(self) -> list[dict]:
-        """Actions for the new version that keep the identities found: each found object's
-        fragments merged into it, and the object remembered under its old label. Log them on
-        the new version before fine-tuning there (otherwise the found objects would be
-        drawn as null samples while their old labels are positives)."""
+    def carry_forward(
+        self, taught: Personalization | None = None, *, base: str | None = None
+    ) -> list[dict]:
+        """Actions for the new version that keep what the user taught, for every remembered
+        object found there: its fragments merged into it, the object remembered under its
+        old label, and its personal name. Each action says where it comes from
+        (``"carried_from": {"version": base, "key": old key}``). Logged on the new version,
+        they also let fine-tuning there draw the found objects as their labels, not as null
+        samples.
+
+        Args:
+            taught: what the user already did on the new version: objects tracked there
+                already, and labels tracked there already, are left as the user set them.
+            base: the old version's name, recorded in each action.
+        """
+        taught = taught or Personalization()
+        labels_there = {t.label for t in taught.tracked.values()}
         out = []
         for o in self.objects:
-            if o.matched is None:
+            if o.matched is None or o.matched in taught.tracked or o.label in labels_there:
                 continue
+            src = {"carried_from": {"version": base, "key": o.key}}
             if o.parts:
-                out.append({"action": "merge", "keys": [o.matched, *o.parts]})
-            out.append({"action": "remember", "key": o.matched, "label": o.label})
+                out.append({"action": "merge", "keys": [o.matched, *o.parts], **src})
+            out.append({"action": "remember", "key": o.matched, "label": o.label, **src})
+            if o.name:
+                out.append({"action": "rename", "key": o.matched, "name": o.name, **src})
         return out
 
     def to_dict(self) -> dict:
@@ -264,46 +302,151 @@ def diff_versions(
     reg = registration or register_scenes(old, new, seed=cfg.seed)
     vs = old.voxel_size_m
     thr = max(cfg.move_threshold_voxels * vs, 2.0 * reg.residual_m)
-    ids = identify(
+    ids, class_dist = identify_with_distances(
         model, new, n_graphs=cfg.n_graphs, seed=cfg.seed, threshold_scale=cfg.threshold_scale
     )
     by_key = {i.key: i for i in ids}
+    row_of = {i.key: r for r, i in enumerate(ids)}
     new_mem, old_mem = object_members(new), object_members(old)
+    things = [o.key for o in new.objects if not o.stuff]
     new_pts = {
-        o.key: reg.apply(np.asarray(new.voxel_coords)[new_mem[o.object_id]] * new.voxel_size_m)
-        for o in new.objects
-        if not o.stuff
+        k: reg.apply(
+            np.asarray(new.voxel_coords)[new_mem[new.object(k).object_id]] * new.voxel_size_m
+        )
+        for k in things
     }
-    up = up_axis(old)
-    rule = model.openset or {}
-    tau = float(rule.get("threshold", 0.0)) * cfg.threshold_scale
-    d_frag = math.sqrt(tau * float(rule.get("d_between", 0.0)))
-    claimed: set[str] = set()
-    lookalike_keys: set[str] = set()
     results: list[ObjectDiff] = []
+    trained: list[tuple[ObjectDiff, int]] = []  # (result, class index)
     for key, t in personalization.tracked.items():
         o = old.object(key)
-        old_pts = np.asarray(old.voxel_coords)[old_mem[o.object_id]] * vs
-        od = ObjectDiff(key, t.label, t.name, o.class_name, "missing", centroid_old=old_pts.mean(0))
+        pts = np.asarray(old.voxel_coords)[old_mem[o.object_id]] * vs
+        od = ObjectDiff(key, t.label, t.name, o.class_name, "missing", centroid_old=pts.mean(0))
         results.append(od)
         entry = model.labels.get(t.label)
         if entry is None or not entry.active:
             od.state = "untrained"
-            continue
-        found = _find(o, entry.index, ids, new, new_pts, claimed, cfg, d_frag)
-        if found is None:
-            continue
-        anchor, parts, others = found
-        lookalike_keys.update(others)
-        od.matched, od.parts, od.identification = anchor.key, parts, anchor
-        claimed.update([anchor.key, *parts])
-        _place(od, old_pts, np.concatenate([new_pts[k] for k in [anchor.key, *parts]]), thr, up, vs)
+        else:
+            trained.append((od, entry.index))
+    old_shapes = describe(old, old_mem, [od.key for od, _ in trained])
+    new_shapes = [
+        dataclasses.replace(x, points=new_pts[x.key]) for x in describe(new, new_mem, things)
+    ]
+    claimed: set[str] = set()
+    r = cfg.surface_voxels * vs
+    if trained and new_shapes:
+        refs = describe(
+            old,
+            old_mem,
+            [o.key for o in old.objects if not o.stuff and o.key not in personalization.tracked],
+        )
+        model_d = np.stack([class_dist[[row_of[k] for k in things], c] for _, c in trained])
+        model_scale = between_object_distance(model)
+        ev = gather_evidence(old_shapes, new_shapes, refs, model_d, model_scale)
+        in_place = _in_place(old_shapes, new_shapes, r, cfg.in_place_fraction)
+        for i, j in _assign(ev.combined, in_place, cfg):
+            od = trained[i][0]
+            od.matched, od.in_place = new_shapes[j].key, bool(in_place[i, j])
+            od.evidence = ev.explain(od.key, od.matched)
+            claimed.add(od.matched)
+        # An anchor grows by the adjacent unmatched pieces that bring it closer to the
+        # remembered object (an object cut into pieces on the new version).
+        col = {x.key: j for j, x in enumerate(new_shapes)}
+        adjacency = object_adjacency(new, things)
+        size = {x.key: x.n_voxels for x in new_shapes}
+
+        def union_evidence(i: int, keys: list[str]):
+            parts = [new_shapes[col[k]] for k in keys]
+            w = np.array([x.n_voxels for x in parts], float)
+            md = np.array([[np.average(model_d[i, [col[k] for k in keys]], weights=w)]])
+            u = merged_shape(parts, keys[0])
+            return gather_evidence([old_shapes[i]], [u], refs, md, model_scale)
+
+        for i, (od, _) in enumerate(trained):
+            if od.matched is None:
+                continue
+            best = float(ev.combined[i, col[od.matched]])
+            free = [k for k in things if k not in claimed]
+            while True:
+                mine = [od.matched, *od.parts]
+                trials = sorted({m for k in mine for m in adjacency[k]} & set(free))
+                scored = [(float(union_evidence(i, [*mine, k]).combined[0, 0]), k) for k in trials]
+                if not scored or min(scored)[0] > best:
+                    break
+                best, k = min(scored)
+                od.parts.append(k)
+                free.remove(k)
+                claimed.add(k)
+            if od.parts:
+                od.evidence = union_evidence(i, [od.matched, *od.parts]).explain(od.key, od.matched)
+        # Second round: an object cut into pieces on the new version matches their union.
+        left = [i for i, (od, _) in enumerate(trained) if od.matched is None]
+        groups = [
+            g
+            for g in _adjacent_groups(adjacency, [k for k in things if k not in claimed], size)
+            if len(g) > 1
+        ]
+        if left and groups:
+            unions = [merged_shape([new_shapes[col[k]] for k in g], g[0]) for g in groups]
+            w = [np.array([new_shapes[col[k]].n_voxels for k in g], float) for g in groups]
+            model_u = np.array(
+                [
+                    [
+                        float(np.average(model_d[i, [col[k] for k in g]], weights=wg))
+                        for g, wg in zip(groups, w, strict=True)
+                    ]
+                    for i in left
+                ]
+            )
+            olds = [old_shapes[i] for i in left]
+            ev2 = gather_evidence(olds, unions, refs, model_u, model_scale)
+            ip2 = _in_place(olds, unions, r, cfg.in_place_fraction)
+            for a, b in _assign(ev2.combined, ip2, cfg):
+                od = trained[left[a]][0]
+                od.matched, od.parts, od.in_place = (
+                    groups[b][0],
+                    list(groups[b][1:]),
+                    bool(ip2[a, b]),
+                )
+                od.evidence = ev2.explain(od.key, groups[b][0])
+                claimed.update(groups[b])
+        up = up_axis(old)
+        for i, (od, _) in enumerate(trained):
+            if od.matched is None:
+                continue
+            old_pts = old_shapes[i].points
+            _place(
+                od,
+                old_pts,
+                np.concatenate([new_pts[k] for k in [od.matched, *od.parts]]),
+                thr,
+                up,
+                vs,
+            )
+            # Fragments: unmatched pieces on the surface the object has now.
+            tree = cKDTree(transform_points(od.motion, old_pts))
+            pieces = []
+            for k in things:
+                if k not in claimed:
+                    d, _ = tree.query(new_pts[k], k=1, distance_upper_bound=r)
+                    if np.mean(np.isfinite(d)) >= cfg.in_place_fraction:
+                        pieces.append(k)
+            if pieces:
+                od.parts += pieces
+                claimed.update(pieces)
+                found = np.concatenate([new_pts[k] for k in [od.matched, *od.parts]])
+                _place(od, old_pts, found, thr, up, vs)
     _occupancy(results, old, old_mem, new, reg, cfg)
     # Surfaces the old version still has: all but those of remembered objects now gone.
     gone = [old.object(od.key).object_id for od in results if od.state in ("missing", "moved")]
     still = np.asarray(old.voxel_coords)[~np.isin(old.voxel_object, gone)] * vs
     on_old = cKDTree(still)
-    look = {k: model.labels.entries[by_key[k].index].label for k in lookalike_keys - claimed}
+    labels_of = {e.index: e.label for e in model.labels.entries}
+    tracked_index = {c for _, c in trained}
+    look = {
+        k: labels_of[by_key[k].index]
+        for k in things
+        if k not in claimed and by_key[k].index in tracked_index
+    }
     new_list = _new_objects(new, by_key, claimed, look, new_pts, on_old, cfg)
     lookalikes = [
         NewObject(o.key, o.class_name, o.n_voxels, np.array(o.centroid), look[o.key], by_key[o.key])
@@ -313,60 +456,81 @@ def diff_versions(
     return Diff(results, new_list, reg, thr, ids, lookalikes)
 
 
+def _in_place(old: list[ObjectShape], new: list[ObjectShape], r: float, frac: float) -> np.ndarray:
+    """(n_old, n_new) bool: the old object's surface is mostly seen again as things, and the
+    new object lies on it or covers it (a small piece on the spot of an object that moved
+    away is not in place)."""
+    out = np.zeros((len(old), len(new)), dtype=bool)
+    if not old or not new:
+        return out
+    pts = np.concatenate([x.points for x in new])
+    owner = np.repeat(np.arange(len(new)), [x.n_voxels for x in new])
+    tree = cKDTree(pts)
+    sizes = np.array([x.n_voxels for x in new], dtype=np.float64)
+    for i, o in enumerate(old):
+        d, j = tree.query(o.points, k=1, distance_upper_bound=r)
+        hit = np.isfinite(d)
+        if hit.mean() < frac:
+            continue
+        covered = np.bincount(owner[j[hit]], minlength=len(new)) / max(o.n_voxels, 1)
+        near = cKDTree(o.points).query_ball_point(pts, r, return_length=True) > 0
+        on = np.bincount(owner[near], minlength=len(new)) / sizes
+        out[i] = (covered >= frac) | (on >= frac)
+    return out
+
+
+def _assign(combined: np.ndarray, in_place: np.ndarray, cfg: DiffConfig) -> list[tuple[int, int]]:
+    """One-to-one pairs (old row, new column) of least total scaled distance, each within its
+    bar (``match_in_place`` or ``match_elsewhere``)."""
+    if combined.size == 0:
+        return []
+    cost = combined / np.where(in_place, cfg.match_in_place, cfg.match_elsewhere)
+    cost = np.where(np.isfinite(cost), cost, 1e6)
+    rows, cols = linear_sum_assignment(cost)
+    return [(int(i), int(j)) for i, j in zip(rows, cols, strict=True) if cost[i, j] <= 1.0]
+
+
+def object_adjacency(scene: Scene, keys: list[str]) -> dict[str, set[str]]:
+    """For each object of ``keys``, the others of ``keys`` one of whose voxels is
+    26-adjacent to one of its voxels (computed once: matching asks it many times)."""
+    out: dict[str, set[str]] = {k: set() for k in keys}
+    if not keys:
+        return out
+    ids = np.array([scene.object(k).object_id for k in keys])
+    vo = np.asarray(scene.voxel_object)
+    rows = np.flatnonzero(np.isin(vo, ids))
+    key_of = {int(i): k for i, k in zip(ids, keys, strict=True)}
+    e = voxel_edges(np.asarray(scene.voxel_coords)[rows])
+    a, b = vo[rows[e[:, 0]]], vo[rows[e[:, 1]]]
+    for x, y in {(int(x), int(y)) for x, y in zip(a, b, strict=True) if x != y}:
+        out[key_of[x]].add(key_of[y])
+        out[key_of[y]].add(key_of[x])
+    return out
+
+
+def _adjacent_groups(adjacency: dict[str, set[str]], keys, size: dict[str, int]) -> list[list[str]]:
+    """The objects ``keys`` grouped by adjacency among themselves (connected components),
+    each group largest object first."""
+    keys = list(keys)
+    col = {k: n for n, k in enumerate(keys)}
+    a = [col[k] for k in keys for m in adjacency.get(k, ()) if m in col]
+    b = [col[m] for k in keys for m in adjacency.get(k, ()) if m in col]
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(len(keys),) * 2)
+    n, label = connected_components(graph, directed=False)
+    groups = [[keys[m] for m in np.flatnonzero(label == c)] for c in range(n)]
+    return [sorted(g, key=lambda k: -size[k]) for g in groups]
+
+
 def _occupancy(results, old: Scene, old_mem, new: Scene, reg: Registration, cfg) -> None:
     missing = [od for od in results if od.state == "missing"]
     if not missing:
         return
     tree = cKDTree(reg.apply(np.asarray(new.voxel_coords) * new.voxel_size_m))
-    r = cfg.old_surface_voxels * old.voxel_size_m
+    r = cfg.surface_voxels * old.voxel_size_m
     for od in missing:
         pts = np.asarray(old.voxel_coords)[old_mem[old.object(od.key).object_id]] * old.voxel_size_m
         d, _ = tree.query(pts, k=1, distance_upper_bound=r)
         od.occupied_fraction = float(np.mean(np.isfinite(d)))
-
-
-def _find(o, index: int, ids, new: Scene, new_pts: dict, claimed: set, cfg, d_frag: float):
-    """(anchor, fragment keys, look-alike keys) of remembered object ``o`` (class
-    ``index``) among the new version's objects, or None when none takes its class."""
-    vs = new.voxel_size_m
-    cands = [i for i in ids if i.index == index and i.key in new_pts]
-    if not cands:
-        return None
-    reach = max(cfg.attach_gap_voxels * vs, 0.5 * float(np.linalg.norm(o.size_m)))
-    size = {x.key: x.n_voxels for x in new.objects}
-    groups = _clusters(cands, new_pts, reach)
-
-    def best(group):  # its closest member to the training data (big ones preferred)
-        big = [c for c in group if size[c.key] >= cfg.min_new_voxels] or group
-        return min(c.distance for c in big)
-
-    group = min(groups, key=best)
-    anchor = max(group, key=lambda c: (size[c.key], -c.distance))
-    parts = [c.key for c in group if c is not anchor]
-    found = np.concatenate([new_pts[c.key] for c in group])
-    parts += [
-        i.key
-        for i in ids
-        if i.index < 0
-        and i.key in new_pts
-        and i.key not in claimed
-        and i.nearest_index == index
-        and i.distance <= d_frag
-        and size[i.key] <= cfg.max_fragment_fraction * o.n_voxels
-        and _gap(new_pts[i.key], found) <= reach
-    ]
-    others = [c.key for g in groups if g is not group for c in g]
-    return anchor, parts, others
-
-
-def _clusters(cands, pts: dict, reach: float) -> list[list]:
-    """Single-linkage groups of candidates whose voxel sets come within ``reach``."""
-    groups: list[list] = []
-    for c in cands:
-        touching = [g for g in groups if any(_gap(pts[c.key], pts[m.key]) <= reach for m in g)]
-        merged = [c] + [m for g in touching for m in g]
-        groups = [g for g in groups if not any(g is t for t in touching)] + [merged]
-    return groups
 
 
 def _place(od: ObjectDiff, old_pts, found, thr: float, up, vs: float) -> None:
@@ -375,18 +539,13 @@ def _place(od: ObjectDiff, old_pts, found, thr: float, up, vs: float) -> None:
     od.surface_distance_m = _surface_distance(old_pts, found)
     if od.surface_distance_m <= thr:
         od.state = "unchanged"
+        od.motion, od.displacement_m, od.rotation_deg = np.eye(4), np.zeros(3), 0.0
         return
     od.state = "moved"
     od.motion = object_motion(old_pts, found, up=up, voxel_size_m=vs)
     od.displacement_m = transform_points(od.motion, od.centroid_old[None])[0] - od.centroid_old
     R = od.motion[:3, :3]
     od.rotation_deg = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
-
-
-def _gap(a: np.ndarray, b: np.ndarray) -> float:
-    """Smallest distance between two point sets."""
-    small, large = (a, b) if len(a) <= len(b) else (b, a)
-    return float(cKDTree(large).query(small, k=1)[0].min())
 
 
 def _surface_distance(a: np.ndarray, b: np.ndarray) -> float:
@@ -397,20 +556,30 @@ def _surface_distance(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _new_objects(new: Scene, by_key, claimed, look: dict, new_pts, on_old: cKDTree, cfg):
-    """Unknown thing objects and look-alikes: big enough, mostly off the old surfaces."""
+    """Unmatched thing objects, adjacent pieces grouped: big enough, mostly off the old
+    surfaces."""
     out = []
-    r = cfg.old_surface_voxels * new.voxel_size_m
-    for o in new.objects:
-        i = by_key.get(o.key)
-        if o.stuff or i is None or o.key in claimed or o.n_voxels < cfg.min_new_voxels:
+    r = cfg.surface_voxels * new.voxel_size_m
+    free = [o.key for o in new.objects if not o.stuff and o.key not in claimed and o.key in by_key]
+    size = {o.key: o.n_voxels for o in new.objects}
+    for group in _adjacent_groups(object_adjacency(new, free), free, size):
+        n = sum(new.object(k).n_voxels for k in group)
+        if n < cfg.min_new_voxels:
             continue
-        if i.index >= 0 and o.key not in look:
-            continue
-        d, _ = on_old.query(new_pts[o.key], k=1, distance_upper_bound=r)
+        pts = np.concatenate([new_pts[k] for k in group])
+        d, _ = on_old.query(pts, k=1, distance_upper_bound=r)
         frac = float(np.mean(np.isfinite(d)))
         if frac <= cfg.max_old_surface_fraction:
-            c = np.array(o.centroid)
-            out.append(NewObject(o.key, o.class_name, o.n_voxels, c, look.get(o.key), i, frac))
+            o = new.object(group[0])
+            members = [new.object(k) for k in group]
+            c = np.average(
+                [m.centroid for m in members], axis=0, weights=[m.n_voxels for m in members]
+            )  # new frame
+            out.append(
+                NewObject(
+                    o.key, o.class_name, n, c, look.get(o.key), by_key[o.key], frac, group[1:]
+                )
+            )
     return out
 
 
@@ -505,7 +674,8 @@ def diff_colors(diff: Diff, old: Scene, new: Scene, *, fade: float = 0.5) -> Dif
             for k in [od.matched, *od.parts]:
                 colors[vo == ids[k]] = COLORS[od.state]
     for n in diff.new:
-        colors[vo == ids[n.key]] = COLORS["new"]
+        for k in [n.key, *n.parts]:
+            colors[vo == ids[k]] = COLORS["new"]
     missing = []
     for od in diff.by_state("missing"):
         m = old.object_mesh(od.key)

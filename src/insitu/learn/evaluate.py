@@ -59,11 +59,27 @@ def teach_from_truth(
     return actions, tracked
 
 
-def _prf(tp: int, fp: int, fn: int) -> dict:
-    p = tp / (tp + fp) if tp + fp else 1.0
-    r = tp / (tp + fn) if tp + fn else 1.0
-    f = 2 * p * r / (p + r) if p + r else 0.0
+def prf(tp: int, fp: int, fn: int) -> dict:
+    """Counts with precision, recall and F1; a rate with nothing to count is None.
+
+    A state that is neither in the truth nor predicted (tp = fp = fn = 0) has no F1: scoring
+    it 1 would inflate every mean over rooms where the state does not occur. Precision
+    without predictions and recall without truth are None likewise (F1 is then 0 when the
+    other side has cases: all of them were missed or all were wrong)."""
+    p = tp / (tp + fp) if tp + fp else None
+    r = tp / (tp + fn) if tp + fn else None
+    if tp + fp + fn == 0:
+        f = None
+    elif tp == 0:
+        f = 0.0
+    else:
+        f = 2 * p * r / (p + r)
     return {"tp": tp, "fp": fp, "fn": fn, "precision": p, "recall": r, "f1": f}
+
+
+def pooled_prf(scores: list[dict], states=("unchanged", "moved", "missing", "new")) -> dict:
+    """Per state, :func:`prf` of the counts summed over several scored diffs."""
+    return {s: prf(*(sum(sc[s][k] for sc in scores) for k in ("tp", "fp", "fn"))) for s in states}
 
 
 def score_diff(
@@ -98,7 +114,7 @@ def score_diff(
         tp = sum(gt_state[k] == s and pred_state.get(k) == s for k in tracked)
         fp = sum(gt_state[k] != s and pred_state.get(k) == s for k in tracked)
         fn = sum(gt_state[k] == s and pred_state.get(k) != s for k in tracked)
-        out[s] = _prf(tp, fp, fn)
+        out[s] = prf(tp, fp, fn)
     gt_new = voxel_instances(new_scene, day2_room)
     counts = np.bincount(gt_new, minlength=max(truth) + 1)
     added = {
@@ -110,7 +126,7 @@ def score_diff(
     hits = {major[n.key][0] for n in diff.new}
     fp = sum(major[n.key][0] not in added for n in diff.new)
     tp = len(added & hits)
-    out["new"] = _prf(tp, fp, len(added) - tp)
+    out["new"] = prf(tp, fp, len(added) - tp)
     pos1 = {o.instance_id: np.array(o.position) for o in day1_room.objects}
     errors = {}
     for k, i in tracked.items():

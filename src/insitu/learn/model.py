@@ -58,6 +58,10 @@ class ModelConfig:
     """Dropout between head layers (the paper: 0.5)."""
     edge_mode: str = "fused"
     """EdgeConv implementation (see :class:`EdgeConv`): "fused", "split" or "naive"."""
+    spatial_graph: bool = False
+    """The last 3 input columns are node positions, and the first EdgeConv's k-NN graph is
+    built from them (the object's 3D neighbourhood, as DGCNN's first layer on point
+    clouds); later layers build theirs in their input space as always."""
 
     def __post_init__(self) -> None:
         if self.in_dim < 1 or self.n_classes < 1 or self.k < 1:
@@ -71,6 +75,8 @@ class ModelConfig:
             raise ConfigError("ModelConfig: head_dims must be positive")
         if self.edge_mode not in EDGE_MODES:
             raise ConfigError(f"ModelConfig: edge_mode must be one of {EDGE_MODES}")
+        if self.spatial_graph and self.in_dim < 3:
+            raise ConfigError("ModelConfig: spatial_graph needs 3 position columns")
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"ModelConfig: dropout must be in [0, 1), got {self.dropout}")
         object.__setattr__(self, "edge_dims", tuple(int(d) for d in self.edge_dims))
@@ -84,6 +90,7 @@ class ModelConfig:
     @staticmethod
     def from_dict(d: dict) -> ModelConfig:
         d = dict(d)
+        d.setdefault("spatial_graph", False)  # models saved before it existed
         d["edge_dims"] = tuple(d["edge_dims"])
         d["head_dims"] = tuple(d["head_dims"])
         return ModelConfig(**d)
@@ -138,10 +145,11 @@ class EdgeConv(nn.Module):
         self.bn = nn.BatchNorm1d(out_dim)
         self.act = nn.LeakyReLU(0.2)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, N, C) -> (B, N, C')."""
+    def forward(self, x: torch.Tensor, idx: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, N, C) -> (B, N, C'); ``idx`` (B, N, k): a given graph (default: k-NN of x)."""
         C = x.shape[2]
-        idx = knn(x, self.k)
+        if idx is None:
+            idx = knn(x, self.k)
         if self.mode == "naive":
             xj = gather_neighbours(x, idx)
             xi = x[:, :, None, :].expand_as(xj)
@@ -253,9 +261,12 @@ class GraphClassifier(nn.Module):
         if x.ndim != 3 or x.shape[2] != self.config.in_dim:
             raise ShapeError(f"graphs: expected (B, N, {self.config.in_dim}), got {tuple(x.shape)}")
         h = self.proj(x) if self.proj is not None else x
+        # The first graph: the nodes' 3D neighbourhood, or k-NN in the projected attributes.
+        idx = knn(x[..., -3:], self.config.k) if self.config.spatial_graph else None
         outs = []
         for layer in self.edges:
-            h = layer(h)
+            h = layer(h, idx)
+            idx = None
             outs.append(h)
         h = self.lift(torch.cat(outs, dim=2))
         pooled = torch.cat([h.max(dim=1).values, h.mean(dim=1)], dim=1)

@@ -214,13 +214,33 @@ def identify(
         ConfigError: the model has no open-set calibration, or the scene's features are of
             another encoder or width.
     """
+    ids, _ = identify_with_distances(
+        model, scene, keys=keys, n_graphs=n_graphs, seed=seed, threshold_scale=threshold_scale
+    )
+    return ids
+
+
+def identify_with_distances(
+    model: InsituModel,
+    scene: Scene,
+    *,
+    keys: list[str] | None = None,
+    n_graphs: int = N_GRAPHS,
+    seed: int = 0,
+    threshold_scale: float = 1.0,
+) -> tuple[list[Identification], np.ndarray]:
+    """:func:`identify`, and (n, C) the distance of each object to each class: to the
+    class's nearest training draw (inf for classes without one, or inactive)."""
     model.check_scene(scene)
     rule = model.openset
     if not rule:
         raise ConfigError("the model has no open-set calibration (train it first)")
+    if threshold_scale <= 0:
+        raise ConfigError(f"threshold_scale must be > 0, got {threshold_scale}")
     objs = scene.objects if keys is None else [scene.object(k) for k in keys]
+    n_classes = len(model.labels)
     if not objs:
-        return []
+        return [], np.zeros((0, n_classes))
     members = object_members(scene)
     pool = GraphPool.build(
         [(node_attributes(scene, members[o.object_id], model.nodes), 0, o.key) for o in objs]
@@ -236,9 +256,12 @@ def identify(
     usable = torch.from_numpy(active[bank_class])
     d = _cosine_distance(E, bank)
     d[:, ~usable] = float("inf")
+    per_class = np.full((len(objs), n_classes), np.inf)
+    dn = d.numpy()
+    for c in np.unique(bank_class):
+        if active[c]:
+            per_class[:, c] = dn[:, bank_class == c].min(1)
     dist, near = d.min(1)
-    if threshold_scale <= 0:
-        raise ConfigError(f"threshold_scale must be > 0, got {threshold_scale}")
     tau = float(rule["threshold"]) * threshold_scale
     bank_class_t = torch.from_numpy(bank_class)
     out = []
@@ -263,4 +286,31 @@ def identify(
                 nearest_index=int(bank_class[j]),
             )
         )
-    return out
+    return out, per_class
+
+
+def between_object_distance(model: InsituModel) -> float:
+    """The median distance between the training draws of a personalised object and those
+    of another training object (personalised or null): how far apart the model puts two
+    different objects of the training scan (the ``model`` cue's scale in
+    :mod:`insitu.learn.evidence`)."""
+    rule = model.openset or {}
+    if "bank" not in rule:
+        raise ConfigError("the model has no open-set calibration (train it first)")
+    bank = torch.as_tensor(np.asarray(rule["bank"]), dtype=torch.float32)
+    classes = np.asarray(rule["bank_class"])
+    tags = np.asarray([str(t) for t in rule["bank_tag"]])
+    d = _cosine_distance(bank, bank).numpy()
+    uniq, tag_id = np.unique(tags, return_inverse=True)
+    values = []
+    for t in range(len(uniq)):
+        rows = tag_id == t
+        if classes[rows][0] <= 0:
+            continue
+        # nearest draw of each other object: min over its draws, per object
+        sub = d[rows]
+        mins = np.full(len(uniq), np.inf)
+        np.minimum.at(mins, tag_id, sub.min(0))
+        mins[t] = np.inf
+        values.extend(mins[np.isfinite(mins)].tolist())
+    return float(np.median(values)) if values else float(rule.get("d_between", 1.0))

@@ -73,10 +73,13 @@ class TrainConfig:
     """Stop after this much wall-clock training time (None: no limit)."""
     seed: int = 0
     """Seeds the weights, the graph draws and dropout."""
-    use_color: bool = False
+    use_color: bool = True
     """Node attribute: append colour (only for a new model)."""
-    use_offset: bool = False
-    """Node attribute: append the offset to the object's centroid (only for a new model)."""
+    use_normal: bool = True
+    """Node attribute: append the surface normal (only for a new model)."""
+    use_offset: bool = True
+    """Node attribute: append the offset to the object's centroid, and build the first
+    EdgeConv graph from these positions (only for a new model)."""
     max_rows_per_group: int = 4096
     """At most this many voxels of one object are kept to draw from (walls are large)."""
     memory_rows_per_group: int = 512
@@ -219,7 +222,11 @@ def train_model(
             net = copy.deepcopy(init.net).to(device)
             net.grow(len(labels), generator=torch.Generator().manual_seed(cfg.seed + 1))
         else:
-            mc = ModelConfig(in_dim=nodes.in_dim, n_classes=len(labels), **(model_config or {}))
+            mc = ModelConfig(
+                in_dim=nodes.in_dim,
+                n_classes=len(labels),
+                **{"spatial_graph": nodes.use_offset, **(model_config or {})},
+            )
             net = GraphClassifier(mc).to(device)
         model = InsituModel(net, labels, nodes, n_points=cfg.n_points, meta={})
         result = _fit(model, pool, present, cfg, device, t_start, on_progress)
@@ -246,7 +253,9 @@ def _prepare(sources, init: InsituModel | None, cfg: TrainConfig):
             init.check_scene(s.scene)
         nodes, labels = init.nodes, copy.deepcopy(init.labels)
     else:
-        nodes = NodeSpec(sources[0].scene.feature_dim, cfg.use_color, cfg.use_offset)
+        nodes = NodeSpec(
+            sources[0].scene.feature_dim, cfg.use_color, cfg.use_offset, cfg.use_normal
+        )
         labels = LabelTable()
     encoders = {s.scene.encoder_name for s in sources}
     if len(encoders) > 1:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 import torch
 
@@ -112,3 +114,32 @@ def _sphere_points(n: int) -> np.ndarray:
     r = np.sqrt(1 - z**2)
     phi = np.pi * (1 + 5**0.5) * i
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+_VOXEL_NORMALS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def voxel_normals(scene) -> np.ndarray:
+    """(N, 3) float32 unit surface normal at each surface voxel of ``scene``.
+
+    A voxel takes the area-weighted normal of its nearest mesh vertex (marching cubes
+    orients every face the same way against the TSDF's sign, so normals are consistent
+    across versions); a scene without faces gives zeros. Computed once per scene object:
+    a scene is read-only once built.
+    """
+    cached = _VOXEL_NORMALS.get(scene)
+    if cached is not None:
+        return cached
+    from scipy.spatial import cKDTree
+
+    mesh = scene.mesh
+    n = len(scene.voxel_coords)
+    if mesh.n_faces == 0 or n == 0:
+        out = np.zeros((n, 3), np.float32)
+    else:
+        vn = np.asarray(mesh.to_trimesh().vertex_normals, dtype=np.float32)
+        centres = np.asarray(scene.voxel_coords, dtype=np.float64) * scene.voxel_size_m
+        _, nearest = cKDTree(np.asarray(mesh.vertices)).query(centres, k=1)
+        out = np.ascontiguousarray(vn[nearest])
+    _VOXEL_NORMALS[scene] = out
+    return out

@@ -83,6 +83,8 @@ def apply_labels(records: Iterable[dict[str, Any]], labels: Iterable[Label]) -> 
             if not _live(objects, key):
                 continue
             obj = objects[key]
+            if p.get("carried_from"):
+                obj["carried_from"] = p["carried_from"]
             if label.action == "rename":
                 obj["name"] = p.get("name") or None
                 obj["remembered"] = True

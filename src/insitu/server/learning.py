@@ -326,6 +326,15 @@ def compute_diff(ctx: ServerContext, space: str, base: str, version: str) -> Dif
     return run
 
 
+def carry_over(ctx: ServerContext, run: DiffRun) -> list:
+    """Log on the run's later version what was taught on its base for every object found
+    (:func:`insitu.spaces.carry_over`), under the space's write lock."""
+    from insitu.spaces import carry_over as carry
+
+    with ctx.locks.write(run.base.space):
+        return carry(ctx.store, run.base.space, run.base.name, run.version.name, run.diff)
+
+
 def diff_public(run: DiffRun) -> dict[str, Any]:
     meta = run.model_meta
     return {
@@ -372,6 +381,7 @@ def missing_mesh(run: DiffRun) -> tuple[Mesh, list[str]]:
 
 __all__ = [
     "MODEL_DIR",
+    "carry_over",
     "compute_diff",
     "diff_public",
     "load_space_model",

@@ -113,6 +113,11 @@ class ObjectPublic(BaseModel):
     remembered: bool = False
     merged_into: str | None = Field(None, description="Key of the object it is now part of.")
     members: list[str] = Field(description="Keys it is made of (itself first).")
+    carried_from: dict[str, Any] | None = Field(
+        None,
+        description="Where its name and label came from: {version, key} of the object a diff "
+        "found it to be (POST /diff/carry-over).",
+    )
 
 
 class ObjectsPublic(BaseModel):
@@ -253,6 +258,10 @@ class DiffObjectPublic(BaseModel):
     centroid_new: list[float] | None
     motion: list[list[float]] | None = Field(description="(4, 4) rigid motion, base frame.")
     identification: dict[str, Any] | None
+    evidence: dict[str, float] | None = Field(
+        None, description="Scaled distances of the match: model, feature, color, shape, combined."
+    )
+    in_place: bool = Field(False, description="Found where it was (in the base's frame).")
 
 
 class DiffNewPublic(BaseModel):
@@ -263,7 +272,19 @@ class DiffNewPublic(BaseModel):
     n_voxels: int
     centroid_m: list[float]
     resembles: str | None = Field(description="Look-alikes: the label it is taken for.")
+    parts: list[str] = Field([], description="Adjacent keys reported with it as one object.")
     identification: dict[str, Any] | None
+
+
+class CarryOverPublic(BaseModel):
+    """The labels a carry-over logged on the later version."""
+
+    space: str
+    base: str
+    version: str
+    added: list[LabelPublic] = Field(
+        description="In the order they apply (merge, remember, rename)."
+    )
 
 
 class DiffPublic(BaseModel):

@@ -10,7 +10,7 @@ from fastapi import APIRouter, Query, Response
 from insitu.server import learning
 from insitu.server.context import Ctx
 from insitu.server.routers.meshes import _MESH_RESPONSES, Format, mesh_response
-from insitu.server.schemas import DiffPublic
+from insitu.server.schemas import CarryOverPublic, DiffPublic, LabelPublic
 
 router = APIRouter(prefix="/spaces/{space}", tags=["diff"])
 
@@ -28,6 +28,28 @@ def diff_versions(
     (POST /learn first); 422: base and version are the same."""
     run = learning.compute_diff(ctx, space, base, version)
     return DiffPublic(**learning.diff_public(run))
+
+
+@router.post("/diff/carry-over", summary="Keep what was taught on base for the objects found")
+def carry_over(
+    space: str,
+    ctx: Ctx,
+    base: Annotated[str, Query(description="The earlier version (vNNN).")],
+    version: Annotated[str, Query(description="The later version (vNNN or latest).")] = "latest",
+) -> CarryOverPublic:
+    """For every object remembered on ``base`` that the diff finds in ``version``: log on
+    ``version`` its merge with its fragments, remember it under its label and give it its
+    personal name (each label's payload says ``carried_from``). Objects already taught on
+    ``version`` keep what the user did there; a second call adds nothing. 404: unknown
+    version; 409: no model yet; 422: base and version are the same."""
+    run = learning.compute_diff(ctx, space, base, version)
+    added = learning.carry_over(ctx, run)
+    return CarryOverPublic(
+        space=run.base.space,
+        base=run.base.name,
+        version=run.version.name,
+        added=[LabelPublic(**lab.to_dict()) for lab in added],
+    )
 
 
 @router.get(

@@ -338,15 +338,28 @@ async function showDiff(b, v) {
   if (!b || !v) return;
   if (b === v) { say('Pick two different versions to compare.', 'info'); return; }
   await task(`Comparing ${b} and ${v}`, async () => {
-    const diff = await api(`${base()}/diff?base=${encodeURIComponent(b)}&version=${encodeURIComponent(v)}`);
+    const q = `base=${encodeURIComponent(b)}&version=${encodeURIComponent(v)}`;
+    const diff = await api(`${base()}/diff?${q}`);
+    // The objects found keep what the user taught on the base: names, merges, labels.
+    const carried = await api(`${base()}/diff/carry-over?${q}`, { method: 'POST' });
+    const kept = carried.added.filter((l) => l.action === 'remember').length;
+    if (kept) say(`${kept} object${kept === 1 ? '' : 's'} of ${v} keep their names and labels from ${b}.`, 'info');
     const [old, now] = await Promise.all([b, v].map((x) => api(`${vbase(x)}/objects`).then((r) => new Map(r.data.map((o) => [o.key, o])))));
     state.search = null; renderResults();
-    state.diff = { ...diff, base: b, version: v, old, now };
+    state.diff = { ...diff, data: diffEntries(diff), base: b, version: v, old, now };
     if (state.version !== v) { state.version = v; $('version').value = v; await loadObjects(); }
     await loadMesh();
     await drawDiff();
     renderDiff();
   });
+}
+
+// One row per remembered object (key: its key in the later version, base_key: in the base)
+// and per new object, from the server's diff (objects / new).
+function diffEntries(diff) {
+  const rows = diff.objects.map((o) => ({ state: o.state, key: o.matched, base_key: o.key, name: o.name, label: o.label, distance_m: o.distance_m }));
+  for (const n of diff.new) rows.push({ state: 'new', key: n.key, base_key: null, name: null, label: null });
+  return rows;
 }
 
 async function drawDiff() {
@@ -370,7 +383,7 @@ function renderDiff() {
   const d = state.diff;
   $('diff-exit').hidden = !d; $('diff-legend').hidden = !d;
   if (!d) { $('diff-list').replaceChildren(); return; }
-  const order = { missing: 0, moved: 1, new: 2, unchanged: 3 };
+  const order = { missing: 0, moved: 1, new: 2, unchanged: 3, untrained: 4 };
   const rows = [...d.data].sort((a, b) => order[a.state] - order[b.state]);
   if (!rows.length) { $('diff-list').innerHTML = '<li class="muted">no remembered objects to compare: remember some first</li>'; return; }
   $('diff-list').replaceChildren(...rows.map((e) => {
@@ -379,8 +392,8 @@ function renderDiff() {
     li.dataset.state = e.state;
     const o = (e.key && d.now.get(e.key)) || (e.base_key && d.old.get(e.base_key));
     li.innerHTML = `<span class="dot ${e.state}"></span><span class="label"></span><span class="score"></span>`;
-    li.querySelector('.label').textContent = o ? (o.name ?? o.class_name) : (e.key ?? e.base_key);
-    li.querySelector('.score').textContent = e.state;
+    li.querySelector('.label').textContent = e.name ?? o?.name ?? o?.class_name ?? e.key ?? e.base_key;
+    li.querySelector('.score').textContent = e.state === 'moved' ? `moved ${Math.round(100 * e.distance_m)} cm` : e.state;
     li.onclick = () => { if (o) view.flyTo(box3(o)); if (e.key && state.objects.has(e.key)) select(e.key); };
     return li;
   }));

@@ -1,0 +1,186 @@
+"""Evidence that two objects of two versions are the same object: the model and three cues.
+
+The in-situ model alone decides poorly when the encoder is weak (its features barely tell
+a vase from a bottle), so re-identification weighs four independent pieces of evidence,
+each a distance between an old object ``a`` and a new object ``b``:
+
+- ``model``: the cosine distance of ``b``'s embedding to the nearest training draw of
+  ``a``'s class (the learnt identity; :mod:`insitu.learn.reid`);
+- ``feature``: the cosine distance between the two objects' mean fused features (the
+  encoder's own say, independent of training);
+- ``color``: the Hellinger distance between their colour histograms (4 x 4 x 4 RGB bins);
+- ``shape``: the mean absolute log ratio of their sorted principal extents (rotation
+  invariant: an object turned on the floor keeps its extents).
+
+Each distance is divided by its *scale*: the median distance between a remembered object
+and the other thing objects of the version it was taught on, i.e. how different two
+different objects of this room are by that cue. A scaled distance of 1 means "as different
+as two objects usually are here", 0 "identical"; the combined distance is the median
+over the cues (the mean of the middle two): one cue that is off, such as colour under
+other light or extents of an object seen from one side, does not decide, and neither does
+the model alone. The scales come from the scan itself, so the same thresholds hold for an oracle
+encoder (whose feature distances between objects are large) and for a weak one (whose
+are small), and for synthetic rooms and real captures alike.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from insitu.scene.scene import Scene
+
+CUES = ("model", "feature", "color", "shape")
+"""The pieces of evidence, in the order of :attr:`Evidence.cues`."""
+COLOR_BINS = 4
+"""Histogram bins per RGB channel."""
+
+
+@dataclass(frozen=True)
+class ObjectShape:
+    """What the cues compare of one object.
+
+    Attributes:
+        key: the object's key in its scene.
+        points: (n, 3) voxel centres in metres (its scene's frame).
+        feature: (D,) unit mean of its voxel features (zeros if none was ever sampled).
+        color_hist: (COLOR_BINS**3,) normalised colour histogram.
+        extents: (3,) principal extents in metres, largest first (4 standard deviations,
+            about the full width of a uniform surface).
+    """
+
+    key: str
+    points: np.ndarray
+    feature: np.ndarray
+    color_hist: np.ndarray
+    extents: np.ndarray
+
+    @property
+    def n_voxels(self) -> int:
+        return len(self.points)
+
+
+def describe(scene: Scene, members: dict[int, np.ndarray], keys: list[str]) -> list[ObjectShape]:
+    """:class:`ObjectShape` of the objects ``keys`` of ``scene`` (``members``: object id ->
+    voxel indices, as :func:`insitu.learn.data.object_members`)."""
+    out = []
+    coords = np.asarray(scene.voxel_coords)
+    feats = np.asarray(scene.voxel_features)
+    colors = np.asarray(scene.voxel_color)
+    for key in keys:
+        rows = members[scene.object(key).object_id]
+        p = coords[rows].astype(np.float64) * scene.voxel_size_m
+        f = feats[rows].astype(np.float32).sum(0)
+        f /= max(float(np.linalg.norm(f)), 1e-12)
+        q = (colors[rows].astype(np.int64) * COLOR_BINS) // 256
+        h = np.bincount(
+            (q[:, 0] * COLOR_BINS + q[:, 1]) * COLOR_BINS + q[:, 2], minlength=COLOR_BINS**3
+        ).astype(np.float64)
+        h /= max(h.sum(), 1.0)
+        if len(p) >= 3:
+            ev = np.linalg.eigvalsh(np.cov((p - p.mean(0)).T))[::-1]
+            ext = 4.0 * np.sqrt(np.clip(ev, 0.0, None))
+        else:
+            ext = np.zeros(3)
+        ext = np.maximum(ext, scene.voxel_size_m)  # a flat object is still a voxel thick
+        out.append(ObjectShape(key, p, f, h, ext))
+    return out
+
+
+def merged_shape(parts: list[ObjectShape], key: str) -> ObjectShape:
+    """The shape of several objects taken as one (pieces of one object cut apart)."""
+    w = np.array([x.n_voxels for x in parts], dtype=np.float64)
+    p = np.concatenate([x.points for x in parts])
+    f = (w[:, None] * np.stack([x.feature for x in parts])).sum(0)
+    f /= max(float(np.linalg.norm(f)), 1e-12)
+    h = (w[:, None] * np.stack([x.color_hist for x in parts])).sum(0) / w.sum()
+    ev = np.linalg.eigvalsh(np.cov((p - p.mean(0)).T))[::-1] if len(p) >= 3 else np.zeros(3)
+    ext = np.maximum(
+        4.0 * np.sqrt(np.clip(ev, 0.0, None)), np.stack([x.extents for x in parts]).min()
+    )
+    return ObjectShape(key, p, f.astype(np.float32), h, ext)
+
+
+def cue_distances(a: list[ObjectShape], b: list[ObjectShape]) -> np.ndarray:
+    """(3, len(a), len(b)) raw ``feature``, ``color`` and ``shape`` distances."""
+    fa = np.stack([x.feature for x in a])
+    fb = np.stack([x.feature for x in b])
+    feature = np.clip(1.0 - fa @ fb.T, 0.0, 2.0)
+    ha = np.sqrt(np.stack([x.color_hist for x in a]))
+    hb = np.sqrt(np.stack([x.color_hist for x in b]))
+    color = np.sqrt(np.clip(1.0 - ha @ hb.T, 0.0, 1.0))  # Hellinger
+    ea = np.log(np.stack([x.extents for x in a]))
+    eb = np.log(np.stack([x.extents for x in b]))
+    shape = np.abs(ea[:, None, :] - eb[None, :, :]).mean(2)
+    return np.stack([feature, color, shape])
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """Scaled distances between old (remembered) and new objects.
+
+    Attributes:
+        old_keys, new_keys: the rows and columns.
+        cues: (len(CUES), n_old, n_new) scaled distances (1 = as different as two
+            different objects of the old version).
+        scales: (len(CUES),) the raw distance each cue was divided by.
+    """
+
+    old_keys: list[str]
+    new_keys: list[str]
+    cues: np.ndarray
+    scales: np.ndarray
+
+    @property
+    def combined(self) -> np.ndarray:
+        """(n_old, n_new) median of the scaled cue distances."""
+        return np.median(self.cues, axis=0)
+
+    def explain(self, old_key: str, new_key: str) -> dict[str, float]:
+        i, j = self.old_keys.index(old_key), self.new_keys.index(new_key)
+        out = {c: round(float(self.cues[k, i, j]), 4) for k, c in enumerate(CUES)}
+        out["combined"] = round(float(self.combined[i, j]), 4)
+        return out
+
+
+def gather_evidence(
+    old: list[ObjectShape],
+    new: list[ObjectShape],
+    references: list[ObjectShape],
+    model_distance: np.ndarray,
+    model_scale: float,
+) -> Evidence:
+    """Scaled evidence between ``old`` and ``new`` objects.
+
+    Args:
+        old: the remembered objects (old version); new: candidate objects (new version).
+        references: the other thing objects of the old version (they set the scales).
+        model_distance: (n_old, n_new) the model's distance of each new object to each
+            old object's class.
+        model_scale: the model's distance between different training objects.
+    """
+    raw = cue_distances(old, new)
+    scales = np.ones(len(CUES))
+    scales[0] = model_scale
+    if references:
+        between = cue_distances(old, references)
+        own = np.array([[x.key == r.key for r in references] for x in old])
+        for k in range(3):
+            d = between[k][~own]
+            if d.size:
+                scales[k + 1] = float(np.median(d))
+    scales = np.maximum(scales, 1e-6)
+    cues = np.concatenate([np.asarray(model_distance)[None], raw]) / scales[:, None, None]
+    return Evidence([x.key for x in old], [x.key for x in new], cues, scales)
+
+
+__all__ = [
+    "CUES",
+    "Evidence",
+    "ObjectShape",
+    "cue_distances",
+    "describe",
+    "gather_evidence",
+    "merged_shape",
+]
