@@ -75,8 +75,9 @@ def test_tour_of_every_route(synth, client):
     call("POST", f"/spaces/office/versions/v000/objects/{a}/rename", 200, json={"name": "mine"})
     call("POST", f"/spaces/office/versions/v000/objects/{b}/remember", 200)
     call("POST", f"/spaces/office/versions/v000/objects/{b}/forget", 200)
-    call("POST", "/spaces/office/versions/v000/objects/merge", 200, json={"keys": [a, b]})
-    call("POST", "/spaces/office/versions/v000/objects/undo", 200)
+    merged = call("POST", "/spaces/office/versions/v000/objects/merge", 200, json={"keys": [a, b]})
+    undo = {"label_id": merged.json()["label"]["id"]}
+    call("POST", "/spaces/office/versions/v000/objects/undo", 200, json=undo)
     assert call("GET", "/spaces/office/versions/v000/labels", 200).json()["count"] == 3
     call("GET", "/spaces/office/versions/v000/mesh", 200)
     call("GET", "/spaces/office/versions/v000/mesh?format=ply&color=class", 200)

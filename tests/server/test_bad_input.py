@@ -333,9 +333,7 @@ CASES: dict[str, Case] = {
     "forget an object not remembered": Case(
         409, "not remembered", lambda c, s, r: c.post(f"{OBJECTS}/tv:0/forget")
     ),
-    "undo with nothing to undo": Case(
-        409, "no action to undo", lambda c, s, r: c.post(f"{OBJECTS}/undo")
-    ),
+    "undo without a label id": Case(422, "label_id", lambda c, s, r: c.post(f"{OBJECTS}/undo")),
     "undo unknown action": Case(
         404, "no action 4242", lambda c, s, r: c.post(f"{OBJECTS}/undo", json={"label_id": 4242})
     ),

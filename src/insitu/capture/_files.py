@@ -9,21 +9,20 @@ import json
 from pathlib import Path
 
 import numpy as np
-from PIL import Image, UnidentifiedImageError
+from PIL import Image
 
+from insitu.capture.imageio import _budget, open_header, read_text
 from insitu.errors import CaptureError
+
+MAX_JSON_BYTES = 16 << 20
+"""Largest JSON metadata file parsed (a 10 000-frame transforms.json is about 5 MB)."""
 
 # Modes Pillow gives single-channel 16-bit PNGs ("I" in older versions).
 _DEPTH_MODES = {"I;16", "I;16B", "I;16L", "I;16N", "I"}
 
 
 def _header(path: Path) -> Image.Image:
-    if not path.is_file():
-        raise CaptureError(f"{path}: file is missing")
-    try:
-        return Image.open(path)  # lazy: reads the header only
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
-        raise CaptureError(f"{path}: unreadable image ({exc})") from None
+    return open_header(path)  # lazy: reads the header only (and checks the pixel limit)
 
 
 def image_size(path: Path) -> tuple[int, int]:
@@ -51,8 +50,11 @@ def read_u8_map(path: Path, *, max_value: int | None = None) -> np.ndarray:
     """(h, w) uint8 single-channel image, e.g. a confidence map, optionally range-checked."""
     with _header(path) as img:
         try:
+            budget = _budget.get()
+            if budget is not None:
+                budget.admit(img, path)
             img.load()
-        except (OSError, SyntaxError, ValueError) as exc:
+        except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as exc:
             raise CaptureError(f"{path}: unreadable image ({exc})") from None
         arr = np.asarray(img)
     if arr.ndim != 2 or arr.dtype != np.uint8:
@@ -66,11 +68,9 @@ def read_u8_map(path: Path, *, max_value: int | None = None) -> np.ndarray:
 
 def load_json(path: Path) -> dict:
     """A JSON object from a file."""
-    if not path.is_file():
-        raise CaptureError(f"{path}: file is missing")
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        data = json.loads(read_text(path, max_bytes=MAX_JSON_BYTES))
+    except (json.JSONDecodeError, RecursionError) as exc:
         raise CaptureError(f"{path}: not valid JSON ({exc})") from None
     if not isinstance(data, dict):
         raise CaptureError(f"{path}: expected a JSON object, got {type(data).__name__}")

@@ -50,6 +50,14 @@ class CaptureOptions:
             raise ConfigError(f"max_depth_m must be > 0, got {self.max_depth_m}")
         if not 0 < self.color_scale <= 4:
             raise ConfigError(f"color_scale must be in (0, 4], got {self.color_scale}")
+        for name in ("intrinsics", "color_intrinsics"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if len(value) != 4 or not all(math.isfinite(float(v)) for v in value):
+                raise ConfigError(f"{name} must be four finite numbers fx, fy, cx, cy, got {value}")
+            if not all(float(v) > 0 for v in value):
+                raise ConfigError(f"{name}: fx, fy, cx and cy must be > 0, got {value}")
 
     def select(self, n: int) -> list[int]:
         """Indices kept out of ``n`` source frames."""
@@ -120,13 +128,18 @@ class CaptureReader(ABC):
         for i in self._selected:
             frame = self._load(self._entries[i], i)
             if frame is not None:
-                yield frame
+                yield check_camera(frame, self._where(i))
         if self.skipped.count:
             log.warning("%s: skipped %s", self.path, self.skipped.summary())
 
     def frame(self, k: int) -> Frame | None:
         """The k-th selected frame (``None`` if the reader skips it)."""
-        return self._load(self._entries[self._selected[k]], self._selected[k])
+        i = self._selected[k]
+        frame = self._load(self._entries[i], i)
+        return None if frame is None else check_camera(frame, self._where(i))
+
+    def _where(self, index: int) -> str:
+        return f"{self.path}: frame {index}"
 
     def source_index(self, k: int) -> int:
         """Index in the capture's own frame list of the k-th selected frame."""
@@ -165,6 +178,43 @@ class CaptureReader(ABC):
                 "registered": bool(np.allclose(first.T_color_depth, np.eye(4))),
             }
         return out
+
+
+PRINCIPAL_POINT_RANGE = (0.2, 0.8)
+"""Where the principal point may lie, as a fraction of the image's width and height: real
+cameras have it near the centre, so one outside means intrinsics that belong to another
+resolution (a depth image at half size with the full-size K, a colour image scaled but not
+its K)."""
+
+
+def check_camera(frame: Frame, where: str, *, principal_point: bool = False) -> Frame:
+    """Refuse intrinsics that fusion would turn into garbage: non-finite, a focal length
+    <= 0 (all-zero K divides by zero), and with ``principal_point`` (the server's upload
+    check) a principal point far from the image's centre.
+
+    Raises:
+        CaptureError: naming the frame, the camera and the problem.
+    """
+    lo, hi = PRINCIPAL_POINT_RANGE
+    for what, K, (h, w) in (
+        ("depth", frame.K_depth, frame.depth_hw),
+        ("colour", frame.K_color, frame.color_hw),
+    ):
+        name = f" ({frame.name})" if frame.name else ""
+        if not np.isfinite(K).all():
+            raise CaptureError(f"{where}{name}: the {what} intrinsics contain NaN or inf")
+        fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+        if not (fx > 0 and fy > 0):
+            raise CaptureError(
+                f"{where}{name}: the {what} camera's focal length must be > 0, got fx={fx:g}, "
+                f"fy={fy:g}"
+            )
+        if principal_point and not (lo * w <= cx <= hi * w and lo * h <= cy <= hi * h):
+            raise CaptureError(
+                f"{where}{name}: the {what} principal point ({cx:g}, {cy:g}) is far from the "
+                f"centre of its {w} x {h} image: the intrinsics do not fit this resolution"
+            )
+    return frame
 
 
 def check_pose(T: np.ndarray, where: str) -> np.ndarray:

@@ -1,7 +1,17 @@
-"""Image file reading with errors that name the file."""
+"""Image file reading with errors that name the file, under pixel limits checked from the
+header before anything is decoded.
+
+:func:`image_limits` sets, for the reads of the current thread (or task) inside it, the most
+pixels one image and all images together may have; the server wraps every upload's check in
+it, so a 99 KB PNG claiming 12000 x 12000 pixels costs a header read, not gigabytes.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -9,14 +19,90 @@ from PIL import Image, UnidentifiedImageError
 
 from insitu.errors import CaptureError
 
+# Pillow's own bomb check raises DecompressionBombError (not an OSError) past twice its limit.
+_UNREADABLE = (
+    UnidentifiedImageError,
+    OSError,
+    SyntaxError,
+    ValueError,
+    Image.DecompressionBombError,
+)
 
-def _open(path: Path) -> Image.Image:
+
+@dataclass
+class ImageBudget:
+    """Pixel limits of a set of image reads (one upload's check)."""
+
+    max_image_pixels: int | None = None
+    """Most pixels of one image (width x height)."""
+    max_total_pixels: int | None = None
+    """Most pixels of all images read together."""
+    used: int = 0
+    """Pixels of the images read so far."""
+
+    def admit(self, img: Image.Image, path: Path) -> None:
+        """Count an opened (not yet decoded) image; raise CaptureError over a limit."""
+        pixels = int(img.width) * int(img.height)
+        if self.max_image_pixels is not None and pixels > self.max_image_pixels:
+            raise CaptureError(
+                f"{path}: the image is {img.width} x {img.height} pixels, over the limit of "
+                f"{self.max_image_pixels:,} pixels per image"
+            )
+        self.used += pixels
+        if self.max_total_pixels is not None and self.used > self.max_total_pixels:
+            raise CaptureError(
+                f"{path}: the capture's images have more than {self.max_total_pixels:,} pixels "
+                "in all (the limit per capture)"
+            )
+
+
+_budget: contextvars.ContextVar[ImageBudget | None] = contextvars.ContextVar(
+    "insitu_image_budget", default=None
+)
+
+
+@contextlib.contextmanager
+def image_limits(
+    max_image_pixels: int | None = None, max_total_pixels: int | None = None
+) -> Iterator[ImageBudget]:
+    """Limit the images decoded inside the block (this thread or task only)."""
+    budget = ImageBudget(max_image_pixels, max_total_pixels)
+    token = _budget.set(budget)
+    try:
+        yield budget
+    finally:
+        _budget.reset(token)
+
+
+def open_header(path: Path) -> Image.Image:
+    """The image opened lazily (its header read, nothing decoded), within the pixel limit
+    of one image (the running total is counted by full reads only)."""
     if not path.is_file():
         raise CaptureError(f"{path}: file is missing")
     try:
         img = Image.open(path)
+    except _UNREADABLE as exc:
+        raise CaptureError(f"{path}: unreadable image ({exc})") from None
+    budget = _budget.get()
+    if budget is not None and budget.max_image_pixels is not None:
+        if img.width * img.height > budget.max_image_pixels:
+            img.close()
+            ImageBudget(budget.max_image_pixels).admit(img, path)  # raises with the message
+    return img
+
+
+def _open(path: Path) -> Image.Image:
+    img = open_header(path)
+    budget = _budget.get()
+    try:
+        if budget is not None:
+            budget.admit(img, path)
         img.load()
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+    except CaptureError:
+        img.close()
+        raise
+    except _UNREADABLE as exc:
+        img.close()
         raise CaptureError(f"{path}: unreadable image ({exc})") from None
     return img
 
@@ -54,12 +140,31 @@ def read_depth_u16(path: Path) -> np.ndarray:
     return arr
 
 
-def read_matrix(path: Path, shape: tuple[int, int]) -> np.ndarray:
-    """A whitespace-separated text matrix of the given shape."""
+MAX_TEXT_BYTES = 64 << 20
+"""Largest text file (pose, intrinsics, trajectory, JSON metadata) a reader parses: far
+above any real capture's, and a bound on what parsing a hostile one costs."""
+
+
+def read_text(path: Path, *, max_bytes: int = MAX_TEXT_BYTES) -> str:
+    """A text file's contents, refused over ``max_bytes`` (checked before reading)."""
     if not path.is_file():
         raise CaptureError(f"{path}: file is missing")
+    size = path.stat().st_size
+    if size > max_bytes:
+        raise CaptureError(
+            f"{path}: {size:,} bytes, over the limit of {max_bytes:,} for a text file"
+        )
     try:
-        values = np.array(path.read_text().split(), dtype=np.float64)
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise CaptureError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+
+
+def read_matrix(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    """A whitespace-separated text matrix of the given shape."""
+    text = read_text(path, max_bytes=64 * 1024)
+    try:
+        values = np.array(text.split(), dtype=np.float64)
     except ValueError:
         raise CaptureError(f"{path}: not a numeric matrix") from None
     if values.size != shape[0] * shape[1]:

@@ -25,7 +25,7 @@ from insitu.capture.conventions import (
     scale_intrinsics,
 )
 from insitu.capture.frame import Frame
-from insitu.capture.imageio import read_color, read_depth_u16
+from insitu.capture.imageio import read_color, read_depth_u16, read_text
 from insitu.errors import CaptureError, ConfigError
 
 DEPTH_SCALE = 5000.0
@@ -58,7 +58,7 @@ def _read_list(path: Path, columns: int) -> list[tuple[int, list[str]]]:
     if not path.is_file():
         raise CaptureError(f"{path}: file is missing")
     rows = []
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
+    for n, line in enumerate(read_text(path).splitlines(), start=1):
         fields = line.split()
         if not fields or fields[0].startswith("#"):
             continue
@@ -185,7 +185,7 @@ class TumReader(CaptureReader):
             return intrinsics_matrix(*self.options.intrinsics)
         names = [self.path.resolve().name]
         rgb_txt = self.path / "rgb.txt"
-        names += [line for line in rgb_txt.read_text().splitlines() if line.startswith("#")]
+        names += [line for line in read_text(rgb_txt).splitlines() if line.startswith("#")]
         for name in names:
             m = _SEQUENCE.search(name)
             if m:

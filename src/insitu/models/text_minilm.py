@@ -115,7 +115,9 @@ class MiniLMText:
         path = Path(model_dir) if model_dir is not None else minilm_dir()
         self.tokenizer = Tokenizer.from_file(str(path / "tokenizer.json"))
         self.tokenizer.enable_truncation(MAX_TOKENS)
-        self.tokenizer.enable_padding(pad_id=0, pad_token="[PAD]")
+        # Never padded by the tokenizer: switching its padding on and off per call is shared
+        # state, and one encoder serves concurrent searches (threads). Padding is done here.
+        self.tokenizer.no_padding()
         config = json.loads((path / "config.json").read_text())
         self.device = torch.device(device)
         self.model = _Bert(load_file(str(path / "model.safetensors")), config).to(self.device)
@@ -123,28 +125,24 @@ class MiniLMText:
 
     @torch.inference_mode()
     def encode(self, texts: list[str]) -> torch.Tensor:
+        """Thread-safe: the tokenizer's settings never change after construction."""
         if not texts:
             return torch.zeros(0, self.dim)
+        tokens = [e.ids for e in self.tokenizer.encode_batch(list(texts))]
         # Batches of similar length waste little compute on padding.
-        lengths = [len(e.ids) for e in self._unpadded(texts)]
-        order = sorted(range(len(texts)), key=lengths.__getitem__)
+        order = sorted(range(len(texts)), key=lambda i: len(tokens[i]))
         out = torch.empty(len(texts), self.dim)
         for start in range(0, len(texts), self.batch_size):
             idx = order[start : start + self.batch_size]
-            enc = self.tokenizer.encode_batch([texts[i] for i in idx])
-            ids = torch.tensor([e.ids for e in enc], dtype=torch.long, device=self.device)
-            mask = torch.tensor(
-                [e.attention_mask for e in enc], dtype=torch.long, device=self.device
-            )
+            width = max(len(tokens[i]) for i in idx)
+            ids = torch.zeros(len(idx), width, dtype=torch.long)  # 0 is [PAD]
+            mask = torch.zeros(len(idx), width, dtype=torch.long)
+            for row, i in enumerate(idx):
+                ids[row, : len(tokens[i])] = torch.tensor(tokens[i], dtype=torch.long)
+                mask[row, : len(tokens[i])] = 1
+            ids, mask = ids.to(self.device), mask.to(self.device)
             states = self.model(ids, mask)
             m = mask.unsqueeze(-1).to(states.dtype)
             pooled = (states * m).sum(1) / m.sum(1).clamp_min(1.0)
             out[idx] = F.normalize(pooled, dim=-1).float().cpu()
         return out
-
-    def _unpadded(self, texts: list[str]):
-        self.tokenizer.no_padding()
-        try:
-            return self.tokenizer.encode_batch(list(texts))
-        finally:
-            self.tokenizer.enable_padding(pad_id=0, pad_token="[PAD]")

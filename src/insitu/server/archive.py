@@ -1,7 +1,8 @@
 """Safe extraction of uploaded capture archives (zip, tar, tar.gz / .bz2 / .xz).
 
 Refused, with :class:`BadArchive` naming the member: absolute paths, drive letters, ``..``
-components, symbolic and hard links, devices and other special files, more than
+components, names over 255 bytes or paths over 1024 bytes or 32 folders deep, symbolic and
+hard links, devices and other special files, more than
 ``max_members`` entries, and zip bombs: a total extracted size over ``max_bytes`` or over
 ``max_ratio`` times the archive's size. Sizes are counted while writing, so an archive that
 lies about its members' sizes is stopped as well. Nothing is extracted outside ``dest``.
@@ -9,6 +10,7 @@ lies about its members' sizes is stopped as well. Nothing is extracted outside `
 
 from __future__ import annotations
 
+import errno
 import lzma
 import shutil
 import stat
@@ -25,6 +27,13 @@ from insitu.server.errors import BadArchive
 _CHUNK = 1 << 20
 _CLASHES = (FileExistsError, IsADirectoryError, NotADirectoryError)
 _IGNORED = ("__MACOSX", ".DS_Store")
+MAX_NAME_BYTES = 255
+"""Longest file or folder name (every common file system's limit)."""
+MAX_PATH_BYTES = 1024
+"""Longest member path: with the server's upload folder in front it stays far below the
+system's 4096 (captures need a few folders of short names)."""
+MAX_DEPTH = 32
+"""Most folders a member path may have."""
 
 
 @dataclass(frozen=True)
@@ -60,15 +69,33 @@ def safe_member_path(name: str) -> PurePosixPath | None:
     """
     norm = name.replace("\\", "/")
     if norm.startswith("/") or (len(norm) > 1 and norm[1] == ":"):
-        raise BadArchive(f"archive member {name!r} has an absolute path")
+        raise BadArchive(f"archive member {_short(name)!r} has an absolute path")
     parts = [p for p in norm.split("/") if p not in ("", ".")]
     if any(p == ".." for p in parts):
-        raise BadArchive(f"archive member {name!r} points outside the archive ('..')")
+        raise BadArchive(f"archive member {_short(name)!r} points outside the archive ('..')")
     if any("\x00" in p for p in parts):
-        raise BadArchive(f"archive member {name!r} has a NUL in its name")
+        raise BadArchive(f"archive member {_short(name)!r} has a NUL in its name")
+    long = next(
+        (p for p in parts if len(p.encode("utf-8", "surrogateescape")) > MAX_NAME_BYTES), None
+    )
+    if long is not None:
+        raise BadArchive(
+            f"archive member {_short(name)!r}: the name {_short(long)!r} is longer than "
+            f"{MAX_NAME_BYTES} bytes"
+        )
+    if len(norm.encode("utf-8", "surrogateescape")) > MAX_PATH_BYTES or len(parts) > MAX_DEPTH:
+        raise BadArchive(
+            f"archive member {_short(name)!r}: its path is longer than {MAX_PATH_BYTES} bytes "
+            f"or deeper than {MAX_DEPTH} folders"
+        )
     if not parts or parts[0] in _IGNORED or parts[-1] in _IGNORED:
         return None
     return PurePosixPath(*parts)
+
+
+def _short(name: str, limit: int = 80) -> str:
+    """A member name cut for messages (names can be kilobytes long)."""
+    return name if len(name) <= limit else f"{name[: limit // 2]}...{name[-limit // 4 :]}"
 
 
 class _Budget:
@@ -92,7 +119,7 @@ class _Budget:
                 if self.ratio_bound
                 else f"more than the limit of {self.limits.max_bytes} bytes"
             )
-            raise BadArchive(f"extracting {name!r}: the archive expands to {why}")
+            raise BadArchive(f"extracting {_short(name)!r}: the archive expands to {why}")
 
 
 def _copy(src: IO[bytes], dst: Path, budget: _Budget, name: str) -> None:
@@ -107,16 +134,18 @@ def _zip_members(zf: zipfile.ZipFile, budget: _Budget) -> Iterator[tuple[zipfile
     infos = zf.infolist()
     if len(infos) > budget.limits.max_members:
         raise BadArchive(f"the archive has more than {budget.limits.max_members} entries")
-    declared = sum(i.file_size for i in infos)
-    if declared > budget.limit:
-        budget.spend(declared, infos[0].filename)  # raises with the reason
+    declared = 0
+    for info in infos:  # the member that takes the declared total over the limit is named
+        declared += info.file_size
+        if declared > budget.limit:
+            budget.spend(declared, info.filename)  # raises with the reason
     for info in infos:
         rel = safe_member_path(info.filename)
         kind = stat.S_IFMT(info.external_attr >> 16)  # 0: no Unix file type recorded
         if kind == stat.S_IFLNK:
-            raise BadArchive(f"archive member {info.filename!r} is a symbolic link")
+            raise BadArchive(f"archive member {_short(info.filename)!r} is a symbolic link")
         if kind not in (0, stat.S_IFREG, stat.S_IFDIR):
-            raise BadArchive(f"archive member {info.filename!r} is not a regular file")
+            raise BadArchive(f"archive member {_short(info.filename)!r} is not a regular file")
         budget.member(info.filename)
         if rel is not None:
             yield info, Path(*rel.parts)
@@ -150,9 +179,11 @@ def _extract_tar(path: Path, dest: Path, budget: _Budget) -> None:
             for member in tf:  # streamed: a bomb is stopped before it is all decompressed
                 rel = safe_member_path(member.name)
                 if member.issym() or member.islnk():
-                    raise BadArchive(f"archive member {member.name!r} is a link")
+                    raise BadArchive(f"archive member {_short(member.name)!r} is a link")
                 if not (member.isfile() or member.isdir()):
-                    raise BadArchive(f"archive member {member.name!r} is not a regular file")
+                    raise BadArchive(
+                        f"archive member {_short(member.name)!r} is not a regular file"
+                    )
                 budget.member(member.name)
                 if rel is None:
                     continue
@@ -164,7 +195,7 @@ def _extract_tar(path: Path, dest: Path, budget: _Budget) -> None:
                     budget.spend(member.size, member.name)  # raises with the reason
                 src = tf.extractfile(member)
                 if src is None:
-                    raise BadArchive(f"archive member {member.name!r} cannot be read")
+                    raise BadArchive(f"archive member {_short(member.name)!r} cannot be read")
                 with src:
                     _copy(src, target, budget, member.name)
     except _CLASHES:
@@ -199,6 +230,13 @@ def extract_archive(path: Path, dest: Path, limits: ArchiveLimits | None = None)
         shutil.rmtree(dest, ignore_errors=True)
         where = Path(exc.filename).relative_to(dest) if exc.filename else "an entry"
         raise BadArchive(f"the archive holds {str(where)!r} twice, or as file and folder") from None
+    except OSError as exc:
+        shutil.rmtree(dest, ignore_errors=True)
+        if exc.errno in (errno.ENAMETOOLONG, errno.ELOOP, errno.EILSEQ, errno.EINVAL):
+            raise BadArchive(
+                f"the archive holds a member the file system refuses ({exc.strerror})"
+            ) from None
+        raise
     except BaseException:
         shutil.rmtree(dest, ignore_errors=True)
         raise

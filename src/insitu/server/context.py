@@ -16,6 +16,7 @@ from insitu.capture import CaptureOptions
 from insitu.fusion import FusionConfig
 from insitu.server.archive import ArchiveLimits
 from insitu.server.jobs import JobRunner
+from insitu.server.uploads import CaptureLimits
 from insitu.server.scenes import EncoderFactory, SceneCache
 from insitu.server.settings import ServerSettings
 from insitu.spaces import ProcessOptions
@@ -58,6 +59,11 @@ class ServerContext:
     def archive_limits(self) -> ArchiveLimits:
         s = self.settings
         return ArchiveLimits(s.max_extract_bytes, s.max_extract_ratio, s.max_members)
+
+    @property
+    def capture_limits(self) -> CaptureLimits:
+        s = self.settings
+        return CaptureLimits(s.max_image_pixels, s.max_capture_pixels, s.max_capture_frames)
 
     def process_options(self, *, voxel_size_m: float | None = None, **capture) -> ProcessOptions:
         s = self.settings

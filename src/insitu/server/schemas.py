@@ -142,7 +142,12 @@ class MergeCreate(Strict):
 
 
 class UndoCreate(Strict):
-    label_id: int | None = Field(None, description="The action to undo (default: the last).")
+    label_id: int = Field(
+        ge=1,
+        le=2**63 - 1,
+        description="The action to undo: the label id in the response of the action (required, "
+        "so that one client never undoes another's action).",
+    )
 
 
 class LabelPublic(BaseModel):

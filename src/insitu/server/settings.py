@@ -49,8 +49,16 @@ class ServerSettings(BaseSettings):
     """Largest total size of an archive's extracted files."""
     max_extract_ratio: float = Field(200.0, gt=1)
     """Largest ratio of extracted size to archive size (zip bombs)."""
-    max_members: int = Field(200_000, ge=1)
-    """Most files and folders in one archive."""
+    max_members: int = Field(100_000, ge=1)
+    """Most files and folders in one archive (its directory is held in memory: about 100
+    MB at this limit would be too much, 100 000 costs some 40 MB)."""
+    max_image_pixels: int = Field(4096 * 3072, ge=1)
+    """Most pixels of one image of an upload (checked from its header, before decoding; a
+    12 MP colour image fits)."""
+    max_capture_pixels: int = Field(20_000_000_000, ge=1)
+    """Most pixels of all the images of one upload together (bounds the check's time)."""
+    max_capture_frames: int = Field(50_000, ge=1)
+    """Most frames of one upload (after stride and max_frames)."""
     workers: int = Field(1, ge=1, le=32)
     """Background jobs (processing, training) run at the same time."""
     encoder: str = DEFAULT_ENCODER

@@ -12,6 +12,7 @@ import json
 import re
 import shutil
 import uuid
+from dataclasses import dataclass
 from collections.abc import Awaitable, Callable, MutableMapping
 from pathlib import Path
 from typing import Any
@@ -22,7 +23,9 @@ from fastapi import Request
 from starlette.formparsers import MultiPartException, MultiPartParser
 
 from insitu.capture import CaptureOptions, open_capture
-from insitu.errors import CaptureError
+from insitu.capture.base import check_camera
+from insitu.capture.imageio import image_limits
+from insitu.errors import CaptureError, InsituError
 from insitu.server.archive import ArchiveLimits, capture_root, extract_archive
 from insitu.server.errors import TooLarge, UnsupportedMedia, error_body
 
@@ -69,6 +72,27 @@ class BodyLimit:
             if too_big:
                 await _reply(send, 413, "TooLarge", f"{what} is limited to {limit} bytes")
                 return
+        if not upload and declared is None:
+            # A small body without a length (chunked): read it here, so that going over the
+            # limit is a 413 from us, not a parse error from the route's body reader.
+            received, size, more = [], 0, True
+            while more:
+                message = await receive()
+                if message["type"] != "http.request":
+                    received.append(message)
+                    break
+                size += len(message.get("body", b""))
+                if size > limit:
+                    await _reply(send, 413, "TooLarge", f"{what} is limited to {limit} bytes")
+                    return
+                received.append(message)
+                more = message.get("more_body", False)
+
+            async def replay() -> dict:
+                return received.pop(0) if received else await receive()
+
+            await self.app(scope, replay, send)
+            return
         seen = 0
 
         async def limited() -> dict:
@@ -135,6 +159,15 @@ async def _receive_multipart(request: Request, dest: Path) -> str:
         await form.close()
 
 
+@dataclass(frozen=True)
+class CaptureLimits:
+    """Limits of one uploaded capture's check (the server's settings)."""
+
+    max_image_pixels: int = 4096 * 3072
+    max_total_pixels: int = 20_000_000_000
+    max_frames: int = 50_000
+
+
 def prepare_capture(
     archive: Path,
     folder: Path,
@@ -143,16 +176,44 @@ def prepare_capture(
     limits: ArchiveLimits,
     options: CaptureOptions,
     format: str | None,
+    capture_limits: CaptureLimits | None = None,
 ) -> tuple[Path, dict]:
     """Extract ``archive`` into ``folder`` and read every frame of the capture in it.
+
+    Every image's size is checked from its header before it is decoded (pixels per image and
+    per capture), the frame count before the first frame is read, and every frame's camera
+    (finite intrinsics, focal length > 0, principal point near the centre of its image, one
+    resolution throughout). Messages name files relative to the capture, never the server's
+    folders.
 
     Returns:
         The capture's folder and a summary (format, frames, frames skipped).
 
     Raises:
         BadArchive: see :mod:`insitu.server.archive`.
-        CaptureError: no known format, a corrupt frame, a bad pose, no usable frame.
+        CaptureError: no known format, a corrupt frame, a bad pose or camera, a limit
+            exceeded, no usable frame.
     """
+    try:
+        return _prepare(archive, folder, filename, limits, options, format, capture_limits)
+    except InsituError as exc:
+        raise scrub_paths(exc, folder) from None
+
+
+def scrub_paths(exc: InsituError, folder: Path) -> InsituError:
+    """The error with the upload folder's path cut from its message (relative names stay)."""
+    message = str(exc)
+    for prefix in (folder / "extracted", folder):
+        message = message.replace(f"{prefix}/", "").replace(str(prefix), ".")
+    if message == str(exc):
+        return exc
+    clean = type(exc)(message)
+    clean.__cause__ = None
+    return clean
+
+
+def _prepare(archive, folder, filename, limits, options, format, capture_limits):
+    cl = capture_limits or CaptureLimits()
     extracted = folder / "extracted"
     extract_archive(archive, extracted, limits)
     archive.unlink()
@@ -160,17 +221,38 @@ def prepare_capture(
     if root == extracted:  # files at the archive's top: name the capture after the upload
         stem = _SAFE_NAME.sub("-", Path(filename).name.split(".")[0]).strip("-.") or "capture"
         root = extracted.rename(folder / stem[:64])
-    reader = open_capture(root, options, format=format)
-    frames = valid = 0
-    for frame in reader:  # decodes every image and checks every pose: errors name the file
-        frames += 1
-        valid += int(np.count_nonzero(frame.depth > 0))
+    with image_limits(cl.max_image_pixels, cl.max_total_pixels):
+        reader = open_capture(root, options, format=format)
+        if len(reader) > cl.max_frames:
+            raise CaptureError(
+                f"capture {root.name!r} has {len(reader)} frames, over the limit of "
+                f"{cl.max_frames} per upload (use stride or max_frames)"
+            )
+        frames = valid = 0
+        sizes: tuple | None = None
+        for frame in reader:  # decodes every image and checks every pose: errors name the file
+            where = f"{root.name}: frame {frame.index}" + (f" ({frame.name})" if frame.name else "")
+            check_camera(frame, where, principal_point=True)
+            if sizes is None:
+                sizes = (frame.depth_hw, frame.color_hw)
+            elif (frame.depth_hw, frame.color_hw) != sizes:
+                raise CaptureError(
+                    f"{where}: depth {_wh(frame.depth_hw)} and colour {_wh(frame.color_hw)}, "
+                    f"while the first frame has depth {_wh(sizes[0])} and colour {_wh(sizes[1])}: "
+                    "a capture has one resolution throughout"
+                )
+            frames += 1
+            valid += int(np.count_nonzero(frame.depth > 0))
     if frames == 0:
         raise CaptureError(f"capture {root.name!r}: every frame was skipped, nothing to process")
     if valid == 0:
         raise CaptureError(f"capture {root.name!r}: no frame has any valid depth")
     summary = {"format": reader.format_name, "frames": frames, "skipped": reader.skipped.count}
     return root, summary
+
+
+def _wh(hw: tuple[int, int]) -> str:
+    return f"{hw[1]} x {hw[0]}"
 
 
 def remove_upload(folder: Path) -> None:

@@ -418,17 +418,32 @@ class Store(ActivityMixin):
         return _recovery.recover(self)
 
 
+MAX_VERSION_INDEX = 2**63 - 1
+"""SQLite's largest integer: a larger version number cannot name any version."""
+
+
 def _version_index(version: object) -> int:
     index: int | None = None
     if isinstance(version, str):
         digits = version[1:] if version[:1] == "v" else version
         if digits.isascii() and digits.isdigit():
-            index = int(digits)
+            # Longer than any 64-bit number: too large (and int() refuses > 4300 digits).
+            index = int(digits) if len(digits) <= 20 else MAX_VERSION_INDEX + 1
     elif not isinstance(version, bool):
         with contextlib.suppress(TypeError):
             index = operator.index(version)  # int, numpy integers
     if index is None:
-        raise ConfigError(f"a version is 'vNNN', a number or 'latest', got {version!r}")
+        raise ConfigError(f"a version is 'vNNN', a number or 'latest', got {_shown(version)}")
     if index < 0:
-        raise ConfigError(f"version numbers start at 0, got {version!r}")
+        raise ConfigError(f"version numbers start at 0, got {_shown(version)}")
+    if index > MAX_VERSION_INDEX:
+        raise ConfigError(f"version numbers go up to {MAX_VERSION_INDEX}, got {_shown(version)}")
     return index
+
+
+def _shown(value: object, limit: int = 40) -> str:
+    """``repr(value)`` cut to ``limit`` characters (a client may send megabytes)."""
+    text = (
+        repr(value) if not isinstance(value, int) or value.bit_length() < 128 else "a huge number"
+    )
+    return text if len(text) <= limit else text[: limit - 3] + "..."

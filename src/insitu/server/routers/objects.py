@@ -135,21 +135,23 @@ def merge_objects(space: str, version: str, body: MergeCreate, ctx: Ctx) -> Acti
     return _act(ctx, space, version, "merge", payload, body.keys, check=check)
 
 
-@router.post("/objects/undo", summary="Undo the last (or a given) action on this version")
+@router.post("/objects/undo", summary="Undo an action on this version, by its label id")
 def undo_action(space: str, version: str, ctx: Ctx, body: UndoCreate | None = None) -> ActionPublic:
+    """``label_id`` is the id in the action's response (``label.id``). 404: this version has
+    no such action; 409: it is already undone; 422: no ``label_id`` (there is no "undo the
+    last action": it could be another client's)."""
+    if body is None:
+        raise ConfigError(
+            'undo needs the body {"label_id": N}: the id of the action to undo, from its '
+            "response (label.id)"
+        )
     v = ctx.version(space, version)
     with ctx.locks.write(v.space):
-        active = ctx.store.list_labels(v.space, v.name)
-        if body is not None and body.label_id is not None:
-            if body.label_id not in {
-                lab.id for lab in ctx.store.list_labels(v.space, v.name, include_undone=True)
-            }:
-                raise NotFound(f"{v.space}/{v.name} has no action {body.label_id}")
-            label_id = body.label_id
-        elif active:
-            label_id = active[-1].id
-        else:
-            raise Conflict(f"{v.space}/{v.name} has no action to undo")
+        label_id = body.label_id
+        if label_id not in {
+            lab.id for lab in ctx.store.list_labels(v.space, v.name, include_undone=True)
+        }:
+            raise NotFound(f"{v.space}/{v.name} has no action {label_id}")
         label = ctx.store.undo_label(v.space, label_id)
         objects = current_objects(ctx.store, v.space, v.name)
     keys = label.payload.get("keys") or [label.payload.get("key")]

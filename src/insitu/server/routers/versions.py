@@ -132,6 +132,27 @@ async def upload_capture(
     stride: Annotated[int, Query(ge=1, le=1000)] = 1,
     max_frames: Annotated[int | None, Query(ge=1)] = None,
     max_depth_m: Annotated[float | None, Query(gt=0)] = None,
+    min_confidence: Annotated[
+        int, Query(ge=0, le=255, description="Drop depth below this confidence (ARKit 0/1/2).")
+    ] = 1,
+    color_scale: Annotated[
+        float, Query(gt=0, le=4, description="Resize colour images by this factor.")
+    ] = 1.0,
+    intrinsics: Annotated[
+        str | None,
+        Query(
+            max_length=200,
+            description="Depth intrinsics 'fx,fy,cx,cy' for formats whose files have none (TUM).",
+        ),
+    ] = None,
+    color_intrinsics: Annotated[
+        str | None,
+        Query(
+            max_length=200,
+            description="Colour-camera intrinsics 'fx,fy,cx,cy' (at the colour image's stored "
+            "resolution) when colour is not registered to depth (7-Scenes: 525,525,320,240).",
+        ),
+    ] = None,
     format: Annotated[str | None, Query(description="Capture format (default: detect).")] = None,
     filename: Annotated[str, Query(max_length=255, description="Name for the capture.")] = "",
 ) -> JobPublic:
@@ -143,7 +164,14 @@ async def upload_capture(
     if format is not None and format not in READERS:
         raise ConfigError(f"unknown capture format {format!r}; supported: {', '.join(READERS)}")
     options = ctx.process_options(
-        voxel_size_m=voxel_size_m, stride=stride, max_frames=max_frames, max_depth_m=max_depth_m
+        voxel_size_m=voxel_size_m,
+        stride=stride,
+        max_frames=max_frames,
+        max_depth_m=max_depth_m,
+        min_confidence=min_confidence,
+        color_scale=color_scale,
+        intrinsics=_four_numbers(intrinsics, "intrinsics"),
+        color_intrinsics=_four_numbers(color_intrinsics, "color_intrinsics"),
     )
     upload_id, folder = new_upload_dir(ctx.uploads)
     try:
@@ -156,6 +184,7 @@ async def upload_capture(
             limits=ctx.archive_limits,
             options=options.capture,
             format=format,
+            capture_limits=ctx.capture_limits,
         )
         params = {
             "upload": upload_id,
@@ -172,6 +201,20 @@ async def upload_capture(
         raise
     response.headers["Location"] = f"{API_PREFIX}/jobs/{job.id}"
     return job_public(job)
+
+
+def _four_numbers(text: str | None, field: str) -> tuple[float, float, float, float] | None:
+    """``"fx,fy,cx,cy"`` -> four floats (checked further by CaptureOptions)."""
+    if text is None:
+        return None
+    parts = [p.strip() for p in text.split(",")]
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        values = ()
+    if len(values) != 4:
+        raise ConfigError(f"{field} must be four numbers 'fx,fy,cx,cy', got {text[:60]!r}")
+    return values  # type: ignore[return-value]
 
 
 @router.get("", summary="List the versions of a space")

@@ -8,6 +8,7 @@ const view = new View($('canvas'));
 const state = {
   space: null, version: null, versions: [], color: 'rgb', objects: new Map(),
   selection: [], search: null, diff: null, busy: 0,
+  mine: [],  // ids of this page's own actions on the shown version, newest last (Undo pops)
 };
 window.insitu = { state, view };  // for tests and the curious
 
@@ -241,6 +242,7 @@ function flyAndSelect(key, add) {
 async function act(label, rel, body, done) {
   await task(label, async () => {
     const res = await api(`${vbase()}/objects${rel}`, { method: 'POST', body });
+    if (rel !== '/undo' && res.label) state.mine.push({ where: vbase(), id: res.label.id });
     await loadObjects();
     if (state.color === 'object' && !state.search) await loadMesh();
     if (state.search) await refreshSearchList();
@@ -263,7 +265,13 @@ $('rename-text').addEventListener('keydown', (e) => { if (e.key === 'Enter') $('
 $('remember').onclick = () => act('Remembering', `/${path(one())}/remember`, undefined, (r) => `Remembered ${r.object.name ?? r.object.key}: it will be looked for in later versions.`);
 $('forget').onclick = () => act('Forgetting', `/${path(one())}/forget`, undefined, (r) => `Forgot ${r.object.name ?? r.object.key}.`);
 $('merge').onclick = () => act('Merging', '/merge', { keys: state.selection }, (r) => `Merged ${r.label.payload.keys.length} objects into ${r.object.key}.`);
-$('undo').onclick = () => act('Undoing', '/undo', undefined, (r) => `Undid “${r.label.action}” (action ${r.label.id}).`);
+$('undo').onclick = () => {
+  // Only this page's own actions: another client's last action is not ours to undo.
+  const i = state.mine.map((a) => a.where).lastIndexOf(vbase());
+  if (i < 0) { say('Nothing of yours to undo on this version.', 'info'); return; }
+  const [{ id }] = state.mine.splice(i, 1);
+  act('Undoing', '/undo', { label_id: id }, (r) => `Undid “${r.label.action}” (action ${r.label.id}).`);
+};
 
 // Learning and jobs ---------------------------------------------------------------------------
 $('learn').onclick = () => task('Starting to learn', async () => {
