@@ -67,6 +67,7 @@ def process_capture(
     backend: FuseBackend | None = None,
     progress: bool = True,
     on_progress: ProgressFn | None = None,
+    job: str | None = None,
 ) -> Version:
     """Process ``capture`` into the next version of ``space`` (created if missing).
 
@@ -76,6 +77,8 @@ def process_capture(
         backend: where fusion runs (default :class:`~insitu.execution.LocalBackend`; a
             :class:`~insitu.execution.ray_backend.RayBackend` shards it over a cluster).
             Post-processing runs here, once, on the fused volume.
+        job: the id of the store job doing this; the manifest names it, so that recovery
+            can finish the job's record when a crash came after the version was written.
     """
     opts = options or ProcessOptions()
     t0 = time.perf_counter()
@@ -129,6 +132,8 @@ def process_capture(
             },
             "software": f"insitu {__version__}",
         }
+        if job is not None:
+            draft.manifest["job"] = job
     return draft.version
 
 

@@ -40,6 +40,24 @@ with store.new_version("kitchen", capture_name="cut-off") as draft:
                       "centroid": [0, 0, 0], "bbox_min": [0, 0, 0], "bbox_max": [1, 1, 1]}]
 """
 
+# Child: a job writes its version and is killed after the rename, before the commit (the
+# job's record still says running).
+JOB_KILLED_BEFORE_COMMIT = """
+import os, signal, sys
+import numpy as np
+from insitu.store import Store, _versions
+_versions.insert_version = lambda *a, **k: os.kill(os.getpid(), signal.SIGKILL)
+store = Store(sys.argv[1])
+job = store.create_job("process", "kitchen", params={"capture": "scan-3"})
+store.update_job(job.id, state="running", progress=0.9, stage="save")
+print(job.id, flush=True)
+with store.new_version("kitchen", capture_name="scan-3") as draft:
+    np.save(draft.path / "vertex_features.npy", np.ones((5, 2), np.float16))
+    draft.manifest = {"encoder": "fake", "job": job.id}
+    draft.objects = [{"key": "k", "class_name": "mug", "n_voxels": 3,
+                      "centroid": [0, 0, 0], "bbox_min": [0, 0, 0], "bbox_max": [1, 1, 1]}]
+"""
+
 # Child: crash in delete_version after the folder went to the trash, before the commit.
 KILLED_MID_DELETE = """
 import os, signal, sys
@@ -145,6 +163,29 @@ def test_killed_mid_delete_stays_deleted(kitchen, data_dir):
 
 
 @needs_sigkill
+@needs_sigkill
+def test_job_killed_after_its_version_was_written_is_done(kitchen, data_dir):
+    """The job's record tells the truth after the crash: its version exists, so it is done
+    and names it (a client trusting "failed" would upload again: a duplicate)."""
+    proc = run_child(JOB_KILLED_BEFORE_COMMIT, str(data_dir), ok=False)
+    assert proc.returncode == -signal.SIGKILL
+    job_id = proc.stdout.strip()
+    store, report = _reopen(data_dir)
+    with store:
+        assert report.registered_versions == ["kitchen/v002"]
+        assert report.failed_jobs == [job_id] and report.finished_jobs == [job_id]
+        job = store.get_job(job_id)
+        assert (job.state, job.error, job.progress) == ("done", None, 1.0)
+        assert job.result == {"version": "v002", "n_objects": 1, "recovered": True}
+        assert [v.name for v in store.list_versions("kitchen")] == ["v000", "v001", "v002"]
+        assert not store.recover().changed
+    # A job interrupted before its version was written stays failed.
+    other = kitchen.create_job("process", "kitchen")
+    kitchen.update_job(other.id, state="failed", error=INTERRUPTED)
+    assert kitchen.recover().finished_jobs == []
+    assert kitchen.get_job(other.id).state == "failed"
+
+
 def test_running_job_of_killed_process_fails(kitchen, data_dir):
     child = spawn_child(JOB_RUNNER, str(data_dir))
     try:

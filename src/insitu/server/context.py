@@ -16,9 +16,9 @@ from insitu.capture import CaptureOptions
 from insitu.fusion import FusionConfig
 from insitu.server.archive import ArchiveLimits
 from insitu.server.jobs import JobRunner
-from insitu.server.uploads import CaptureLimits
 from insitu.server.scenes import EncoderFactory, SceneCache
 from insitu.server.settings import ServerSettings
+from insitu.server.uploads import CaptureLimits
 from insitu.spaces import ProcessOptions
 from insitu.store import Store, Version
 

@@ -12,8 +12,8 @@ import json
 import re
 import shutil
 import uuid
-from dataclasses import dataclass
 from collections.abc import Awaitable, Callable, MutableMapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 

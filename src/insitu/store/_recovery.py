@@ -7,6 +7,7 @@ crash leaves is either invisible debris or a complete folder that was not yet in
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import sqlite3
@@ -20,7 +21,13 @@ from insitu.store._activity import INTERRUPTED
 from insitu.store._db import now, transaction
 from insitu.store._fsutil import read_json, remove_tree
 from insitu.store._locks import owner_alive, reap_owners
-from insitu.store.paths import SPACE_FILE, STAGING, check_space_name, version_folders
+from insitu.store.paths import (
+    SPACE_FILE,
+    STAGING,
+    check_space_name,
+    version_folders,
+    version_name,
+)
 
 if TYPE_CHECKING:
     from insitu.store.store import Store
@@ -42,6 +49,9 @@ class RecoveryReport:
     dropped_versions: list[str] = field(default_factory=list)
     """Indexed versions whose folder was missing."""
     failed_jobs: list[str] = field(default_factory=list)
+    finished_jobs: list[str] = field(default_factory=list)
+    """Jobs marked done because the version they made exists (a crash after it was written,
+    before the job's record said so); their result names the version."""
     ignored: list[str] = field(default_factory=list)
     """Folders left alone because they are not recognisably the store's, with the reason."""
 
@@ -80,8 +90,14 @@ def recover(store: Store) -> RecoveryReport:
         with store._space_lock(name):
             _recover_space(store, conn, name, owners, report)
     _fail_orphan_jobs(conn, owners, report)
+    _finish_jobs_with_versions(conn, report)
     _remove_dead(store._internal("trash"), owners, report)
-    for line in report.removed + report.registered_versions + report.dropped_versions:
+    for line in (
+        report.removed
+        + report.registered_versions
+        + report.dropped_versions
+        + [f"job {j} made its version: done" for j in report.finished_jobs]
+    ):
         log.info("recovery: %s", line)
     for line in report.ignored:
         log.warning("recovery: left alone %s", line)
@@ -181,3 +197,35 @@ def _fail_orphan_jobs(conn: sqlite3.Connection, owners: _Owners, report: Recover
             )
             if cur.rowcount:
                 report.failed_jobs.append(job_id)
+
+
+def _finish_jobs_with_versions(conn: sqlite3.Connection, report: RecoveryReport) -> None:
+    """A job interrupted by a crash whose version was nevertheless completed (named by the
+    manifest's ``job``) is done, with the result a finished job would have had: a client
+    that trusted "failed" would upload again and get the version twice."""
+    rows = conn.execute(
+        "SELECT j.id, v.idx, v.id AS version_id FROM jobs j"
+        " JOIN versions v ON v.space_id = j.space_id AND json_extract(v.manifest, '$.job') = j.id"
+        " WHERE j.state = 'failed' AND j.error = ?",
+        (INTERRUPTED,),
+    ).fetchall()
+    if not rows:
+        return
+    with transaction(conn):
+        t = now()
+        for row in rows:
+            (n_objects,) = conn.execute(
+                "SELECT COUNT(*) FROM objects WHERE version_id = ?", (row["version_id"],)
+            ).fetchone()
+            result = {
+                "version": version_name(row["idx"]),
+                "n_objects": n_objects,
+                "recovered": True,
+            }
+            cur = conn.execute(
+                "UPDATE jobs SET state = 'done', progress = 1.0, stage = 'done', error = NULL,"
+                " result = ?, updated = ? WHERE id = ? AND state = 'failed'",
+                (json.dumps(result), t, row["id"]),
+            )
+            if cur.rowcount:
+                report.finished_jobs.append(row["id"])

@@ -97,6 +97,7 @@ def submit_processing(
             backend=ctx.fuse_backend,
             progress=False,
             on_progress=on_progress,
+            job=report.job_id,
         )
         return {"version": v.name, "n_objects": v.n_objects}
 
