@@ -263,3 +263,95 @@ def test_sigkill_in_the_middle_of_processing_and_actions(synth, live):
             assert [v.name for v in store.list_versions("home")] == list(before)
     finally:
         server.stop()
+
+
+# Where the server kills itself (tests/server/live_server.py --kill-at), and whether the
+# upload's version exists afterwards (the crash came after its index commit or rename).
+KILL_POINTS = {
+    "extract": False,
+    "check": False,
+    "queued": False,
+    "fuse": False,
+    "views": False,
+    "save": False,
+    "manifest": False,
+    "commit": True,  # the folder was in place: recovery registers it
+    "done": True,
+    "cleanup": True,
+    "label": False,
+}
+
+
+def _truth(c: httpx.Client, data: Path) -> dict:
+    """Versions (by name: manifest) and process jobs as a restarted server reports them,
+    after checking that the jobs tell the truth about the versions."""
+    versions = {
+        v["name"]: c.get(f"/spaces/home/versions/{v['name']}").json()["manifest"]
+        for v in c.get("/spaces/home/versions").json()["data"]
+    }
+    made_by = [m["job"] for m in versions.values() if "job" in m]
+    assert len(made_by) == len(set(made_by)), f"a job made two versions: {made_by}"
+    jobs = [j for j in c.get("/jobs").json()["data"] if j["kind"] == "process"]
+    for job in jobs:
+        assert job["state"] in ("done", "failed"), job  # nothing runs after a restart
+        mine = [name for name, m in versions.items() if m.get("job") == job["id"]]
+        if job["state"] == "done":
+            assert mine == [job["result"]["version"]], (job, mine)
+        else:
+            assert mine == [] and job["error"] == INTERRUPTED, (job, mine)
+    assert not list((data / "home" / ".staging").glob("*"))
+    assert not list((data / ".server" / "uploads").glob("*"))
+    return {"versions": versions, "jobs": {j["id"]: j["state"] for j in jobs}}
+
+
+def test_sigkill_at_every_step_loses_and_duplicates_nothing(synth, seeded, tmp_path):
+    """The server is killed at each of 11 points of an upload's way to a version and of a
+    user action; after every restart no version is lost or doubled, every job's state is
+    true (done and naming its version exactly when the version exists), and nothing
+    half-made is visible. Each restarted server checks the last kill, then dies at the next
+    point."""
+    data = copy_data(seeded, tmp_path / "data")
+    archive = zip_folder(synth.day1)
+    seen, last = None, None
+    for point in [*KILL_POINTS, None]:
+        extra = ("--kill-at", point) if point else ()
+        server = launch(synth, data, tmp_path / "server.log", *extra)
+        with server.client(timeout=60) as c:
+            now = _truth(c, data)
+            labels = c.get("/spaces/home/versions/v000/labels").json()["count"]
+            if seen is not None:
+                _check_after_kill(last, seen, now, labels)
+            if point is None:
+                break
+            try:
+                if point == "label":
+                    c.post("/spaces/home/versions/v000/objects/tv:0/rename", json={"name": "x"})
+                else:
+                    up = c.post(
+                        "/spaces/home/versions?max_frames=4",
+                        content=archive,
+                        headers={"Content-Type": "application/zip"},
+                    )
+                    assert up.status_code == 202, (point, up.text)
+                    _wait(c, up.json()["id"], lambda j: False, timeout_s=60)
+            except httpx.TransportError:
+                pass  # killed under the request, or while we polled
+        assert server.proc.wait(60) == -signal.SIGKILL, point
+        server._out.close()
+        seen, last = now, point
+    server.stop()
+
+
+def _check_after_kill(point: str, seen: dict, now: dict, labels: int) -> None:
+    for name, manifest in seen["versions"].items():  # nothing lost
+        assert now["versions"].get(name) == manifest, (point, name)
+    new = sorted(set(now["versions"]) - set(seen["versions"]))
+    version_made = KILL_POINTS[point]
+    assert len(new) == (1 if version_made else 0), (point, new)
+    jobs = set(now["jobs"]) - set(seen["jobs"])
+    if point in ("extract", "check", "label"):
+        assert not jobs, point  # killed before any job existed
+    else:
+        (job,) = jobs
+        assert now["jobs"][job] == ("done" if version_made else "failed"), (point, now["jobs"])
+    assert labels == 0  # the action killed before its label was stored is not there
