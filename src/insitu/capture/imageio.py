@@ -81,6 +81,8 @@ def open_header(path: Path) -> Image.Image:
         raise CaptureError(f"{path}: file is missing")
     try:
         img = Image.open(path)
+    except Image.DecompressionBombError as exc:  # its header claims a huge size
+        raise CaptureError(f"{path}: refused before decoding: {exc}") from None
     except _UNREADABLE as exc:
         raise CaptureError(f"{path}: unreadable image ({exc})") from None
     budget = _budget.get()

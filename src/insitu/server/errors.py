@@ -5,6 +5,8 @@ trace (unexpected exceptions are logged here and answered with a generic 500).""
 from __future__ import annotations
 
 import logging
+import re
+from pathlib import Path
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -68,7 +70,27 @@ def error_body(kind: str, detail: object) -> dict:
 def _insitu_error(request: Request, exc: Exception) -> JSONResponse:
     code = status_of(exc)
     headers = {"WWW-Authenticate": "Bearer"} if code == 401 else None
-    return JSONResponse(error_body(type(exc).__name__, str(exc)), code, headers=headers)
+    ctx = getattr(request.app.state, "ctx", None)
+    detail = without_server_paths(str(exc), ctx.settings.data_dir if ctx else None)
+    return JSONResponse(error_body(type(exc).__name__, detail), code, headers=headers)
+
+
+def without_server_paths(message: str, data_dir: Path | None) -> str:
+    """``message`` with the server's own folders (data directory, home) cut out: a client
+    has no business knowing where the server keeps its files. Paths inside an upload become
+    relative to the capture, paths inside the data folder relative to it."""
+    folders: list[tuple[Path, str]] = []
+    if data_dir is not None:
+        for data in dict.fromkeys((data_dir, data_dir.resolve())):
+            uploads = data / ".server" / "uploads"
+            message = re.sub(re.escape(str(uploads)) + r"/[0-9a-f]+/(extracted/)?", "", message)
+            folders += [(uploads, "the uploads"), (data, "the data folder")]
+    folders.append((Path.home(), "~"))
+    for folder, name in folders:
+        text = str(folder)
+        if len(text) > 1 and text in message:
+            message = message.replace(text + "/", "").replace(text, name)
+    return message
 
 
 def _validation_error(request: Request, exc: Exception) -> JSONResponse:

@@ -19,7 +19,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 from insitu.errors import Conflict, InsituError, NotFound
-from insitu.server.errors import Unavailable
+from insitu.server.errors import Unavailable, without_server_paths
 from insitu.store import Job, Store
 
 log = logging.getLogger("insitu.server")
@@ -138,6 +138,7 @@ class JobRunner:
     def _finish(self, job_id: str, *, state: str, error: str, stopping: bool = False) -> None:
         if stopping and not self.stopping.is_set():
             return  # a user cancel: the job is already in state cancelled
+        error = without_server_paths(error, self.store.data_dir)
         with contextlib.suppress(Conflict, NotFound):
             self.store.update_job(job_id, state=state, error=error)
 

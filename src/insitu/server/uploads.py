@@ -231,11 +231,12 @@ def _prepare(archive, folder, filename, limits, options, format, capture_limits)
         frames = valid = 0
         sizes: tuple | None = None
         for frame in reader:  # decodes every image and checks every pose: errors name the file
-            where = f"{root.name}: frame {frame.index}" + (f" ({frame.name})" if frame.name else "")
-            check_camera(frame, where, principal_point=True)
+            where = f"{root.name}: frame {frame.index}"
+            check_camera(frame, where, principal_point=True)  # adds the frame's name
             if sizes is None:
                 sizes = (frame.depth_hw, frame.color_hw)
             elif (frame.depth_hw, frame.color_hw) != sizes:
+                where += f" ({frame.name})" if frame.name else ""
                 raise CaptureError(
                     f"{where}: depth {_wh(frame.depth_hw)} and colour {_wh(frame.color_hw)}, "
                     f"while the first frame has depth {_wh(sizes[0])} and colour {_wh(sizes[1])}: "

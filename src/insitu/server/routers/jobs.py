@@ -12,7 +12,7 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
-from insitu.errors import NotFound
+from insitu.errors import ConfigError, NotFound
 from insitu.server.context import Ctx, StoreDep
 from insitu.server.errors import error_body
 from insitu.server.schemas import JobPublic, JobsPublic
@@ -37,6 +37,8 @@ def list_jobs(
     state: Annotated[str | None, Query(description=f"One of {', '.join(JOB_STATES)}.")] = None,
     kind: Annotated[str | None, Query()] = None,
 ) -> JobsPublic:
+    if state is not None and state not in JOB_STATES:
+        raise ConfigError(f"state must be one of {', '.join(JOB_STATES)}, got {state[:40]!r}")
     jobs = [
         job_public(j)
         for j in store.list_jobs(space)
