@@ -7,6 +7,7 @@ no state of their own.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -16,10 +17,10 @@ import numpy as np
 
 from insitu import __version__
 from insitu.capture import CaptureOptions, open_capture
-from insitu.errors import ConfigError
+from insitu.errors import CaptureError, ConfigError
 from insitu.execution import FuseBackend, LocalBackend
 from insitu.fusion import FusionConfig, save_volume
-from insitu.models.registry import load_encoder
+from insitu.models.registry import check_weights, full_spec, load_encoder, weights_sha256
 from insitu.models.vocabulary import Vocabulary, coco_panoptic
 from insitu.pipeline import ProgressFn, describe_objects, scene_from_volume
 from insitu.query import QueryConfig, SceneSearch
@@ -82,6 +83,13 @@ def process_capture(
     """
     opts = options or ProcessOptions()
     t0 = time.perf_counter()
+    # The full spec and the weights' hash let search reload exactly this encoder later
+    # (hashed first: a missing checkpoint fails before any work). A given encoder may not
+    # come from opts.encoder (tests): then only its embedding space's name is kept.
+    spec: str | None = full_spec(opts.encoder)
+    if encoder is not None and spec.partition(":")[0] != encoder.name.partition(":")[0]:
+        spec = None
+    weights = weights_sha256(spec) if spec is not None else None
     vocab = load_vocabulary(opts.vocabulary_file)
     fused = (backend or LocalBackend()).fuse(
         capture, opts, vocab, encoder=encoder, progress=progress, on_progress=on_progress
@@ -95,6 +103,11 @@ def process_capture(
         timings=timings,
         on_progress=on_progress,
     )
+    if scene.mesh.n_faces == 0:
+        raise CaptureError(
+            f"capture {Path(capture).name!r}: no surface was reconstructed (is the depth valid, "
+            "and the camera's intrinsics right?); no version is stored"
+        )
     if opts.object_views:
         t1 = time.perf_counter()
         enc = encoder or cached_encoder(opts.encoder, opts.device)
@@ -109,6 +122,8 @@ def process_capture(
             save_volume(volume, draft.path / "volume")
         draft.manifest = {
             "encoder": fused.encoder_name,
+            "encoder_spec": spec or fused.encoder_name,
+            "encoder_weights_sha256": weights,
             "feature_dim": fused.feature_dim,
             "vocabulary": list(vocab.names),
             "voxel_size_m": opts.fusion.voxel_size_m,
@@ -118,6 +133,7 @@ def process_capture(
                 "format": fused.format_name,
                 "frames_used": timings.frames,
                 "frames_skipped": fused.frames_skipped,
+                "options": dataclasses.asdict(opts.capture),
             },
             "timings": timings.to_dict()
             | {
@@ -158,6 +174,18 @@ def cached_encoder(spec: str, device: str | None = None):
     return load_encoder(spec, device=device)
 
 
+def version_encoder_spec(v: Version, scene: Scene) -> str:
+    """The spec that loads the encoder a version was made with: the full spec stored in its
+    manifest (a checkpoint's whole path), else (older versions) the embedding space's name.
+
+    Raises:
+        ConfigError: the checkpoint file has changed since (another SHA-256).
+    """
+    spec = v.manifest.get("encoder_spec") or scene.encoder_name
+    check_weights(spec, v.manifest.get("encoder_weights_sha256"), what=f"version {v.name}")
+    return spec
+
+
 def search(
     store: Store,
     space: str,
@@ -169,7 +197,7 @@ def search(
 ):
     """Search a version; returns (version, scene, QueryResult)."""
     v, scene = open_scene(store, space, version)
-    enc = encoder or cached_encoder(scene.encoder_name)
+    enc = encoder or cached_encoder(version_encoder_spec(v, scene))
     if enc.name != scene.encoder_name:
         raise ConfigError(f"version {v.name} was made with encoder {scene.encoder_name!r}")
     return v, scene, SceneSearch(scene, enc, config)(text)

@@ -81,7 +81,7 @@ BAD = {
         "latest1",
         "0x10",
         "%d9%a3",  # an Arabic-Indic digit: isdigit(), not ASCII
-        "v" + "0" * 30,
+        "v" + "0" * 30 + "9" * 25,
         "v%00",
     ],
     "key": [

@@ -78,3 +78,54 @@ def test_encoder_mismatch_is_refused(synthetic, tmp_path):
     other.name = "another-space"
     with pytest.raises(Exception, match="encoder"):
         search(store, "home", "chair", encoder=other)
+
+
+TINY_OPENCLIP = {  # an open_clip architecture small enough for tests
+    "embed_dim": 32,
+    "vision_cfg": {"image_size": 32, "layers": 2, "width": 64, "patch_size": 8, "head_width": 32},
+    "text_cfg": {"context_length": 77, "vocab_size": 49408, "width": 64, "heads": 2, "layers": 2},
+}
+
+
+def _tiny_checkpoint(path, seed: int):
+    import open_clip
+    import torch
+
+    from insitu.models.openclip import register_openclip_config
+
+    register_openclip_config("insitu-tiny", TINY_OPENCLIP)
+    torch.manual_seed(seed)
+    torch.save(open_clip.create_model("insitu-tiny").state_dict(), path)
+
+
+def test_a_checkpoint_encoder_is_reloaded_from_its_full_spec(synthetic, tmp_path, monkeypatch):
+    """A version made with ``openclip:MODEL@ckpt.pt`` (a relative path) keeps the whole
+    path and the weights' SHA-256: search reloads it from anywhere, and refuses a checkpoint
+    file that has changed since."""
+    from insitu.errors import ConfigError
+    from insitu.models.registry import weights_sha256
+
+    cap, _, opts = synthetic
+    models = tmp_path / "models"
+    models.mkdir()
+    _tiny_checkpoint(models / "tiny.pt", seed=0)
+    monkeypatch.chdir(models)
+    opts = ProcessOptions(
+        encoder="openclip:insitu-tiny@tiny.pt",
+        capture=opts.capture.__class__(max_frames=3),
+        fusion=opts.fusion,
+        vocabulary_file=opts.vocabulary_file,
+        object_views=False,
+        save_volume=False,
+    )
+    store = Store(tmp_path / "data")
+    v = process_capture(store, "home", cap, opts, progress=False)
+    assert v.manifest["encoder"] == "openclip:insitu-tiny@tiny.pt"  # the embedding space
+    assert v.manifest["encoder_spec"] == f"openclip:insitu-tiny@{models / 'tiny.pt'}"
+    assert v.manifest["encoder_weights_sha256"] == weights_sha256(v.manifest["encoder_spec"])
+    monkeypatch.chdir(tmp_path)  # elsewhere: the file name alone would not be found
+    _, scene, res = search(store, "home", "a chair")
+    assert len(res.relevance) == scene.mesh.n_vertices
+    _tiny_checkpoint(models / "tiny.pt", seed=1)  # other weights under the same name
+    with pytest.raises(ConfigError, match="SHA-256"):
+        search(store, "home", "a chair")

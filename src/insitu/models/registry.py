@@ -131,6 +131,68 @@ def list_encoders() -> list[EncoderInfo]:
     return out
 
 
+def full_spec(spec: str) -> str:
+    """``spec`` with a checkpoint path made absolute (``openclip:M@ckpt.pt`` ->
+    ``openclip:M@/abs/ckpt.pt``), so that it loads the same weights from anywhere later."""
+    prefix, _, arg = spec.strip().partition(":")
+    if prefix != "openclip" or "@" not in arg:
+        return spec.strip()
+    head, _, ckpt = arg.partition("@")
+    return f"openclip:{head}@{Path(ckpt).expanduser().resolve()}"
+
+
+def weights_file(spec: str) -> Path | None:
+    """The one weights file a spec loads, when it has one (OpenCLIP); ``None`` for encoders
+    whose weights come with installed packages (the bridge) or from a registered factory.
+
+    Raises:
+        WeightsNotFound: the spec names a file that is not there.
+    """
+    prefix, _, arg = spec.strip().partition(":")
+    if prefix != "openclip":
+        return None
+    from insitu.models.openclip import OpenClipSpec, resolve_checkpoint
+
+    return Path(resolve_checkpoint(OpenClipSpec.parse(arg)))
+
+
+_HASHES: dict[tuple[str, int, int], str] = {}
+
+
+def weights_sha256(spec: str) -> str | None:
+    """SHA-256 of the weights file ``spec`` loads (cached per file, size and mtime), or
+    ``None`` when it has none (see :func:`weights_file`)."""
+    import hashlib
+
+    path = weights_file(spec)
+    if path is None:
+        return None
+    st = path.stat()
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    if key not in _HASHES:
+        digest = hashlib.sha256()
+        with open(path, "rb") as f:
+            while chunk := f.read(1 << 22):
+                digest.update(chunk)
+        _HASHES[key] = digest.hexdigest()
+    return _HASHES[key]
+
+
+def check_weights(spec: str, expected_sha256: str | None, *, what: str) -> None:
+    """Raise :class:`ConfigError` when ``spec``'s weights file is not the one ``what`` (a
+    version) was made with: its features would be in another embedding space."""
+    if expected_sha256 is None:
+        return
+    found = weights_sha256(spec)
+    if found is not None and found != expected_sha256:
+        name = weights_file(spec).name  # type: ignore[union-attr]
+        raise ConfigError(
+            f"{what} was made with the weights {name} of SHA-256 {expected_sha256[:12]}..., "
+            f"but that file now has SHA-256 {found[:12]}...: a different model, whose "
+            "features would not match; restore the checkpoint or re-process the capture"
+        )
+
+
 def config_from_options(cls: type, options: Mapping[str, Any], *, where: str):
     """Build config dataclass ``cls`` from options whose values may be strings.
 

@@ -15,16 +15,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from insitu.errors import ConfigError
+from insitu.errors import ConfigError, Conflict
 from insitu.models.base import Encoder
 from insitu.query import QueryConfig, SceneSearch
 from insitu.scene.io import load_scene
 from insitu.scene.mesh import Mesh
 from insitu.scene.scene import Scene
+from insitu.spaces import version_encoder_spec
 from insitu.store import Store, Version
 
 EncoderFactory = Callable[[str], Encoder]
-"""``factory(spec) -> encoder``; the spec is an encoder name as stored in a version."""
+"""``factory(spec) -> encoder``; the spec is the full encoder spec stored in a version's
+manifest (older versions: the embedding space's name)."""
 
 MEDIA = {"glb": "model/gltf-binary", "ply": "application/x-ply"}
 """Content types of mesh responses."""
@@ -52,7 +54,13 @@ class SceneCache:
             if entry is not None:
                 self._entries.move_to_end(key)
                 return entry
-        entry = _Entry(load_scene(v.path))  # outside the lock: other versions stay served
+        scene = load_scene(v.path)  # outside the lock: other versions stay served
+        if scene.mesh.n_faces == 0:  # made before empty versions were refused
+            raise Conflict(
+                f"{v.space}/{v.name} has an empty mesh (no surface was reconstructed from its "
+                "capture): there is nothing to show, search or compare"
+            )
+        entry = _Entry(scene)
         with self._lock:
             entry = self._entries.setdefault(key, entry)
             self._entries.move_to_end(key)
@@ -67,7 +75,7 @@ class SceneCache:
         entry = self._entry(v)
         with entry.lock:
             if entry.search is None:
-                encoder = self.encoder_for(entry.scene.encoder_name)
+                encoder = self.encoder_for(version_encoder_spec(v, entry.scene))
                 entry.search = SceneSearch(entry.scene, encoder, QueryConfig(top_k=1000))
             return entry.search
 

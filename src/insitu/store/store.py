@@ -428,7 +428,8 @@ def _version_index(version: object) -> int:
         digits = version[1:] if version[:1] == "v" else version
         if digits.isascii() and digits.isdigit():
             # Longer than any 64-bit number: too large (and int() refuses > 4300 digits).
-            index = int(digits) if len(digits) <= 20 else MAX_VERSION_INDEX + 1
+            significant = digits.lstrip("0") or "0"
+            index = int(significant) if len(significant) <= 20 else MAX_VERSION_INDEX + 1
     elif not isinstance(version, bool):
         with contextlib.suppress(TypeError):
             index = operator.index(version)  # int, numpy integers
