@@ -44,6 +44,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--voxel", type=float, default=0.04, help="voxel size in metres (default 0.04)")
     p.add_argument("--max-frames", type=int, help="with --capture: use at most N frames")
     p.add_argument(
+        "--space",
+        default=DEMO_SPACE,
+        help=f"name of the space to make (default {DEMO_SPACE!r}; when it exists already, the "
+        "next free name demo-2, demo-3, ... is used unless --replace is given)",
+    )
+    p.add_argument(
+        "--replace",
+        action="store_true",
+        help="delete an existing space of that name (its versions and labels) and re-make it",
+    )
+    p.add_argument(
         "--serve", action="store_true", help="then serve the space to the web viewer (Ctrl-C stops)"
     )
     p.add_argument("--port", type=int, default=3291, help="with --serve: TCP port (default 3291)")
@@ -78,8 +89,7 @@ def run_demo(args: argparse.Namespace) -> int:
     else:
         captures, options = [args.capture], CaptureOptions(max_frames=args.max_frames)
     store = Store(args.data)
-    if any(s.name == DEMO_SPACE for s in store.list_spaces()):
-        store.delete_space(DEMO_SPACE)
+    space = demo_space_name(store, args.space, replace=args.replace)
     opts = ProcessOptions(
         encoder=args.encoder,
         capture=options,
@@ -88,13 +98,11 @@ def run_demo(args: argparse.Namespace) -> int:
     )
     versions = []
     for cap in captures:
-        print(
-            f"processing {cap} into space {DEMO_SPACE!r} ({args.encoder}, {args.voxel * 100:g} cm)"
-        )
-        v = process_capture(store, DEMO_SPACE, cap, opts)
+        print(f"processing {cap} into space {space!r} ({args.encoder}, {args.voxel * 100:g} cm)")
+        v = process_capture(store, space, cap, opts)
         t, c = v.manifest["timings"], v.manifest["counts"]
         print(
-            f"  {DEMO_SPACE}/{v.name}: {c['objects']} objects, {c['vertices']:,} vertices; encode "
+            f"  {space}/{v.name}: {c['objects']} objects, {c['vertices']:,} vertices; encode "
             f"{t['encode_ms_per_frame']:.0f} ms/frame, fuse {t['fuse_ms_per_frame']:.1f} ms/frame, "
             f"scene {t['scene_s']:.1f} s"
         )
@@ -103,7 +111,7 @@ def run_demo(args: argparse.Namespace) -> int:
     for name in ("mesh.ply", "mesh.glb"):
         (out / name).write_bytes((first.path / name).read_bytes())
     for text in DEMO_QUERIES:
-        _, _, res = search(store, DEMO_SPACE, text, version=first.name)
+        _, _, res = search(store, space, text, version=first.name)
         top = ", ".join(f"{o.key} ({o.relevance:.2f})" for o in res.objects[:3])
         print(f'  query "{text}": {top}')
     if args.capture is None:
@@ -116,12 +124,39 @@ def run_demo(args: argparse.Namespace) -> int:
         print("evaluation against the ground truth (re-identification: day 2 vs day 1):")
         print(report.table())
     print(
-        f"demo done in {time.perf_counter() - t0:.1f} s; meshes in {out}/, space {DEMO_SPACE!r} in {store.data_dir}"
+        f"demo done in {time.perf_counter() - t0:.1f} s; meshes in {out}/, space {space!r} in {store.data_dir}"
     )
     if args.serve:
         return _serve(store.data_dir, args.port, args.encoder)
     print(f"to search, label and diff it in the browser: insitu serve --data {store.data_dir}")
     return 0
+
+
+def demo_space_name(store, wanted: str, *, replace: bool) -> str:
+    """The space the demo makes: ``wanted`` if it is free; with ``replace`` an existing one is
+    deleted first (said so); else the next free ``wanted-2``, ``wanted-3``, ... (a user's
+    space is never deleted without being asked to)."""
+    from insitu.store import check_space_name
+
+    check_space_name(wanted)
+    existing = {s.name.lower(): s for s in store.list_spaces()}
+    if wanted.lower() not in existing:
+        return wanted
+    if replace:
+        old = existing[wanted.lower()]
+        print(
+            f"--replace: deleting the space {old.name!r} ({old.n_versions} versions) to re-make it"
+        )
+        store.delete_space(old.name)
+        return wanted
+    n = 2
+    while f"{wanted}-{n}".lower() in existing:
+        n += 1
+    print(
+        f"a space {wanted!r} exists already in {store.data_dir} and is kept; making "
+        f"{wanted}-{n} instead (--replace re-makes {wanted!r}, --space NAME picks a name)"
+    )
+    return f"{wanted}-{n}"
 
 
 def _viewer_settings(data_dir: Path, port: int, encoder: str):
