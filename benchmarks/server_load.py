@@ -1,12 +1,16 @@
 """Load on a live ``insitu`` server: a burst of concurrent queries while a processing job runs.
 
 Builds a synthetic room (day 1 and day 2), processes both into a data directory, starts a
-live uvicorn server on 127.0.0.1 (the test launcher with the test-only oracle encoder, so the
-numbers measure the server, not a vision model), uploads another capture whose processing
-spends ``--encode-delay`` s of CPU per frame (like a real encoder; ``--idle-job``: asleep) so
-that it runs through the whole burst, and fires ``--clients`` threads x
-``--queries`` requests (search JSON, float16 relevance, object list). Prints latency
-percentiles with the job running, then the same burst on an idle server for comparison.
+live uvicorn server on 127.0.0.1 (the test launcher with the test-only oracle encoder for
+images, so the numbers measure the server, not a vision model, and the default text model,
+MiniLM, for query texts), uploads another capture whose processing spends
+``--encode-delay`` s of CPU per frame (like a real encoder; ``--idle-job``: asleep) so that it
+runs through the whole burst, and fires ``--clients`` threads x ``--queries`` requests
+(search JSON, float16 relevance, object list). Every search sends a text never sent before
+(no warm text cache: each one is tokenized and embedded while the others are), so a
+thread-unsafe text encoder shows up as errors. Prints errors and latency percentiles (p99
+included) with the job running, then the same burst on an idle server for comparison, with
+the load average beside each.
 
     .venv/bin/python benchmarks/server_load.py [--clients 20] [--queries 50]
 """
@@ -14,6 +18,7 @@ percentiles with the job running, then the same burst on an idle server for comp
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import tempfile
@@ -66,14 +71,17 @@ def build(root: Path, args) -> tuple[Path, Path, Path, Path]:
     return day1, day2, vocab, data
 
 
-def burst(url: str, clients: int, queries: int) -> tuple[dict[str, list[float]], list[str], float]:
+def burst(
+    url: str, clients: int, queries: int, tag: str
+) -> tuple[dict[str, list[float]], list[str], float]:
     latencies: dict[str, list[float]] = {"search": [], "relevance": [], "objects": []}
     errors: list[str] = []
 
     def run(i: int) -> None:
         with httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
             for k in range(queries):
-                text = TEXTS[(i + k) % len(TEXTS)]
+                # A new text each time (tag: one burst's texts are not the next's).
+                text = f"{TEXTS[(i + k) % len(TEXTS)]} {tag}{i}-{k}" + " nearby" * (k % 4)
                 kind = ("search", "relevance", "objects")[k % 3]
                 version = "v000" if (i + k) % 2 else "v001"
                 path = {
@@ -102,9 +110,10 @@ def report(title: str, latencies: dict[str, list[float]], errors: list[str], wal
     def pct(xs: list[float], q: float) -> float:
         return 1000 * xs[min(len(xs) - 1, round(q * (len(xs) - 1)))]
 
+    load = os.getloadavg()[0]
     print(
         f"{title}: {len(every)} requests in {wall:.2f} s ({len(every) / wall:.0f} req/s), "
-        f"{len(errors)} errors"
+        f"{len(errors)} errors, p99 {pct(every, 0.99):.0f} ms (load average {load:.2f})"
     )
     print(f"  {'kind':<10} {'n':>5} {'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8} {'max ms':>8}")
     for kind, xs in [*latencies.items(), ("all", every)]:
@@ -158,6 +167,7 @@ def main() -> int:
             str(args.encode_delay),
             "--dim",
             str(args.dim),
+            "--minilm-text",
             *([] if args.idle_job else ["--busy"]),
         ]
         server = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
@@ -173,9 +183,8 @@ def main() -> int:
                         raise SystemExit((root / "server.log").read_text()) from None
                     time.sleep(0.2)
             with httpx.Client(base_url=url, headers=AUTH, timeout=60) as c:
-                for text in TEXTS:  # warm the caches, as a client session would
-                    for version in ("v000", "v001"):
-                        c.get(f"/spaces/home/versions/{version}/search", params={"text": text})
+                for version in ("v000", "v001"):  # open both versions (not the texts' cache)
+                    c.get(f"/spaces/home/versions/{version}/search", params={"text": "warm-up"})
                 job = c.post(
                     "/spaces/home/versions",
                     content=zip_folder(day1),
@@ -183,8 +192,8 @@ def main() -> int:
                 ).json()
                 while c.get(f"/jobs/{job['id']}").json()["state"] != "running":
                     time.sleep(0.05)
-                lat1, errors1, wall1 = burst(url, 1, args.queries)
-                lat, errors, wall = burst(url, args.clients, args.queries)
+                lat1, errors1, wall1 = burst(url, 1, args.queries, "a")
+                lat, errors, wall = burst(url, args.clients, args.queries, "b")
                 state = c.get(f"/jobs/{job['id']}").json()
                 report("\nwith a processing job running, one client", lat1, errors1, wall1)
                 report(
@@ -202,7 +211,7 @@ def main() -> int:
                     time.sleep(0.05)
                 while c.get("/version").json()["jobs_running"]:
                     time.sleep(0.05)
-                lat2, errors2, wall2 = burst(url, args.clients, args.queries)
+                lat2, errors2, wall2 = burst(url, args.clients, args.queries, "c")
                 report("\nidle server, same burst", lat2, errors2, wall2)
         except Exception:
             log.flush()

@@ -7,7 +7,8 @@ oracle encoder (made from the given synthetic captures), run by uvicorn on 127.0
 ``--fd`` serves on an already bound socket inherited from the parent (no port race).
 ``--encode-delay`` spends that long before each frame is encoded (a job long enough to kill or
 cancel; ``--busy``: computing on the CPU, like a real encoder, instead of asleep);
-``--slow-actions`` sleeps before storing an action whose name starts with ``slow-`` (a user
+``--minilm-text`` embeds query texts with MiniLM (the default text model) instead of the
+oracle's hashes. ``--slow-actions`` sleeps before storing an action whose name starts with ``slow-`` (a user
 action long enough to kill in the middle). ``--kill-at POINT`` makes the server SIGKILL itself
 at one of :data:`KILL_POINTS` (crash consistency at every step of an upload and an action).
 """
@@ -24,7 +25,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 
 import uvicorn
-from server_helpers import TOKEN, SlowEncoder
+from server_helpers import TOKEN, MiniLMOracle, SlowEncoder
 
 from insitu.server import ServerSettings, create_app
 from insitu.store import Store
@@ -126,9 +127,16 @@ def main() -> None:
     p.add_argument("--busy", action="store_true", help="spend the delay computing, not asleep")
     p.add_argument("--slow-actions", type=float, default=0.0)
     p.add_argument("--kill-at", choices=KILL_POINTS)
+    p.add_argument(
+        "--minilm-text",
+        action="store_true",
+        help="embed query texts with the default text model (MiniLM), as real encoders do",
+    )
     args = p.parse_args()
 
     oracle = OracleEncoder(args.captures.split(","), dim=args.dim)
+    if args.minilm_text:
+        oracle = MiniLMOracle(oracle)
     encoder = (
         SlowEncoder(oracle, args.encode_delay, busy=args.busy) if args.encode_delay else oracle
     )

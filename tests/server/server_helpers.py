@@ -215,3 +215,28 @@ class TinyEncoder:
         f = small @ self._proj
         f /= np.linalg.norm(f, axis=-1, keepdims=True) + 1e-6
         return FeatureMap.regular(torch.from_numpy(np.ascontiguousarray(f)), (H, W))
+
+
+class MiniLMOracle:
+    """The oracle's image features with MiniLM text embeddings (projected to its width):
+    real tokenizer and model on every search, as the default encoder has."""
+
+    def __init__(self, oracle) -> None:
+        import numpy as np
+        import torch
+
+        from insitu.models.text_minilm import MiniLMText
+
+        self.oracle, self.name, self.dim = oracle, oracle.name, oracle.dim
+        self.text = MiniLMText()
+        self.proj = torch.from_numpy(
+            np.random.default_rng(0).standard_normal((384, oracle.dim)).astype("float32")
+        )
+
+    def encode_text(self, texts):
+        import torch
+
+        return torch.nn.functional.normalize(self.text.encode(list(texts)) @ self.proj, dim=-1)
+
+    def encode_image_dense(self, rgb):
+        return self.oracle.encode_image_dense(rgb)

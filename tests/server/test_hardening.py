@@ -13,9 +13,16 @@ import zipfile
 
 import numpy as np
 import pytest
-import torch
 from PIL import Image
-from server_helpers import API, TinyEncoder, client_for, snapshot, wait_job, zip_folder
+from server_helpers import (
+    API,
+    MiniLMOracle,
+    TinyEncoder,
+    client_for,
+    snapshot,
+    wait_job,
+    zip_folder,
+)
 from test_fuzz import png_header_only, png_of, small_capture
 
 from insitu.capture.imageio import image_limits, read_depth_u16
@@ -239,26 +246,6 @@ def test_redkitchen_uploads_with_its_colour_camera(redkitchen, synth, data_dir, 
         manifest = c.get(f"{UPLOAD}/{job['result']['version']}").json()["manifest"]
     assert manifest["capture"]["options"]["color_intrinsics"] == [525, 525, 320, 240]
     assert manifest["counts"]["faces"] > 0
-
-
-class MiniLMOracle:
-    """The oracle's image features with MiniLM text embeddings (projected to its width):
-    real tokenizer and model on every search, as the default encoder has."""
-
-    def __init__(self, oracle) -> None:
-        from insitu.models.text_minilm import MiniLMText
-
-        self.oracle, self.name, self.dim = oracle, oracle.name, oracle.dim
-        self.text = MiniLMText()
-        self.proj = torch.from_numpy(
-            np.random.default_rng(0).standard_normal((384, oracle.dim)).astype("float32")
-        )
-
-    def encode_text(self, texts):
-        return torch.nn.functional.normalize(self.text.encode(list(texts)) @ self.proj, dim=-1)
-
-    def encode_image_dense(self, rgb):
-        return self.oracle.encode_image_dense(rgb)
 
 
 def test_concurrent_searches_with_new_texts(synth, data_dir):

@@ -14,8 +14,9 @@ from PIL import Image
 from insitu.capture.imageio import _budget, open_header, read_text
 from insitu.errors import CaptureError
 
-MAX_JSON_BYTES = 16 << 20
-"""Largest JSON metadata file parsed (a 10 000-frame transforms.json is about 5 MB)."""
+MAX_JSON_BYTES = 8 << 20
+"""Largest JSON metadata file parsed (a 10 000-frame transforms.json is about 5 MB; parsed,
+8 MB of numbers take some 60 MB)."""
 
 # Modes Pillow gives single-channel 16-bit PNGs ("I" in older versions).
 _DEPTH_MODES = {"I;16", "I;16B", "I;16L", "I;16N", "I"}

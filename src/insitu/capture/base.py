@@ -129,6 +129,7 @@ class CaptureReader(ABC):
             frame = self._load(self._entries[i], i)
             if frame is not None:
                 yield check_camera(frame, self._where(i))
+            frame = None  # not held while the next one is decoded (large images)
         if self.skipped.count:
             log.warning("%s: skipped %s", self.path, self.skipped.summary())
 
@@ -149,7 +150,9 @@ class CaptureReader(ABC):
         self, depth: np.ndarray, where: str, confidence: np.ndarray | None = None
     ) -> np.ndarray:
         """Apply max depth and confidence options; non-finite and negative depth -> invalid."""
-        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+        # One new array (no astype copy): frames of large images are decoded one at a time.
+        depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0))
+        depth = depth.astype(np.float32, copy=False)
         if self.options.max_depth_m is not None:
             depth[depth > self.options.max_depth_m] = 0
         if confidence is not None:

@@ -142,9 +142,10 @@ def read_depth_u16(path: Path) -> np.ndarray:
     return arr
 
 
-MAX_TEXT_BYTES = 64 << 20
-"""Largest text file (pose, intrinsics, trajectory, JSON metadata) a reader parses: far
-above any real capture's, and a bound on what parsing a hostile one costs."""
+MAX_TEXT_BYTES = 8 << 20
+"""Largest text file (trajectory, frame list) a reader parses: some 100 000 lines of a TUM
+file, 30 times its longest sequence, and a bound on what parsing a hostile one costs (a
+line parsed is a few hundred bytes of Python objects)."""
 
 
 def read_text(path: Path, *, max_bytes: int = MAX_TEXT_BYTES) -> str:

@@ -52,9 +52,10 @@ class ServerSettings(BaseSettings):
     max_members: int = Field(100_000, ge=1)
     """Most files and folders in one archive (its directory is held in memory: about 100
     MB at this limit would be too much, 100 000 costs some 40 MB)."""
-    max_image_pixels: int = Field(4096 * 3072, ge=1)
-    """Most pixels of one image of an upload (checked from its header, before decoding; a
-    12 MP colour image fits)."""
+    max_image_pixels: int = Field(2048 * 2048, ge=1)
+    """Most pixels of one image of an upload, checked from its header before decoding
+    (ARKit's 1920 x 1440, Kinect's 1920 x 1080 and 2048 x 1536 fit; checking a frame costs
+    about 20 bytes per pixel at the peak, so raise it for 4K colour knowing that)."""
     max_capture_pixels: int = Field(20_000_000_000, ge=1)
     """Most pixels of all the images of one upload together (bounds the check's time)."""
     max_capture_frames: int = Field(50_000, ge=1)

@@ -163,7 +163,7 @@ async def _receive_multipart(request: Request, dest: Path) -> str:
 class CaptureLimits:
     """Limits of one uploaded capture's check (the server's settings)."""
 
-    max_image_pixels: int = 4096 * 3072
+    max_image_pixels: int = 2048 * 2048
     max_total_pixels: int = 20_000_000_000
     max_frames: int = 50_000
 
@@ -244,6 +244,7 @@ def _prepare(archive, folder, filename, limits, options, format, capture_limits)
                 )
             frames += 1
             valid += int(np.count_nonzero(frame.depth > 0))
+            frame = None  # type: ignore[assignment]  # freed before the next is decoded
     if frames == 0:
         raise CaptureError(f"capture {root.name!r}: every frame was skipped, nothing to process")
     if valid == 0:
