@@ -270,3 +270,24 @@ def test_concurrent_searches_with_new_texts(synth, data_dir):
         for t in threads:
             t.join()
     assert not errors, errors
+
+
+def test_a_version_with_an_empty_mesh_is_409_everywhere(synth, data_dir):
+    """Versions stored before empty captures were refused: every route that needs the
+    surface says so the same way (it was 200 with 0 vertices for rgb, 422 for object)."""
+    folder = data_dir / "home" / "v001"
+    np.save(folder / "mesh_faces.npy", np.zeros((0, 3), np.int64))
+    with client_for(synth, data_dir) as c:
+        base = f"{API}/spaces/home/versions/v001"
+        for path in (
+            "/mesh",
+            "/mesh?color=object",
+            "/mesh?format=ply&color=class",
+            "/search?text=tv",
+            "/search/relevance?text=tv",
+            "/objects/tv:0/mesh",
+        ):
+            r = c.get(base + path)
+            assert r.status_code == 409, (path, r.text)
+            assert "empty mesh" in r.json()["detail"], (path, r.text)
+        assert c.get(f"{API}/spaces/home/versions/v000/mesh").status_code == 200

@@ -129,3 +129,17 @@ def test_a_checkpoint_encoder_is_reloaded_from_its_full_spec(synthetic, tmp_path
     _tiny_checkpoint(models / "tiny.pt", seed=1)  # other weights under the same name
     with pytest.raises(ConfigError, match="SHA-256"):
         search(store, "home", "a chair")
+
+
+def test_a_capture_that_yields_no_surface_stores_no_version(synthetic, tmp_path):
+    from dataclasses import replace
+
+    from insitu.errors import CaptureError
+
+    cap, enc, opts = synthetic
+    store = Store(tmp_path / "data")
+    store.create_space("home")
+    nothing = replace(opts, fusion=FusionConfig(voxel_size_m=0.05, depth_max_m=0.01))
+    with pytest.raises(CaptureError, match="no surface was reconstructed"):
+        process_capture(store, "home", cap, nothing, encoder=enc, progress=False)
+    assert store.list_versions("home") == []
