@@ -8,8 +8,10 @@ const view = new View($('canvas'));
 const state = {
   space: null, version: null, versions: [], color: 'rgb', objects: new Map(),
   selection: [], search: null, diff: null, busy: 0,
-  mine: [],  // ids of this page's own actions on the shown version, newest last (Undo pops)
+  // This tab's own actions ({where, id}), newest last: Undo pops them (kept across reloads).
+  mine: JSON.parse(sessionStorage.getItem('insitu-mine') || '[]'),
 };
+const saveMine = () => sessionStorage.setItem('insitu-mine', JSON.stringify(state.mine.slice(-200)));
 window.insitu = { state, view };  // for tests and the curious
 
 // Messages ---------------------------------------------------------------------------------
@@ -242,7 +244,7 @@ function flyAndSelect(key, add) {
 async function act(label, rel, body, done) {
   await task(label, async () => {
     const res = await api(`${vbase()}/objects${rel}`, { method: 'POST', body });
-    if (rel !== '/undo' && res.label) state.mine.push({ where: vbase(), id: res.label.id });
+    if (rel !== '/undo' && res.label) { state.mine.push({ where: vbase(), id: res.label.id }); saveMine(); }
     await loadObjects();
     if (state.color === 'object' && !state.search) await loadMesh();
     if (state.search) await refreshSearchList();
@@ -270,6 +272,7 @@ $('undo').onclick = () => {
   const i = state.mine.map((a) => a.where).lastIndexOf(vbase());
   if (i < 0) { say('Nothing of yours to undo on this version.', 'info'); return; }
   const [{ id }] = state.mine.splice(i, 1);
+  saveMine();
   act('Undoing', '/undo', { label_id: id }, (r) => `Undid “${r.label.action}” (action ${r.label.id}).`);
 };
 
