@@ -278,3 +278,27 @@ def test_demo_space_on_first_start(synth, tmp_path):
         assert c.get(f"{API}/spaces/demo/versions/v000/mesh").status_code == 200
     with client_for(synth, tmp_path / "data", with_encoder=enc, **options) as c:  # no second job
         assert c.get(f"{API}/jobs?space=demo").json()["count"] == 1
+
+
+def test_versions_and_meshes_say_where_up_is(shared_client):
+    """The synthetic room stands on z = 0: its up is +z, the version says so, and the meshes
+    are gravity-aligned (GLB +Y up by its node's rotation, PLY +Z up), with per-vertex class
+    and object ids; objects carry boxes upright on it."""
+    c = shared_client
+    base = f"{API}/spaces/home/versions/v000"
+    up = np.asarray(c.get(base).json()["up"])
+    listed = c.get(f"{API}/spaces/home/versions").json()["data"]
+    assert listed[0]["up"] == list(up)
+    assert np.degrees(np.arccos(up @ [0, 0, 1.0])) < 2.0
+    glb = trimesh.load(io.BytesIO(c.get(f"{base}/mesh?color=class").content), file_type="glb")
+    transform, _ = glb.graph[glb.graph.nodes_geometry[0]]
+    np.testing.assert_allclose(transform[:3, :3] @ up, [0, 1, 0], atol=1e-6)
+    (geometry,) = glb.geometry.values()
+    assert {"_class_id", "_object_id"} <= set(geometry.vertex_attributes)
+    heat = trimesh.load(io.BytesIO(c.get(f"{base}/search/mesh?text=tv").content), file_type="glb")
+    (geometry,) = heat.geometry.values()
+    assert geometry.vertex_attributes["_relevance"].max() <= 1.0
+    ply = c.get(f"{base}/mesh?format=ply").content
+    assert b"comment insitu: +z is up" in ply[:500] and b"property int object_id" in ply[:1000]
+    objects = c.get(f"{base}/objects").json()["data"]
+    assert all(np.asarray(o["box"]["axes"][2]) @ up > 0.9999 for o in objects)

@@ -13,6 +13,7 @@ from insitu.execution import make_backend
 from insitu.execution.ray_backend import DEFAULT_SHARD_FRAMES
 from insitu.query import QueryConfig
 from insitu.scene.build import SceneConfig
+from insitu.scene.export import export_objects, scene_mesh
 from insitu.spaces import DEFAULT_ENCODER, ProcessOptions, open_scene, process_capture, search
 from insitu.store import Store
 
@@ -123,7 +124,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     o.add_argument("--class", dest="class_name", help="only this class")
     o.add_argument("--things", action="store_true", help="leave out walls, floor, ceiling, ...")
     o.add_argument(
-        "--export", type=Path, metavar="DIR", help="write each object's mesh (GLB) into DIR"
+        "--export",
+        type=Path,
+        metavar="DIR",
+        help="write each object's mesh (GLB, +Y up) and index.json (key, name, class, box, "
+        "centroid) into DIR",
     )
     o.add_argument("--json", action="store_true")
     o.set_defaults(func=run_objects)
@@ -180,7 +185,8 @@ def run_query(args: argparse.Namespace) -> int:
         config=QueryConfig(template=args.template, top_k=args.top),
     )
     out = args.out or Path("query.glb")
-    scene.mesh.save(out, colors=res.heat_colors(scene.mesh.colors))
+    heat = scene_mesh(scene, relevance=res.relevance)
+    heat.save(out, colors=res.heat_colors(scene.mesh.colors), up=scene.up)
     if args.json:
         print(json.dumps(res.to_dict() | {"version": v.name, "mesh": str(out)}, indent=2))
         return 0
@@ -198,9 +204,7 @@ def run_objects(args: argparse.Namespace) -> int:
     v, scene = open_scene(store, args.space, args.version)
     objs = scene.objects_where(class_name=args.class_name, things_only=args.things)
     if args.export:
-        args.export.mkdir(parents=True, exist_ok=True)
-        for o in objs:
-            scene.object_mesh(o.key).save(args.export / f"{o.key.replace(':', '_')}.glb")
+        export_objects(scene, args.export, objects=objs)
     if args.json:
         print(json.dumps([o.to_dict() for o in objs], indent=2))
         return 0

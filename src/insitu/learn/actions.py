@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from insitu.errors import ConfigError
+from insitu.scene.geometry import upright_box
 from insitu.scene.scene import Scene, SceneObject
 
 ACTIONS = ("merge", "rename", "remember", "forget")
@@ -283,6 +284,7 @@ def _merged_record(scene: Scene, members: np.ndarray, kept: SceneObject, oid: in
         mean_color=np.asarray(scene.voxel_color)[members].astype(np.float64).mean(0),
         score=float(probs.mean()),
         name=name or kept.name,
+        box=None if scene.up is None else upright_box(pts, scene.up),
     )
 
 

@@ -11,7 +11,7 @@ import torch
 from insitu.errors import ConfigError
 from insitu.models.vocabulary import Vocabulary
 from insitu.scene import calibrate as cal
-from insitu.scene.geometry import surface_normals, up_direction, voxel_edges
+from insitu.scene.geometry import surface_normals, up_direction, upright_box, voxel_edges
 from insitu.scene.mesh import extract_mesh
 from insitu.scene.objects import flood_objects, segment_objects
 from insitu.scene.scene import FEATURE, SEMANTIC, Scene, assign_keys
@@ -130,6 +130,7 @@ def build_scene(
     voxel_object, vertex_object, face_object, objects = _drop_small_meshes(
         voxel_object, vertex_object, face_object, objects, cfg.min_object_faces
     )
+    _upright_boxes(objects, voxel_object, points, up)
     return Scene(
         mesh=mesh,
         voxel_size_m=vs,
@@ -264,3 +265,13 @@ def _drop_small_meshes(voxel_object, vertex_object, face_object, objects, min_fa
         o.object_id = new_id
     assign_keys(keep)
     return remap[voxel_object], remap[vertex_object], remap[face_object], keep
+
+
+def _upright_boxes(objects, voxel_object: np.ndarray, points: np.ndarray, up: np.ndarray) -> None:
+    """Give every object its box upright on ``up`` (from its surface voxels)."""
+    order = np.argsort(voxel_object, kind="stable")
+    ids = voxel_object[order]
+    for o in objects:
+        lo, hi = np.searchsorted(ids, [o.object_id, o.object_id + 1])
+        if hi > lo:
+            o.box = upright_box(points[order[lo:hi]], up)

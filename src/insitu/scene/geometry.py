@@ -112,3 +112,74 @@ def _sphere_points(n: int) -> np.ndarray:
     r = np.sqrt(1 - z**2)
     phi = np.pi * (1 + 5**0.5) * i
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def gravity_rotation(up: np.ndarray | None, target: tuple[float, float, float]) -> np.ndarray:
+    """(3, 3) the smallest rotation ``R`` with ``R @ up = target`` (both unit vectors):
+    world coordinates into a gravity-aligned frame. Identity when ``up`` is None."""
+    b = np.asarray(target, dtype=np.float64)
+    if up is None:
+        return np.eye(3)
+    a = np.asarray(up, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    v, c = np.cross(a, b), float(a @ b)
+    if c < -1 + 1e-9:  # opposite: half a turn about any axis perpendicular to both
+        axis = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        axis /= np.linalg.norm(axis)
+        return 2 * np.outer(axis, axis) - np.eye(3)
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx / (1 + c)
+
+
+def upright_box(points: np.ndarray, up: np.ndarray) -> dict[str, list]:
+    """The smallest box around ``points`` (N, 3) metres that stands upright on gravity: its
+    third axis is ``up``, the other two the sides of the smallest-area rectangle around the
+    points seen from above (rotating calipers on their convex hull).
+
+    Returns ``{"center": [3], "size": [3], "axes": [[3], [3], [3]]}``: world centre, the
+    extents along the axes (the longer horizontal side first, height last) and the axes as
+    world unit vectors (rows; right-handed).
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    p = np.asarray(points, dtype=np.float64)
+    z = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+    e1 = np.cross(z, [1.0, 0, 0] if abs(z[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(z, e1)
+    flat = np.stack([p @ e1, p @ e2], axis=1)
+    try:
+        hull = flat[ConvexHull(flat).vertices]
+    except (QhullError, ValueError):  # fewer than 3 points, or all on a line
+        hull = flat
+    edges = np.diff(np.vstack([hull, hull[:1]]), axis=0)
+    angles = np.unique(np.mod(np.arctan2(edges[:, 1], edges[:, 0]), np.pi / 2))
+    if len(angles) == 0:
+        angles = np.zeros(1)
+    cos, sin = np.cos(angles), np.sin(angles)
+    u = hull @ np.stack([cos, sin])  # (H, A): coordinates along each candidate side
+    w = hull @ np.stack([-sin, cos])
+    areas = np.ptp(u, axis=0) * np.ptp(w, axis=0)
+    k = int(np.argmin(areas))
+    ax_u = cos[k] * e1 + sin[k] * e2
+    ax_w = -sin[k] * e1 + cos[k] * e2
+    lo = np.array([u[:, k].min(), w[:, k].min(), (p @ z).min()])
+    hi = np.array([u[:, k].max(), w[:, k].max(), (p @ z).max()])
+    size, mid = hi - lo, (hi + lo) / 2
+    axes = [ax_u, ax_w, z]
+    if size[1] > size[0]:  # longer side first; the swap keeps the axes right-handed
+        axes, size, mid = [ax_w, -ax_u, z], size[[1, 0, 2]], np.array([mid[1], -mid[0], mid[2]])
+    center = mid[0] * axes[0] + mid[1] * axes[1] + mid[2] * axes[2]
+    return {
+        "center": [round(float(v), 5) for v in center],
+        "size": [round(float(v), 5) for v in size],
+        "axes": [[round(float(v), 6) for v in a] for a in axes],
+    }
+
+
+def box_corners(box: dict) -> np.ndarray:
+    """(8, 3) world corners of a box from :func:`upright_box`."""
+    axes = np.asarray(box["axes"], dtype=np.float64)
+    half = np.asarray(box["size"], dtype=np.float64) / 2
+    signs = np.array(list(np.ndindex(2, 2, 2)), dtype=np.float64) * 2 - 1
+    return np.asarray(box["center"], dtype=np.float64) + (signs * half) @ axes

@@ -10,6 +10,7 @@ import numpy as np
 from insitu import __version__
 from insitu.errors import InsituError
 from insitu.models.vocabulary import Vocabulary
+from insitu.scene.export import scene_mesh
 from insitu.scene.mesh import Mesh
 from insitu.scene.scene import Scene, SceneObject
 
@@ -33,8 +34,9 @@ def save_scene(scene: Scene, folder: str | Path) -> Path:
     """Write the scene into ``folder`` (which the store makes atomic by renaming)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    scene.mesh.save(folder / "mesh.ply")
-    scene.mesh.save(folder / "mesh.glb")
+    exported = scene_mesh(scene)
+    exported.save(folder / "mesh.ply", up=scene.up)
+    exported.save(folder / "mesh.glb", up=scene.up)
     np.save(folder / "mesh_vertices.npy", scene.mesh.vertices)
     np.save(folder / "mesh_faces.npy", scene.mesh.faces)
     np.save(folder / "mesh_colors.npy", scene.mesh.colors)
@@ -104,3 +106,13 @@ def load_scene(folder: str | Path, *, mmap: bool = True) -> Scene:
         up=None if header.get("up") is None else np.asarray(header["up"], dtype=np.float64),
         meta=header.get("meta", {}),
     )
+
+
+def read_up(folder: str | Path) -> np.ndarray | None:
+    """The up direction recorded in a scene folder's header (None when not recorded or not
+    readable: the caller falls back to its default)."""
+    try:
+        up = json.loads((Path(folder) / "scene.json").read_text()).get("up")
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return None
+    return None if up is None else np.asarray(up, dtype=np.float64)

@@ -18,6 +18,11 @@ from tqdm import tqdm
 
 from insitu.errors import InsituError
 
+GLB_UP = (0.0, 1.0, 0.0)
+"""Where up points in exported GLB (glTF's convention)."""
+PLY_UP = (0.0, 0.0, 1.0)
+"""Where up points in exported PLY."""
+
 
 @dataclass(eq=False)
 class Mesh:
@@ -44,18 +49,72 @@ class Mesh:
         return len(self.faces)
 
     def to_trimesh(self, colors: np.ndarray | None = None) -> trimesh.Trimesh:
-        """A trimesh view (``colors`` overrides the vertex colours, RGB or RGBA uint8)."""
+        """A trimesh view (``colors`` overrides the vertex colours, RGB or RGBA uint8); the
+        one-value-per-vertex :attr:`attributes` become its ``vertex_attributes``."""
         c = self.colors if colors is None else colors
-        return trimesh.Trimesh(self.vertices, self.faces, vertex_colors=c, process=False)
+        tm = trimesh.Trimesh(self.vertices, self.faces, vertex_colors=c, process=False)
+        for name, values in self.attributes.items():
+            values = np.asarray(values)
+            if values.ndim == 1 and len(values) == self.n_vertices:
+                tm.vertex_attributes[name] = values
+        return tm
 
-    def save(self, path: str | Path, colors: np.ndarray | None = None) -> Path:
-        """Write ``.ply`` (binary) or ``.glb`` by the file suffix."""
+    def encode(
+        self, fmt: str, colors: np.ndarray | None = None, *, up: np.ndarray | None = None
+    ) -> bytes:
+        """The mesh as ``glb`` or binary ``ply`` bytes, gravity-aligned when ``up`` is given.
+
+        GLB follows glTF, +Y up: the vertices stay in world metres and the mesh's node
+        carries the rotation ``R`` (``R @ up = +Y``). PLY has no node to carry it, so its
+        vertices are rotated so that +Z is up (the convention of CloudCompare, PCL and
+        Blender); its header comments give ``up`` and that rotation (``x_ply = R x_world``).
+        Per-vertex attributes are PLY vertex properties ``<name>`` of their own type and GLB
+        attributes ``_<name>`` as float32 (glTF has no 32-bit integer attributes; integers
+        stay exact up to 2^24).
+        """
+        from insitu.scene.geometry import gravity_rotation
+
+        fmt = fmt.lower()
+        if fmt == "glb":
+            T = np.eye(4)
+            T[:3, :3] = gravity_rotation(up, GLB_UP)
+            tm = self.to_trimesh(colors)
+            for name, values in tm.vertex_attributes.items():
+                tm.vertex_attributes[name] = np.asarray(values, dtype=np.float32)
+            scene = trimesh.Scene()
+            scene.add_geometry(tm, node_name="mesh", geom_name="mesh", transform=T)
+            return scene.export(file_type="glb")
+        if fmt == "ply":
+            R = gravity_rotation(up, PLY_UP)
+            tm = self.to_trimesh(colors)
+            if up is not None:
+                tm.vertices = np.asarray(self.vertices, np.float64) @ R.T
+            data = tm.export(file_type="ply")
+            lines = ply_up_comments(up, R) if up is not None else []
+            comments = "".join(line + "\n" for line in lines)
+            head = data.index(b"\n", data.index(b"format ")) + 1  # after the format line
+            return data[:head] + comments.encode() + data[head:]
+        raise InsituError(f"mesh export supports glb and ply, got {fmt!r}")
+
+    def save(
+        self, path: str | Path, colors: np.ndarray | None = None, *, up: np.ndarray | None = None
+    ) -> Path:
+        """Write ``.ply`` (binary) or ``.glb`` by the file suffix (see :meth:`encode`)."""
         path = Path(path)
         if path.suffix.lower() not in (".ply", ".glb"):
             raise InsituError(f"{path}: mesh export supports .ply and .glb")
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(self.to_trimesh(colors).export(file_type=path.suffix[1:].lower()))
+        path.write_bytes(self.encode(path.suffix[1:], colors, up=up))
         return path
+
+
+def ply_up_comments(up: np.ndarray, R: np.ndarray) -> list[str]:
+    """PLY header comments naming the up direction and the world-to-file rotation."""
+    return [
+        "comment insitu: +z is up",
+        "comment insitu up_world " + " ".join(f"{v:.6f}" for v in up),
+        "comment insitu R_ply_world " + " ".join(f"{v:.6f}" for v in np.ravel(R)),
+    ]
 
 
 def extract_mesh(

@@ -31,6 +31,9 @@ class SceneObject:
         mean_color: (3,) mean RGB (0-255).
         score: mean probability of the class over the object's voxels.
         name: personal name given by the user (None until renamed).
+        box: the upright box (about the scene's up direction, see
+            :func:`insitu.scene.geometry.upright_box`): ``{"center", "size", "axes"}``;
+            None in scenes written without an up direction.
     """
 
     key: str
@@ -45,6 +48,7 @@ class SceneObject:
     mean_color: np.ndarray
     score: float
     name: str | None = None
+    box: dict | None = None
 
     @property
     def size_m(self) -> np.ndarray:
@@ -69,6 +73,7 @@ class SceneObject:
             "size_m": [round(float(v), 5) for v in self.size_m],
             "mean_color": [round(float(v), 1) for v in self.mean_color],
             "score": round(float(self.score), 5),
+            **({"box": self.box} if self.box is not None else {}),
         }
 
     @staticmethod
@@ -86,6 +91,7 @@ class SceneObject:
             mean_color=np.array(d["mean_color"]),
             score=float(d["score"]),
             name=d.get("name"),
+            box=d.get("box"),
         )
 
 

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from insitu.errors import Conflict, NotFound
+from insitu.scene.geometry import box_corners, upright_box
 from insitu.store import Label, Store
 
 ACTIONS = ("rename", "remember", "forget", "merge")
@@ -49,6 +50,9 @@ def _absorb(target: dict[str, Any], part: dict[str, Any]) -> None:
     target["bbox_min"] = [round(float(v), 5) for v in lo]
     target["bbox_max"] = [round(float(v), 5) for v in hi]
     target["size_m"] = [round(float(v), 5) for v in hi - lo]
+    if isinstance(target.get("box"), dict) and isinstance(part.get("box"), dict):
+        corners = np.concatenate([box_corners(target["box"]), box_corners(part["box"])])
+        target["box"] = upright_box(corners, np.asarray(target["box"]["axes"][2]))
     target["n_voxels"] = n0 + n1
     target["members"] = [*target["members"], *part["members"]]
 

@@ -83,20 +83,13 @@ class SceneCache:
                     del self._entries[key]
 
 
-def encode_mesh(mesh: Mesh, fmt: str, colors: np.ndarray | None = None) -> bytes:
-    """The mesh as GLB or binary PLY bytes, with ``colors`` (V, 3|4) uint8 if given."""
+def encode_mesh(
+    mesh: Mesh, fmt: str, colors: np.ndarray | None = None, *, up: np.ndarray | None = None
+) -> bytes:
+    """The mesh as GLB or binary PLY bytes, with ``colors`` (V, 3|4) uint8 if given,
+    gravity-aligned on ``up`` (see :meth:`insitu.scene.mesh.Mesh.encode`)."""
     if fmt not in MEDIA:
         raise ConfigError(f"mesh format must be one of {', '.join(MEDIA)}, got {fmt!r}")
     if mesh.n_faces == 0:
         raise ConfigError("the mesh has no faces")
-    return mesh.to_trimesh(colors).export(file_type=fmt)
-
-
-def faces_mesh(scene: Scene, object_ids: list[int], colors: np.ndarray | None = None) -> Mesh:
-    """The faces of the objects ``object_ids`` as one standalone mesh (``colors`` per vertex
-    of the scene's mesh, default the fused colour)."""
-    mesh = scene.mesh
-    faces = np.asarray(mesh.faces)[np.isin(np.asarray(scene.face_object), object_ids)]
-    used, inverse = np.unique(faces, return_inverse=True)
-    base = np.asarray(mesh.colors) if colors is None else colors
-    return Mesh(np.asarray(mesh.vertices)[used], inverse.reshape(-1, 3), base[used])
+    return mesh.encode(fmt, colors, up=up)

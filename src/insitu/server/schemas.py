@@ -62,6 +62,13 @@ class VersionPublic(BaseModel):
     capture_name: str
     created: datetime
     n_objects: int
+    up: list[float] | None = Field(
+        None,
+        description="Unit vector against gravity in world coordinates, estimated from the "
+        "cameras and level surfaces (null for versions processed before it was recorded). "
+        "GLB meshes carry the rotation taking it to +Y on their node; PLY meshes are rotated "
+        "so that it is +Z.",
+    )
     manifest: dict[str, Any] | None = Field(
         None, description="The version's manifest (only on GET of one version)."
     )

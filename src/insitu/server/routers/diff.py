@@ -53,6 +53,7 @@ def missing_mesh(
     b = ctx.version(v.space, base) if base is not None else learning.previous_version(ctx, v)
     run = learning.compute_diff(ctx, v.space, b.name, v.name)
     mesh, keys = learning.missing_mesh(run)
-    response = mesh_response(mesh, format, f"{v.space}-{v.name}-missing-from-{b.name}")
+    name = f"{v.space}-{v.name}-missing-from-{b.name}"
+    response = mesh_response(mesh, format, name, up=ctx.scenes.scene(v).up)
     response.headers["X-Missing-Keys"] = ",".join(keys)
     return response

@@ -12,10 +12,11 @@ from fastapi.responses import FileResponse
 
 from insitu.errors import ConfigError, NotFound
 from insitu.scene.colors import vertex_colors
+from insitu.scene.export import faces_of, scene_mesh
 from insitu.scene.mesh import Mesh
 from insitu.server.context import Ctx, ServerContext
 from insitu.server.labels import check_live, current_objects, merged_ids
-from insitu.server.scenes import MEDIA, encode_mesh, faces_mesh
+from insitu.server.scenes import MEDIA, encode_mesh
 from insitu.store import Version
 
 router = APIRouter(prefix="/spaces/{space}/versions/{version}", tags=["meshes"])
@@ -36,30 +37,40 @@ _MESH_RESPONSES = {
 
 
 def mesh_response(
-    mesh: Mesh, fmt: str, filename: str, colors: np.ndarray | None = None
+    mesh: Mesh,
+    fmt: str,
+    filename: str,
+    colors: np.ndarray | None = None,
+    *,
+    up: np.ndarray | None = None,
 ) -> Response:
-    """``mesh`` encoded as ``fmt`` (with ``colors`` per vertex, if given), served inline as
-    ``filename.fmt`` with its vertex count in ``X-Vertex-Count``."""
+    """``mesh`` encoded as ``fmt`` (with ``colors`` per vertex, if given; gravity-aligned on
+    ``up``), served inline as ``filename.fmt`` with its vertex count in ``X-Vertex-Count``."""
     safe = re.sub(r"[^A-Za-z0-9._-]+", "_", filename)
     headers = {
         "Content-Disposition": f'inline; filename="{safe}.{fmt}"',
         "X-Vertex-Count": str(mesh.n_vertices),
     }
-    return Response(encode_mesh(mesh, fmt, colors), media_type=MEDIA[fmt], headers=headers)
+    return Response(encode_mesh(mesh, fmt, colors, up=up), media_type=MEDIA[fmt], headers=headers)
 
 
-def colors_for(ctx: ServerContext, v: Version, coloring: str, text: str | None) -> np.ndarray:
-    """(V, 3) uint8 vertex colours of a version's mesh."""
+def colored_mesh(ctx: ServerContext, v: Version, coloring: str, text: str | None) -> Mesh:
+    """A version's mesh with its per-vertex attributes (and the relevance, for the heat
+    map) and ``coloring``'s colours."""
     scene = ctx.scenes.scene(v)
     if coloring == "heat":
         if not text:
             raise ConfigError("color=heat needs the query text: add &text=...")
         result = ctx.scenes.search(v)(text)
-        return result.heat_colors(np.asarray(scene.mesh.colors))
+        mesh = scene_mesh(scene, relevance=result.relevance)
+        mesh.colors = result.heat_colors(np.asarray(scene.mesh.colors))
+        return mesh
     merged = (
         merged_ids(current_objects(ctx.store, v.space, v.name)) if coloring == "object" else None
     )
-    return vertex_colors(scene, coloring, merged=merged)
+    mesh = scene_mesh(scene)
+    mesh.colors = vertex_colors(scene, coloring, merged=merged)
+    return mesh
 
 
 @router.get(
@@ -90,7 +101,7 @@ def version_mesh(
             headers=headers,
             content_disposition_type="inline",
         )
-    return mesh_response(scene.mesh, format, name, colors_for(ctx, v, color, text))
+    return mesh_response(colored_mesh(ctx, v, color, text), format, name, up=scene.up)
 
 
 @router.get(
@@ -113,7 +124,8 @@ def object_mesh(
     check_live(ctx.store, v.space, v.name, objects, [key])
     scene = ctx.scenes.scene(v)
     ids = [int(objects[m]["object_id"]) for m in objects[key]["members"]]
-    mesh = faces_mesh(scene, ids, colors_for(ctx, v, color, text))
+    mask = np.isin(np.asarray(scene.face_object), ids)
+    mesh = faces_of(colored_mesh(ctx, v, color, text), mask)
     if mesh.n_faces == 0:
         raise NotFound(f"object {key!r} has no faces in the mesh (too small to mesh)")
-    return mesh_response(mesh, format, f"{v.space}-{v.name}-{key}")
+    return mesh_response(mesh, format, f"{v.space}-{v.name}-{key}", up=scene.up)

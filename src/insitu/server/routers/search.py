@@ -9,6 +9,7 @@ import numpy as np
 from fastapi import APIRouter, Query, Response
 
 from insitu.query import QueryResult
+from insitu.scene.export import scene_mesh
 from insitu.server.context import Ctx, ServerContext
 from insitu.server.labels import current_objects
 from insitu.server.routers.meshes import MEDIA, Format, mesh_response
@@ -102,4 +103,5 @@ def heat_mesh(space: str, version: str, text: Text, ctx: Ctx, format: Format = "
     v, result = run_search(ctx, space, version, text)
     scene = ctx.scenes.scene(v)
     colors = result.heat_colors(np.asarray(scene.mesh.colors))
-    return mesh_response(scene.mesh, format, f"{v.space}-{v.name}-heat", colors)
+    mesh = scene_mesh(scene, relevance=result.relevance)
+    return mesh_response(mesh, format, f"{v.space}-{v.name}-heat", colors, up=scene.up)

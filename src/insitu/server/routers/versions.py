@@ -10,6 +10,7 @@ from starlette.concurrency import run_in_threadpool
 
 from insitu.capture import READERS
 from insitu.errors import ConfigError
+from insitu.scene.io import read_up
 from insitu.server.context import Ctx, ServerContext, StoreDep
 from insitu.server.jobs import Reporter
 from insitu.server.routers.jobs import job_public
@@ -61,6 +62,7 @@ def version_public(v: Version, *, manifest: bool = False) -> VersionPublic:
         capture_name=v.capture_name,
         created=v.created,
         n_objects=v.n_objects,
+        up=None if (up := read_up(v.path)) is None else [round(float(x), 6) for x in up],
         manifest=m,
     )
 
