@@ -73,6 +73,12 @@ class RankedObject:
         return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
 
 
+HEAT_LOW_QUANTILE = 0.8
+"""Share of the surface left uncoloured by the heat map (at least)."""
+HEAT_HIGH_QUANTILE = 0.995
+"""Share of the surface below the heat map's full colour (at most)."""
+
+
 @dataclass
 class QueryResult:
     text: str
@@ -82,12 +88,37 @@ class QueryResult:
     """(V,) float32 similarity standardised over the scene's vertices (NaN: no feature)."""
     objects: list[RankedObject]
     negatives: list[str]
+    min_low: float = 1.0 / 3
+    """The least relevance coloured (one standard deviation above typical at the default
+    ``full_z``)."""
+
+    def heat_range(self) -> tuple[float, float]:
+        """The relevance drawn at the two ends of the heat map's colour ramp, from this
+        query's own distribution: ``low`` is its 80th percentile (at least 1 / ``full_z``,
+        one standard deviation above the typical surface), ``high`` its 99.5th (at least
+        ``low`` + 0.1, at most 1). So the top fifth of the surface at most is coloured, and
+        the best of it at full strength, whatever the encoder's similarity scale."""
+        seen = self.relevance[np.isfinite(self.z)]
+        if len(seen) == 0:
+            return 1.0 / 3, 1.0
+        low = max(float(np.quantile(seen, HEAT_LOW_QUANTILE)), self.min_low)
+        low = min(low, 0.9)
+        high = min(max(float(np.quantile(seen, HEAT_HIGH_QUANTILE)), low + 0.1), 1.0)
+        return round(low, 4), round(high, 4)
 
     def heat_colors(self, base_rgb: np.ndarray) -> np.ndarray:
-        """(V, 3) uint8: the mesh colours blended with turbo(relevance), alpha 0.5 r."""
-        r = self.relevance[:, None]
-        alpha = 0.5 * r
-        out = (1 - alpha) * base_rgb.astype(np.float32) + alpha * turbo(self.relevance) * 255
+        """(V, 3) uint8: the heat map. Below :meth:`heat_range`'s ``low`` the mesh is a dim
+        grey version of its colours (context that recedes); above it, turbo of the relevance
+        stretched over ``low``..``high``, blended over that grey from 45 % (at ``low``) to
+        fully opaque (at ``high`` and above)."""
+        low, high = self.heat_range()
+        base = np.asarray(base_rgb, dtype=np.float32)[:, :3]
+        luma = base @ np.array([0.299, 0.587, 0.114], np.float32)
+        grey = np.repeat((40 + 0.5 * luma)[:, None], 3, axis=1)
+        t = np.clip((self.relevance - low) / (high - low), 0, 1)
+        lit = self.relevance >= low
+        alpha = np.where(lit, 0.45 + 0.55 * t, 0.0)[:, None]
+        out = (1 - alpha) * grey + alpha * turbo(t) * 255
         return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
     def to_dict(self) -> dict:
@@ -160,7 +191,7 @@ class SceneSearch:
         z = ((sim - mu) / max(sd, 1e-12)).astype(np.float32)
         relevance = np.where(ok, np.clip(z / self.config.full_z, 0, 1), 0).astype(np.float32)
         objects = self._rank(z, relevance)
-        return QueryResult(text, relevance, z, objects, negatives)
+        return QueryResult(text, relevance, z, objects, negatives, 1.0 / self.config.full_z)
 
     def _rank(self, sim: np.ndarray, relevance: np.ndarray) -> list[RankedObject]:
         ok = np.isfinite(sim)

@@ -91,8 +91,9 @@ def run_serve(args: argparse.Namespace) -> int:
         log.warning(warning)
     app = create_app(settings)
     host = f"[{settings.host}]" if ":" in settings.host else settings.host
-    log.info("insitu API on http://%s:%d/api/v1 (docs: /api/v1/docs), data %s", host,
-             settings.port, settings.data_dir)  # fmt: skip
+    url = f"http://{host}:{settings.port}"
+    log.info("insitu viewer on %s/ , API on %s/api/v1 (docs: %s/api/v1/docs), data %s",
+             url, url, url, settings.data_dir)  # fmt: skip
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level,
                 access_log=args.log_level == "debug")  # fmt: skip
     return 0

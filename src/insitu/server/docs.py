@@ -29,6 +29,7 @@ DOCS_HTML = """<!doctype html>
 <div id="intro" class="d"></div><div id="ops"></div>
 <script>
 "use strict";
+const TOKEN_KEY = "insitu.token";  // the viewer's key (static/api.js): one paste serves both
 const $ = (tag, attrs = {}, ...kids) => {
   const e = document.createElement(tag);
   for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
@@ -64,7 +65,7 @@ function render(api) {
       box.append($("div", {}, "responses: ", Object.entries(op.responses).map(([c, r]) =>
         c + " " + (r.content ? Object.entries(r.content).map(([t, x]) => t + " " + ref(x.schema)).join(", ")
                               : r.description)).join("; ")));
-      if (op.security === undefined || op.security.length) box.append($("div", {class: "d"}, "needs the bearer token"));
+      if (op.security && op.security.length) box.append($("div", {class: "d"}, "needs the bearer token"));
       ops.append(box);
     }
   }
@@ -73,14 +74,14 @@ function render(api) {
 }
 async function load() {
   const token = document.getElementById("token").value.trim();
-  sessionStorage.setItem("insitu-token", token);
+  sessionStorage.setItem(TOKEN_KEY, token);
   const status = document.getElementById("status");
   const r = await fetch("openapi.json", {headers: {Authorization: "Bearer " + token}});
   if (!r.ok) { status.textContent = "HTTP " + r.status + ": " + (await r.text()); return; }
   status.textContent = "";
   render(await r.json());
 }
-document.getElementById("token").value = sessionStorage.getItem("insitu-token") || "";
+document.getElementById("token").value = sessionStorage.getItem(TOKEN_KEY) || "";
 document.getElementById("load").onclick = load;
 if (document.getElementById("token").value) load();
 </script></body></html>

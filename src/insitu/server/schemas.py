@@ -179,8 +179,13 @@ class RankedObjectPublic(BaseModel):
     key: str
     label: str = Field(description="The user's name if any, else the key.")
     class_name: str
-    score: float = Field(description="Mean similarity over its vertices (size-shrunk).")
-    relevance: float = Field(description="The same on the heat map's [0, 1] scale.")
+    score: float = Field(
+        description="How far its vertices' similarity to the text stands above the scene's "
+        "typical surface, in standard deviations (their mean, shrunk for small objects)."
+    )
+    relevance: float = Field(
+        description="The same on the heat map's [0, 1] scale (1 = 3 standard deviations)."
+    )
 
 
 class SearchPublic(BaseModel):
@@ -190,6 +195,15 @@ class SearchPublic(BaseModel):
     negatives: list[str] = Field(description="Texts the query was contrasted with.")
     objects: list[RankedObjectPublic]
     vertex_count: int
+    heat_low: float = Field(
+        description="The heat map's colour ramp starts at this relevance (the query's 80th "
+        "percentile, at least one standard deviation above the typical surface); below it "
+        "the mesh is drawn grey."
+    )
+    heat_high: float = Field(
+        description="Relevance drawn in the ramp's full colour (the query's 99.5th "
+        "percentile, at most 1)."
+    )
 
 
 # -- learning and diff ---------------------------------------------------------------------------

@@ -67,6 +67,7 @@ def search(space: str, version: str, text: Text, ctx: Ctx, top_k: TopK = 10) -> 
     """Ranked objects (walls, floor and other stuff left out). The per-vertex relevance is at
     `.../search/relevance`, the heat-map mesh at `.../search/mesh`."""
     v, result = run_search(ctx, space, version, text)
+    low, high = result.heat_range()
     return SearchPublic(
         space=v.space,
         version=v.name,
@@ -74,6 +75,8 @@ def search(space: str, version: str, text: Text, ctx: Ctx, top_k: TopK = 10) -> 
         negatives=result.negatives,
         objects=ranked(ctx, v, result, top_k),
         vertex_count=len(result.relevance),
+        heat_low=low,
+        heat_high=high,
     )
 
 
@@ -98,8 +101,9 @@ def relevance(space: str, version: str, text: Text, ctx: Ctx) -> Response:
     responses={200: {"content": {MEDIA["glb"]: {}, MEDIA["ply"]: {}}, "description": "The mesh"}},
 )
 def heat_mesh(space: str, version: str, text: Text, ctx: Ctx, format: Format = "glb") -> Response:
-    """The version's mesh coloured by relevance (turbo colour map blended over the fused
-    colour, alpha 0.5 r); the same as `.../mesh?color=heat&text=...`."""
+    """The version's mesh coloured by relevance: grey below the search's `heat_low`, turbo
+    from `heat_low` to `heat_high` over it; per-vertex `_relevance` (GLB) / `relevance` (PLY)
+    attribute; the same as `.../mesh?color=heat&text=...`."""
     v, result = run_search(ctx, space, version, text)
     scene = ctx.scenes.scene(v)
     colors = result.heat_colors(np.asarray(scene.mesh.colors))

@@ -7,7 +7,7 @@ const $ = (id) => document.getElementById(id);
 const view = new View($('canvas'));
 const state = {
   space: null, version: null, versions: [], color: 'rgb', objects: new Map(),
-  selection: [], search: null, diff: null, busy: 0,
+  selection: [], search: null, diff: null, busy: 0, undoable: 0,
 };
 window.insitu = { state, view };  // for tests and the curious
 
@@ -76,7 +76,7 @@ async function loadSpaces() {
   const { data } = await api('/spaces');
   const sel = $('space');
   sel.replaceChildren(...data.map((s) => new Option(`${s.name} (${s.n_versions})`, s.name)));
-  if (!data.length) { say('No spaces yet: upload a capture (insitu serve API, or insitu add) or start the server with --demo.', 'info', 0); return; }
+  if (!data.length) { say('No spaces yet: process a capture (insitu process CAPTURE --space NAME), upload one (POST /api/v1/spaces/NAME/versions, see /api/v1/docs) or start the server with --demo.', 'info', 0); return; }
   const keep = data.find((s) => s.name === state.space) ?? data.find((s) => s.name === 'demo') ?? data[0];
   sel.value = keep.name;
   await selectSpace(keep.name);
@@ -95,7 +95,12 @@ async function loadVersions(pick) {
   $('version').replaceChildren(...opts());
   $('diff-base').replaceChildren(...opts());
   $('diff-version').replaceChildren(...opts());
-  if (!data.length) { status('this space has no version yet (see Jobs)'); return; }
+  if (!data.length) {
+    state.version = null; state.selection = []; state.search = null; state.diff = null; state.objects = new Map();
+    renderResults(); renderDiff(); renderSelection(); view.clearOverlays(); view.hover(null); view.select([]); view.setObjects([]); view.clearMesh();
+    document.body.dataset.mesh = '';
+    status('this space has no version yet (see Jobs)'); return;
+  }
   const v = pick ?? (data.some((x) => x.name === state.version) ? state.version : data.at(-1).name);
   $('version').value = v;
   $('diff-base').value = data.at(-2)?.name ?? data[0].name;
@@ -106,14 +111,25 @@ async function loadVersions(pick) {
 async function selectVersion(v) {
   const first = state.version === null;
   state.version = v; state.selection = []; state.search = null; state.diff = null;
-  renderResults(); renderDiff(); view.clearOverlays();
+  renderResults(); renderDiff(); view.clearOverlays(); view.hover(null); view.select([]);
+  applyUp();
   await Promise.all([loadObjects(), loadMesh({ frame: first })]);
   renderSelection();
 }
 
+// The version's estimated up (gravity) is the default; versions without one fall back to +z.
+function applyUp() {
+  const up = state.versions.find((x) => x.name === state.version)?.up ?? null;
+  const sel = $('up');
+  sel.querySelector('option[value="gravity"]').disabled = !up;
+  if (!up && sel.value === 'gravity') { sel.value = 'z'; view.setUp('z'); }
+  view.setGravity(up);
+}
+
 async function loadObjects() {
-  const { data } = await api(`${vbase()}/objects`);
+  const [{ data }, labels] = await Promise.all([api(`${vbase()}/objects`), api(`${vbase()}/labels`)]);
   state.objects = new Map(data.map((o) => [o.key, o]));
+  state.undoable = labels.count;  // active actions: what Undo can take back
   view.setObjects(data);
 }
 
@@ -191,13 +207,15 @@ function renderSelection() {
   $('remember').disabled = !one || objs[0].remembered;
   $('forget').disabled = !one || !objs[0].remembered;
   $('merge').disabled = objs.length < 2;
+  $('undo').disabled = !state.undoable;
+  $('undo').title = state.undoable ? 'Undo the last action on this version' : 'Nothing to undo on this version';
   if (one) $('rename-text').placeholder = objs[0].name ? `rename “${objs[0].name}”` : 'personal name, e.g. my mug';
 }
 
 // Search ----------------------------------------------------------------------------------------
 $('search-form').addEventListener('submit', (e) => { e.preventDefault(); search($('search-text').value.trim()); });
 $('search-clear').onclick = () => task('Back to the mesh', async () => {
-  state.search = null; $('search-text').value = ''; renderResults(); await loadMesh();
+  state.search = null; $('search-text').value = ''; renderResults(); renderSelection(); await loadMesh();
 });
 
 async function search(text) {
@@ -213,9 +231,30 @@ async function search(text) {
   });
 }
 
+// The heat map's legend, what its numbers mean, and the best objects outlined in the view.
+let heatShown = null;
+function renderHeat() {
+  const r = state.search;
+  heatShown = r;
+  $('heat-legend').hidden = !r; $('heat-help').hidden = !r;
+  if (!r) { view.outlineTop([]); return; }
+  const f = (x) => x.toFixed(2);
+  $('heat-text').textContent = r.text;
+  $('heat-low').textContent = f(r.heat_low); $('heat-low-2').textContent = f(r.heat_low);
+  $('heat-high').textContent = `${f(r.heat_high)}+`;
+  const best = r.objects.filter((o) => o.relevance >= r.heat_low).slice(0, 3);
+  view.outlineTop(best.map((o) => view.objects.find((x) => x.key === o.key)).filter(Boolean));
+  $('heat-help').textContent = `Coloured: the surface that matches “${r.text}” clearly better than this room's typical surface, `
+    + `from relevance ${f(r.heat_low)} (blue) to ${f(r.heat_high)} and above (red); grey is below ${f(r.heat_low)}. `
+    + 'Relevance runs from 0 (typical) to 1 (3 standard deviations above typical). '
+    + 'Each object\'s score is its mean match in standard deviations above typical'
+    + (best.length ? `; the best ${best.length} are outlined and numbered in the view.` : '; none stands out clearly.');
+}
+
 function renderResults() {
   const ol = $('results');
   $('search-clear').hidden = !state.search;
+  if (state.search !== heatShown) renderHeat();
   if (!state.search) { ol.replaceChildren(); return; }
   const top = Math.max(...state.search.objects.map((r) => r.relevance), 1e-6);
   ol.replaceChildren(...state.search.objects.map((r, i) => {
@@ -257,7 +296,7 @@ const one = () => state.selection[0];
 $('rename').onclick = () => {
   const name = $('rename-text').value.trim();
   if (!name) { say('Type a name first.', 'info'); return; }
-  act('Renaming', `/${path(one())}/rename`, { name }, (r) => { $('rename-text').value = ''; return `${r.object.key} is now “${r.object.name}” (Undo reverts it).`; });
+  act('Renaming', `/${path(one())}/rename`, { name }, (r) => { $('rename-text').value = ''; return `${r.object.key} is now “${r.object.name}” and remembered: it will be looked for in later versions (Undo reverts both).`; });
 };
 $('rename-text').addEventListener('keydown', (e) => { if (e.key === 'Enter') $('rename').click(); });
 $('remember').onclick = () => act('Remembering', `/${path(one())}/remember`, undefined, (r) => `Remembered ${r.object.name ?? r.object.key}: it will be looked for in later versions.`);
@@ -389,7 +428,7 @@ function renderDiff() {
 // Controls ------------------------------------------------------------------------------------
 $('space').onchange = (e) => task('Opening the space', () => { state.version = null; return selectSpace(e.target.value); });
 $('version').onchange = (e) => task('Opening the version', () => selectVersion(e.target.value));
-$('color').onchange = (e) => task('Colouring', async () => { state.color = e.target.value; state.search = null; renderResults(); await loadMesh(); });
+$('color').onchange = (e) => task('Colouring', async () => { state.color = e.target.value; state.search = null; renderResults(); renderSelection(); await loadMesh(); });
 $('up').onchange = (e) => view.setUp(e.target.value);
 $('change-token').onclick = () => { token.clear(); askToken().then(start); };
 View.arSupported().then((ok) => {

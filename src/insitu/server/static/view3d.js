@@ -7,15 +7,39 @@ import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 // The server's vertex colours are sRGB bytes: show them as they are.
 THREE.ColorManagement.enabled = false;
 
-const UP = { z: [0, 0, 1], y: [0, 1, 0], '-y': [0, -1, 0] };
+const UP = { z: [0, 0, 1], y: [0, 1, 0], '-y': [0, -1, 0] };  // 'gravity': the version's own
 export const COLORS = {
   hover: 0xffeb3b, selected: 0x00e5ff, unchanged: 0x43a047, moved: 0xfb8c00,
-  missing: 0xff1744, new: 0x1e88e5,
+  missing: 0xff1744, new: 0x1e88e5, top: 0xff4081,
 };
 
-// An object record with its box as a THREE.Box3.
+// An object record with its axis-aligned box as a THREE.Box3 and, when the server sent one,
+// its box upright on gravity (centre, axes, size) as `upright`.
 export function withBox(o) {
-  return { ...o, box3: new THREE.Box3(new THREE.Vector3(...o.bbox_min), new THREE.Vector3(...o.bbox_max)) };
+  const box3 = new THREE.Box3(new THREE.Vector3(...o.bbox_min), new THREE.Vector3(...o.bbox_max));
+  const upright = o.box && {
+    center: new THREE.Vector3(...o.box.center),
+    axes: o.box.axes.map((a) => new THREE.Vector3(...a)),
+    size: new THREE.Vector3(...o.box.size),
+  };
+  return { ...o, box3, upright };
+}
+
+// The lines of an object's box: upright on gravity when known, else axis-aligned.
+function boxLines(o, color) {
+  if (!o.upright) return new THREE.Box3Helper(o.box3, color);
+  const { center, axes, size } = o.upright;
+  const geom = new THREE.EdgesGeometry(new THREE.BoxGeometry(Math.max(size.x, 1e-3), Math.max(size.y, 1e-3), Math.max(size.z, 1e-3)));
+  const lines = new THREE.LineSegments(geom, new THREE.LineBasicMaterial({ color }));
+  lines.applyMatrix4(new THREE.Matrix4().makeBasis(...axes).setPosition(center));
+  return lines;
+}
+
+// Whether world point p lies in the object's box grown by margin (metres).
+function inBox(o, p, margin) {
+  if (!o.upright) return o.box3.clone().expandByScalar(margin).containsPoint(p);
+  const d = p.clone().sub(o.upright.center), half = o.upright.size.clone().multiplyScalar(0.5);
+  return o.upright.axes.every((a, i) => Math.abs(d.dot(a)) <= half.getComponent(i) + margin);
 }
 
 export class View {
@@ -28,6 +52,8 @@ export class View {
     this.scene.background = new THREE.Color(0x1c2326);
     this.camera = new THREE.PerspectiveCamera(50, 1, 0.01, 500);
     this.camera.up.set(0, 0, 1);
+    this.upAxis = 'gravity';
+    this.gravity = null;  // the version's up (world), when it has one
     this.scene.add(new THREE.HemisphereLight(0xffffff, 0x888888, 2.2));
     const sun = new THREE.DirectionalLight(0xffffff, 0.9);
     sun.position.set(3, 2, 5);
@@ -36,7 +62,8 @@ export class View {
     this.scene.add(this.world);
     this.overlays = new THREE.Group();   // diff markers
     this.marks = new THREE.Group();      // hover / selection
-    this.world.add(this.overlays, this.marks);
+    this.tops = new THREE.Group();       // a search's best objects
+    this.world.add(this.overlays, this.marks, this.tops);
     this.mesh = null;
     this.objects = [];
     this.hoverBox = null;
@@ -58,12 +85,21 @@ export class View {
     this.dirty = true;
   }
 
+  // The camera's up: 'gravity' (the version's estimated up) or a world axis.
   setUp(axis) {
-    this.camera.up.set(...UP[axis]);
+    this.upAxis = axis;
+    this.camera.up.set(...(axis === 'gravity' && this.gravity ? this.gravity : UP[axis] ?? UP.z)).normalize();
     const target = this.controls.target.clone();
     this.makeControls();
     this.controls.target.copy(target);
     if (this.mesh) this.frameAll();
+  }
+
+  // The version's up direction (world, or null); re-aims the camera if it is in use.
+  setGravity(up) {
+    const same = JSON.stringify(up) === JSON.stringify(this.gravity);
+    this.gravity = up;
+    if (!same && this.upAxis === 'gravity') this.setUp('gravity');
   }
 
   resize() {
@@ -90,9 +126,15 @@ export class View {
     this.dirty = false;
   }
 
+  // GLBs carry the rotation that stands them upright (+Y) on their node, for other glTF
+  // viewers; here everything is drawn in the world frame (the camera's up is gravity).
   parse(buffer) {
     return new Promise((resolve, reject) =>
-      this.loader.parse(buffer, '', resolve, (e) => reject(new Error(`bad GLB: ${e.message ?? e}`))));
+      this.loader.parse(buffer, '', (gltf) => {
+        gltf.scene.traverse((o) => { if (o !== gltf.scene) { o.position.set(0, 0, 0); o.quaternion.identity(); o.scale.set(1, 1, 1); } });
+        gltf.scene.updateMatrixWorld(true);
+        resolve(gltf);
+      }, (e) => reject(new Error(`bad GLB: ${e.message ?? e}`))));
   }
 
   // The version's mesh from GLB bytes; the camera is framed on the first mesh only.
@@ -111,6 +153,11 @@ export class View {
     this.mesh = group;
     this.world.add(group);
     if (frame || !this.framed) { this.frameAll(); this.framed = true; }
+    this.dirty = true;
+  }
+
+  clearMesh() {
+    if (this.mesh) { this.world.remove(this.mesh); dispose(this.mesh); this.mesh = null; }
     this.dirty = true;
   }
 
@@ -149,8 +196,8 @@ export class View {
     const margin = this.box().getSize(new THREE.Vector3()).length() * 0.004;
     let best = null, bestScore = Infinity;
     for (const o of this.objects) {
-      if (!o.box3.clone().expandByScalar(margin).containsPoint(p)) continue;
-      const s = o.box3.getSize(new THREE.Vector3());
+      if (!inBox(o, p, margin)) continue;
+      const s = o.upright?.size ?? o.box3.getSize(new THREE.Vector3());
       const score = (o.stuff ? 1e6 : 0) + s.x * s.y * s.z;
       if (score < bestScore) { best = o; bestScore = score; }
     }
@@ -160,16 +207,19 @@ export class View {
   hover(obj) {
     this.dirty = true;
     if (this.hoverBox) { this.marks.remove(this.hoverBox); this.hoverBox = null; }
-    if (obj) { this.hoverBox = new THREE.Box3Helper(obj.box3, COLORS.hover); this.marks.add(this.hoverBox); }
+    if (obj) { this.hoverBox = boxLines(obj, COLORS.hover); this.marks.add(this.hoverBox); }
   }
 
   // Selection: a box per object plus its own faces drawn over the mesh (from objectMeshes).
+  // A newer call (or a version switch) supersedes one still fetching its meshes.
   async select(objs, objectMesh) {
+    const turn = this.selectTurn = (this.selectTurn ?? 0) + 1;
     this.clear(this.marks, this.hoverBox);
     for (const o of objs) {
-      this.marks.add(new THREE.Box3Helper(o.box3, COLORS.selected));
+      this.marks.add(boxLines(o, COLORS.selected));
       try {
         const m = await this.parse(await objectMesh(o.key));
+        if (turn !== this.selectTurn) return;
         m.scene.traverse((c) => {
           if (c.isMesh) c.material = new THREE.MeshBasicMaterial({ color: COLORS.selected, transparent: true, opacity: 0.45, depthTest: true, polygonOffset: true, polygonOffsetFactor: -2, polygonOffsetUnits: -2 });
         });
@@ -193,6 +243,20 @@ export class View {
       ms: 700, fromPos: this.camera.position.clone(), fromTarget: this.controls.target.clone(),
       toTarget: center, toPos: center.clone().addScaledVector(dir, size * 2.2 + 0.5),
     };
+  }
+
+  // A search's best objects: their boxes outlined, their rank on a tag above each.
+  outlineTop(objs) {
+    this.clear(this.tops);
+    const up = this.camera.up.clone();
+    objs.forEach((o, i) => {
+      this.tops.add(boxLines(o, COLORS.top));
+      const tag = rankTag(String(i + 1));
+      const top = o.upright ? o.upright.center.clone().addScaledVector(o.upright.axes[2], o.upright.size.z / 2)
+        : o.box3.getCenter(new THREE.Vector3()).addScaledVector(up, Math.abs(o.box3.getSize(new THREE.Vector3()).dot(up)) / 2);
+      tag.position.copy(top).addScaledVector(up, 0.12);
+      this.tops.add(tag);
+    });
   }
 
   // Diff overlays -------------------------------------------------------------------------
@@ -270,9 +334,23 @@ export class View {
   }
 }
 
+// A screen-facing tag with a short text (a rank), drawn over everything.
+function rankTag(text) {
+  const c = document.createElement('canvas');
+  c.width = c.height = 64;
+  const g = c.getContext('2d');
+  g.fillStyle = '#ff4081'; g.beginPath(); g.arc(32, 32, 30, 0, 2 * Math.PI); g.fill();
+  g.fillStyle = '#fff'; g.font = 'bold 38px system-ui, sans-serif'; g.textAlign = 'center'; g.textBaseline = 'middle';
+  g.fillText(text, 32, 34);
+  const sprite = new THREE.Sprite(new THREE.SpriteMaterial({ map: new THREE.CanvasTexture(c), depthTest: false, sizeAttenuation: false }));
+  sprite.scale.setScalar(0.05);
+  sprite.renderOrder = 20;
+  return sprite;
+}
+
 function dispose(obj) {
   obj.traverse?.((c) => {
     c.geometry?.dispose();
-    for (const m of [].concat(c.material ?? [])) m.dispose();
+    for (const m of [].concat(c.material ?? [])) { m.map?.dispose(); m.dispose(); }
   });
 }
