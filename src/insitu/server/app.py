@@ -10,6 +10,7 @@ from contextlib import asynccontextmanager
 from fastapi import APIRouter, Depends, FastAPI, Request
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse
+from fastapi.routing import APIRoute
 
 from insitu import __version__
 from insitu.server.auth import require_token, resolve_token
@@ -117,6 +118,7 @@ def create_app(
         docs_url=None,
         redoc_url=None,
         openapi_url=None,
+        generate_unique_id_function=operation_id,
     )
     install_error_handlers(app)
     app.add_middleware(
@@ -138,6 +140,12 @@ def create_app(
     app.include_router(viewer_router)  # before the meta router: "/" is the viewer
     app.include_router(_meta_router(app), prefix=API_PREFIX)
     return app
+
+
+def operation_id(route: APIRoute) -> str:
+    """An operation's id in the schema: its function's name (``list_spaces``, ``search``,
+    ``upload_capture``, ...), short and stable, so generated clients get readable names."""
+    return route.name
 
 
 def _meta_router(app: FastAPI) -> APIRouter:

@@ -18,6 +18,10 @@ Name = Annotated[
 """A user's name for an object: 1-64 printable characters."""
 
 
+BINARY: dict[str, Any] = {"schema": {"type": "string", "format": "binary"}}
+"""OpenAPI content entry of a binary body (a file, for client generators)."""
+
+
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Query, Request, Response
 
 from insitu.server import learning
 from insitu.server.context import Ctx
-from insitu.server.routers.meshes import _MESH_RESPONSES, Format, mesh_response
+from insitu.server.routers.meshes import MESH_RESPONSES, Format, mesh_response
 from insitu.server.schemas import DiffPublic
 
 router = APIRouter(prefix="/spaces/{space}", tags=["diff"])
@@ -34,12 +34,13 @@ def diff_versions(
     "/versions/{version}/missing/mesh",
     summary="Last geometry of the remembered objects missing from a version",
     response_class=Response,
-    responses=_MESH_RESPONSES,
+    responses=MESH_RESPONSES,
 )
 def missing_mesh(
     space: str,
     version: str,
     ctx: Ctx,
+    request: Request,
     format: Format = "glb",
     base: Annotated[
         str | None, Query(description="The earlier version (default: the one before).")
@@ -54,6 +55,7 @@ def missing_mesh(
     run = learning.compute_diff(ctx, v.space, b.name, v.name)
     mesh, keys = learning.missing_mesh(run)
     name = f"{v.space}-{v.name}-missing-from-{b.name}"
-    response = mesh_response(mesh, format, name, up=ctx.scenes.scene(v).up)
+    up, accept = ctx.scenes.scene(v).up, request.headers.get("accept")
+    response = mesh_response(mesh, format, name, up=up, accept=accept)
     response.headers["X-Missing-Keys"] = ",".join(keys)
     return response

@@ -23,7 +23,7 @@ def health() -> HealthPublic:
 
 
 @info_router.get("/version", summary="Software versions and processing setup")
-def version(ctx: Ctx) -> InfoPublic:
+def server_version(ctx: Ctx) -> InfoPublic:
     device = ctx.settings.device or ("cuda" if torch.cuda.is_available() else "cpu")
     return InfoPublic(
         insitu=__version__,

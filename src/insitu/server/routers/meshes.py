@@ -7,7 +7,7 @@ import re
 from typing import Annotated, Literal
 
 import numpy as np
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import FileResponse
 
 from insitu.errors import ConfigError, NotFound
@@ -17,7 +17,10 @@ from insitu.scene.mesh import Mesh
 from insitu.server.context import Ctx, ServerContext
 from insitu.server.labels import check_live, current_objects, merged_ids
 from insitu.server.scenes import MEDIA, encode_mesh
+from insitu.server.schemas import BINARY
 from insitu.store import Version
+
+OCTET = "application/octet-stream"
 
 router = APIRouter(prefix="/spaces/{space}/versions/{version}", tags=["meshes"])
 
@@ -28,12 +31,21 @@ Coloring = Annotated[
 ]
 Text = Annotated[str | None, Query(min_length=1, max_length=500, description="For color=heat.")]
 
-_MESH_RESPONSES = {
+MESH_RESPONSES = {
     200: {
-        "content": {MEDIA["glb"]: {}, MEDIA["ply"]: {}},
-        "description": "The mesh; header X-Vertex-Count gives its number of vertices.",
+        "content": {MEDIA["glb"]: BINARY, MEDIA["ply"]: BINARY, OCTET: BINARY},
+        "description": "The mesh (GLB or PLY by `format`); header X-Vertex-Count gives its "
+        "number of vertices. Sent as model/gltf-binary or application/x-ply, or as "
+        "application/octet-stream to a client that asks only for that (Accept).",
     }
 }
+
+
+def media_type(fmt: str, accept: str | None) -> str:
+    """The content type for a mesh of ``fmt``: its own, or application/octet-stream when the
+    client's ``Accept`` header names that and not the mesh's own type (generic clients)."""
+    wanted = {p.split(";")[0].strip().lower() for p in (accept or "").split(",")}
+    return OCTET if OCTET in wanted and MEDIA[fmt] not in wanted else MEDIA[fmt]
 
 
 def mesh_response(
@@ -43,15 +55,18 @@ def mesh_response(
     colors: np.ndarray | None = None,
     *,
     up: np.ndarray | None = None,
+    accept: str | None = None,
 ) -> Response:
     """``mesh`` encoded as ``fmt`` (with ``colors`` per vertex, if given; gravity-aligned on
-    ``up``), served inline as ``filename.fmt`` with its vertex count in ``X-Vertex-Count``."""
+    ``up``), served inline as ``filename.fmt`` with its vertex count in ``X-Vertex-Count``
+    (as the type :func:`media_type` picks for the request's ``accept`` header)."""
     safe = re.sub(r"[^A-Za-z0-9._-]+", "_", filename)
     headers = {
         "Content-Disposition": f'inline; filename="{safe}.{fmt}"',
         "X-Vertex-Count": str(mesh.n_vertices),
     }
-    return Response(encode_mesh(mesh, fmt, colors, up=up), media_type=MEDIA[fmt], headers=headers)
+    data = encode_mesh(mesh, fmt, colors, up=up)
+    return Response(data, media_type=media_type(fmt, accept), headers=headers)
 
 
 def colored_mesh(ctx: ServerContext, v: Version, coloring: str, text: str | None) -> Mesh:
@@ -77,12 +92,13 @@ def colored_mesh(ctx: ServerContext, v: Version, coloring: str, text: str | None
     "/mesh",
     summary="The version's mesh",
     response_class=Response,
-    responses=_MESH_RESPONSES,
+    responses=MESH_RESPONSES,
 )
 def version_mesh(
     space: str,
     version: str,
     ctx: Ctx,
+    request: Request,
     format: Format = "glb",
     color: Coloring = "rgb",
     text: Text = None,
@@ -96,25 +112,27 @@ def version_mesh(
         headers = {"X-Vertex-Count": str(n)}
         return FileResponse(
             stored,
-            media_type=MEDIA[format],
+            media_type=media_type(format, request.headers.get("accept")),
             filename=f"{name}.{format}",
             headers=headers,
             content_disposition_type="inline",
         )
-    return mesh_response(colored_mesh(ctx, v, color, text), format, name, up=scene.up)
+    mesh = colored_mesh(ctx, v, color, text)
+    return mesh_response(mesh, format, name, up=scene.up, accept=request.headers.get("accept"))
 
 
 @router.get(
     "/objects/{key}/mesh",
     summary="One object's mesh (with its merged parts)",
     response_class=Response,
-    responses=_MESH_RESPONSES,
+    responses=MESH_RESPONSES,
 )
 def object_mesh(
     space: str,
     version: str,
     key: str,
     ctx: Ctx,
+    request: Request,
     format: Format = "glb",
     color: Coloring = "rgb",
     text: Text = None,
@@ -128,4 +146,5 @@ def object_mesh(
     mesh = faces_of(colored_mesh(ctx, v, color, text), mask)
     if mesh.n_faces == 0:
         raise NotFound(f"object {key!r} has no faces in the mesh (too small to mesh)")
-    return mesh_response(mesh, format, f"{v.space}-{v.name}-{key}", up=scene.up)
+    name = f"{v.space}-{v.name}-{key}"
+    return mesh_response(mesh, format, name, up=scene.up, accept=request.headers.get("accept"))

@@ -6,14 +6,14 @@ from __future__ import annotations
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Query, Request, Response
 
 from insitu.query import QueryResult
 from insitu.scene.export import scene_mesh
 from insitu.server.context import Ctx, ServerContext
 from insitu.server.labels import current_objects
-from insitu.server.routers.meshes import MEDIA, Format, mesh_response
-from insitu.server.schemas import RankedObjectPublic, SearchPublic
+from insitu.server.routers.meshes import MESH_RESPONSES, Format, mesh_response
+from insitu.server.schemas import BINARY, RankedObjectPublic, SearchPublic
 from insitu.store import Version
 
 router = APIRouter(prefix="/spaces/{space}/versions/{version}/search", tags=["search"])
@@ -85,9 +85,11 @@ def search(space: str, version: str, text: Text, ctx: Ctx, top_k: TopK = 10) -> 
     summary="Search: relevance per vertex (float16)",
     description=RELEVANCE_DOC,
     response_class=Response,
-    responses={200: {"content": {"application/octet-stream": {}}, "description": RELEVANCE_DOC}},
+    responses={
+        200: {"content": {"application/octet-stream": BINARY}, "description": RELEVANCE_DOC}
+    },
 )
-def relevance(space: str, version: str, text: Text, ctx: Ctx) -> Response:
+def search_relevance(space: str, version: str, text: Text, ctx: Ctx) -> Response:
     _, result = run_search(ctx, space, version, text)
     data = np.asarray(result.relevance, dtype="<f2").tobytes()
     headers = {"X-Vertex-Count": str(len(result.relevance))}
@@ -98,9 +100,11 @@ def relevance(space: str, version: str, text: Text, ctx: Ctx) -> Response:
     "/mesh",
     summary="Search: the heat-map mesh",
     response_class=Response,
-    responses={200: {"content": {MEDIA["glb"]: {}, MEDIA["ply"]: {}}, "description": "The mesh"}},
+    responses=MESH_RESPONSES,
 )
-def heat_mesh(space: str, version: str, text: Text, ctx: Ctx, format: Format = "glb") -> Response:
+def search_mesh(
+    space: str, version: str, text: Text, ctx: Ctx, request: Request, format: Format = "glb"
+) -> Response:
     """The version's mesh coloured by relevance: grey below the search's `heat_low`, turbo
     from `heat_low` to `heat_high` over it; per-vertex `_relevance` (GLB) / `relevance` (PLY)
     attribute; the same as `.../mesh?color=heat&text=...`."""
@@ -108,4 +112,5 @@ def heat_mesh(space: str, version: str, text: Text, ctx: Ctx, format: Format = "
     scene = ctx.scenes.scene(v)
     colors = result.heat_colors(np.asarray(scene.mesh.colors))
     mesh = scene_mesh(scene, relevance=result.relevance)
-    return mesh_response(mesh, format, f"{v.space}-{v.name}-heat", colors, up=scene.up)
+    name, accept = f"{v.space}-{v.name}-heat", request.headers.get("accept")
+    return mesh_response(mesh, format, name, colors, up=scene.up, accept=accept)

@@ -14,7 +14,7 @@ from insitu.scene.io import read_up
 from insitu.server.context import Ctx, ServerContext, StoreDep
 from insitu.server.jobs import Reporter
 from insitu.server.routers.jobs import job_public
-from insitu.server.schemas import JobPublic, VersionPublic, VersionsPublic
+from insitu.server.schemas import BINARY, JobPublic, VersionPublic, VersionsPublic
 from insitu.server.settings import API_PREFIX
 from insitu.server.uploads import (
     ARCHIVE_TYPES,
@@ -28,15 +28,16 @@ from insitu.store import Job, Version
 
 router = APIRouter(prefix="/spaces/{space}/versions", tags=["versions"])
 
-_BINARY = {"schema": {"type": "string", "format": "binary"}}
 _UPLOAD_BODY = {
     "requestBody": {
         "required": True,
         "description": "The capture: a zip or tar (optionally gz/bz2/xz) archive of a capture "
         f"folder in any supported format ({', '.join(READERS)}), as the raw body or as the "
-        "file field 'file' of a multipart form.",
+        "file field 'file' of a multipart form. The raw body may be sent with any of the "
+        f"archive content types {', '.join(ARCHIVE_TYPES)}; the schema names the generic "
+        "one, which client generators turn into a file argument.",
         "content": {
-            **{t: _BINARY for t in ARCHIVE_TYPES},
+            "application/octet-stream": BINARY,
             "multipart/form-data": {
                 "schema": {
                     "type": "object",
