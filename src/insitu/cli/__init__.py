@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "insitu.cli.batch_cmd",
     "insitu.cli.serve_cmd",
     "insitu.cli.learn_cmds",
+    "insitu.cli.export_cmd",
 ]
 
 

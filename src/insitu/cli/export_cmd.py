@@ -1,0 +1,49 @@
+"""``insitu export``: a version as files other tools open (GLB +Y up, PLY +Z up)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from insitu.cli.space_cmds import add_data_argument
+from insitu.learn.actions import replay_applicable
+from insitu.scene.export import export_objects, export_points, scene_mesh
+from insitu.spaces import open_scene
+from insitu.store import Store
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "export",
+        help="write a version's mesh (GLB and PLY with class and object ids), its objects "
+        "(one GLB each, index.json) and optionally its surface voxels (PLY point cloud)",
+    )
+    add_data_argument(p)
+    p.add_argument("space")
+    p.add_argument("--version", default="latest")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder to write into")
+    p.add_argument("--points", action="store_true", help="also points.ply: the surface voxels")
+    p.add_argument(
+        "--features", action="store_true", help="with --points: each voxel's feature vector too"
+    )
+    p.set_defaults(func=run_export)
+
+
+def run_export(args: argparse.Namespace) -> int:
+    store = Store(args.data)
+    v, scene = open_scene(store, args.space, args.version)
+    # The user's names and merges, as the viewer shows them.
+    scene, _ = replay_applicable(scene, store.list_labels(args.space, v.name))
+    out: Path = args.out
+    mesh = scene_mesh(scene)
+    written = [mesh.save(out / "mesh.glb", up=scene.up), mesh.save(out / "mesh.ply", up=scene.up)]
+    written.append(export_objects(scene, out / "objects"))
+    if args.points:
+        written.append(export_points(scene, out / "points.ply", features=args.features))
+    up = "gravity-aligned" if scene.up is not None else "in world axes (no up recorded)"
+    print(
+        f"{args.space}/{v.name}: {mesh.n_vertices:,} vertices, {len(scene.objects)} objects, {up}"
+    )
+    for path in written:
+        print(f"  {path}")
+    return 0
