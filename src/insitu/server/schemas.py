@@ -18,6 +18,10 @@ Name = Annotated[
 """A user's name for an object: 1-64 printable characters."""
 
 
+BINARY: dict[str, Any] = {"schema": {"type": "string", "format": "binary"}}
+"""OpenAPI content entry of a binary body (a file, for client generators)."""
+
+
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -62,6 +66,13 @@ class VersionPublic(BaseModel):
     capture_name: str
     created: datetime
     n_objects: int
+    up: list[float] | None = Field(
+        None,
+        description="Unit vector against gravity in world coordinates, estimated from the "
+        "cameras and level surfaces (null for versions processed before it was recorded). "
+        "GLB meshes carry the rotation taking it to +Y on their node; PLY meshes are rotated "
+        "so that it is +Z.",
+    )
     manifest: dict[str, Any] | None = Field(
         None, description="The version's manifest (only on GET of one version)."
     )
@@ -182,8 +193,13 @@ class RankedObjectPublic(BaseModel):
     key: str
     label: str = Field(description="The user's name if any, else the key.")
     class_name: str
-    score: float = Field(description="Mean similarity over its vertices (size-shrunk).")
-    relevance: float = Field(description="The same on the heat map's [0, 1] scale.")
+    score: float = Field(
+        description="How far its vertices' similarity to the text stands above the scene's "
+        "typical surface, in standard deviations (their mean, shrunk for small objects)."
+    )
+    relevance: float = Field(
+        description="The same on the heat map's [0, 1] scale (1 = 3 standard deviations)."
+    )
 
 
 class SearchPublic(BaseModel):
@@ -193,6 +209,15 @@ class SearchPublic(BaseModel):
     negatives: list[str] = Field(description="Texts the query was contrasted with.")
     objects: list[RankedObjectPublic]
     vertex_count: int
+    heat_low: float = Field(
+        description="The heat map's colour ramp starts at this relevance (the query's 80th "
+        "percentile, at least one standard deviation above the typical surface); below it "
+        "the mesh is drawn grey."
+    )
+    heat_high: float = Field(
+        description="Relevance drawn in the ramp's full colour (the query's 99.5th "
+        "percentile, at most 1)."
+    )
 
 
 # -- learning and diff ---------------------------------------------------------------------------
