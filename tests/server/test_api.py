@@ -89,9 +89,11 @@ def test_tour_of_every_route(synth, client):
         ("/spaces/home/learn", 409),  # nothing remembered on home
         ("/spaces/home/model", 200),  # trained: false
         ("/spaces/home/diff?base=v000", 409),  # no model yet
+        ("/spaces/home/diff/carry-over?base=v000", 409),  # no model yet
         ("/spaces/home/versions/v001/missing/mesh", 409),  # no model yet
     ):
-        call("POST" if path.endswith("learn") else "GET", path, code)
+        post = path.endswith("learn") or "carry-over" in path
+        call("POST" if post else "GET", path, code)
     call("DELETE", "/spaces/office/versions/v000", 204)
     call("DELETE", "/spaces/office", 204)
     call("GET", "/spaces/office", 404)

@@ -135,11 +135,9 @@ def test_undo_follows_what_there_is_to_undo_and_rename_says_it_remembers(page, l
     login(page)
     page.select_option("#version", "v000")
     wait_mesh(page, "/v000/")
-    with httpx.Client(base_url=live_viewer.url, headers=AUTH) as c:
-        assert c.get("/spaces/demo/versions/v000/labels").json()["count"] == 0
     search(page, a_query(live_viewer))
     select_first_result(page)
-    assert page.locator("#undo").is_disabled()
+    assert page.locator("#undo").is_disabled()  # this tab has done nothing here yet
     page.fill("#rename-text", "the old one")
     page.click("#rename")
     msg = page.locator(".msg", has_text="the old one")

@@ -182,8 +182,10 @@ def farthest_points(p: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tens
     """(B, n) indices into the M points of each (B, M, 3) set: farthest-point sampling from
     a random start (each point the farthest from those already picked)."""
     B, M, _ = p.shape
-    pick = torch.empty(B, n, dtype=torch.long, device=p.device)
     cur = torch.randint(M, (B,), generator=gen).to(p.device)
+    if p.device.type == "cpu":  # NumPy: 30 small steps, no thread-pool overhead per step
+        return torch.from_numpy(_farthest_points_np(p.numpy(), n, cur.numpy()))
+    pick = torch.empty(B, n, dtype=torch.long, device=p.device)
     dist = torch.full((B, M), float("inf"), device=p.device)
     rows = torch.arange(B, device=p.device)
     for t in range(n):
@@ -201,3 +203,17 @@ def random_rotations(n: int, gen: torch.Generator) -> torch.Tensor:
     det = torch.linalg.det(q)
     q[:, :, 0] *= det[:, None]
     return q
+
+
+def _farthest_points_np(p: np.ndarray, n: int, start: np.ndarray) -> np.ndarray:
+    B, M, _ = p.shape
+    pick = np.empty((B, n), dtype=np.int64)
+    dist = np.full((B, M), np.inf, dtype=np.float32)
+    rows = np.arange(B)
+    cur = start.astype(np.int64)
+    for t in range(n):
+        pick[:, t] = cur
+        d = ((p - p[rows, cur][:, None, :]) ** 2).sum(2)
+        np.minimum(dist, d, out=dist)
+        cur = dist.argmax(1)
+    return pick

@@ -215,6 +215,7 @@ class Diff:
     registration: Registration
     move_threshold_m: float
     identifications: list[Identification] = field(default_factory=list)
+    """The model's output for every thing object of the new version."""
     lookalikes: list[NewObject] = field(default_factory=list)
     """Objects (of at least ``min_new_voxels``) the model takes for a remembered object that
     was found elsewhere; those that pass the space check are in :attr:`new` too."""
@@ -302,13 +303,18 @@ def diff_versions(
     reg = registration or register_scenes(old, new, seed=cfg.seed)
     vs = old.voxel_size_m
     thr = max(cfg.move_threshold_voxels * vs, 2.0 * reg.residual_m)
+    things = [o.key for o in new.objects if not o.stuff]  # walls and floors are not candidates
     ids, class_dist = identify_with_distances(
-        model, new, n_graphs=cfg.n_graphs, seed=cfg.seed, threshold_scale=cfg.threshold_scale
+        model,
+        new,
+        keys=things,
+        n_graphs=cfg.n_graphs,
+        seed=cfg.seed,
+        threshold_scale=cfg.threshold_scale,
     )
     by_key = {i.key: i for i in ids}
     row_of = {i.key: r for r, i in enumerate(ids)}
     new_mem, old_mem = object_members(new), object_members(old)
-    things = [o.key for o in new.objects if not o.stuff]
     new_pts = {
         k: reg.apply(
             np.asarray(new.voxel_coords)[new_mem[new.object(k).object_id]] * new.voxel_size_m
