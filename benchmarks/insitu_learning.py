@@ -25,7 +25,8 @@ Sections (all on this machine's CPU unless ``--device cuda``):
 F1 is counted per state from tp / fp / fn; a state with nothing to count in a room (not in
 the truth, not predicted) has no F1 ("-") and adds nothing to the pooled counts.
 
-Usage: ``python benchmarks/insitu_learning.py [--seeds 21 7] [--threads N] [--quick] [--skip-bridge]``
+Usage: ``python benchmarks/insitu_learning.py [--seeds 21 7] [--threads N] [--quick] [--skip-bridge]
+[--ablation]``
 """
 
 from __future__ import annotations
@@ -198,7 +199,8 @@ def reid_section(
     fmt = lambda v: "  -" if v is None else f"{v:.2f}"  # noqa: E731
     for seed, days in all_days.items():
         sc, pers, tracked = teach(days)
-        cfg = TrainConfig(seed=0, device=device, progress=False, **(tc or {}))
+        # No time budget: the stop rule ends training, so F1 does not depend on the load.
+        cfg = TrainConfig(seed=0, device=device, progress=False, time_budget_s=None, **(tc or {}))
         t0 = time.perf_counter()
         model = train_model(TrainingSource(sc, pers, "v000"), config=cfg, model_config=mc).model
         t_train = time.perf_counter() - t0
@@ -258,6 +260,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="no paper-architecture rows, no 40")
     ap.add_argument("--skip-bridge", action="store_true")
+    ap.add_argument(
+        "--ablation", action="store_true", help="node-input comparison also with --quick"
+    )
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -292,7 +297,7 @@ def main() -> None:
             print(f"\n== bridge encoder: skipped ({type(exc).__name__}: {exc})")
             return
         reid_section(bridge, args.device, "bridge:lite0 encoder")
-        if not args.quick:
+        if args.ablation or not args.quick:
             ablation_section(bridge, args.device, "bridge:lite0")
 
 

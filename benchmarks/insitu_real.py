@@ -109,7 +109,9 @@ def main() -> None:
             taught.append(o.key)
         print(f"  taught on v000: {', '.join(taught)} (merged: {[o.key for o in pair or []]})")
         t0 = time.perf_counter()
-        res = learn_space(store, "kitchen", ["v000"], config=TrainConfig(progress=False))
+        res = learn_space(
+            store, "kitchen", ["v000"], config=TrainConfig(progress=False, time_budget_s=None)
+        )
         print(f"  training: {time.perf_counter() - t0:.1f} s, {res.epochs} epochs; {load()}")
         t0 = time.perf_counter()
         diff, _, _ = diff_space(store, "kitchen", "v000", "v001")

@@ -59,7 +59,7 @@ from insitu.errors import ConfigError
 from insitu.learn.actions import Personalization
 from insitu.learn.core import InsituModel
 from insitu.learn.data import object_members
-from insitu.learn.evidence import ObjectShape, describe, gather_evidence, merged_shape
+from insitu.learn.evidence import CUES, ObjectShape, describe, gather_evidence, merged_shape
 from insitu.learn.register import Registration, register_scenes, transform_points, trimmed_icp
 from insitu.learn.reid import Identification, between_object_distance, identify_with_distances
 from insitu.scene.geometry import voxel_edges
@@ -346,101 +346,16 @@ def diff_versions(
             [o.key for o in old.objects if not o.stuff and o.key not in personalization.tracked],
         )
         model_d = np.stack([class_dist[[row_of[k] for k in things], c] for _, c in trained])
-        model_scale = between_object_distance(model)
-        ev = gather_evidence(old_shapes, new_shapes, refs, model_d, model_scale)
-        in_place = _in_place(old_shapes, new_shapes, r, cfg.in_place_fraction)
-        for i, j in _assign(ev.combined, in_place, cfg):
-            od = trained[i][0]
-            od.matched, od.in_place = new_shapes[j].key, bool(in_place[i, j])
-            od.evidence = ev.explain(od.key, od.matched)
-            claimed.add(od.matched)
-        # An anchor grows by the adjacent unmatched pieces that bring it closer to the
-        # remembered object (an object cut into pieces on the new version).
-        col = {x.key: j for j, x in enumerate(new_shapes)}
-        adjacency = object_adjacency(new, things)
-        size = {x.key: x.n_voxels for x in new_shapes}
-
-        def union_evidence(i: int, keys: list[str]):
-            parts = [new_shapes[col[k]] for k in keys]
-            w = np.array([x.n_voxels for x in parts], float)
-            md = np.array([[np.average(model_d[i, [col[k] for k in keys]], weights=w)]])
-            u = merged_shape(parts, keys[0])
-            return gather_evidence([old_shapes[i]], [u], refs, md, model_scale)
-
-        for i, (od, _) in enumerate(trained):
-            if od.matched is None:
-                continue
-            best = float(ev.combined[i, col[od.matched]])
-            free = [k for k in things if k not in claimed]
-            while True:
-                mine = [od.matched, *od.parts]
-                trials = sorted({m for k in mine for m in adjacency[k]} & set(free))
-                scored = [(float(union_evidence(i, [*mine, k]).combined[0, 0]), k) for k in trials]
-                if not scored or min(scored)[0] > best:
-                    break
-                best, k = min(scored)
-                od.parts.append(k)
-                free.remove(k)
-                claimed.add(k)
-            if od.parts:
-                od.evidence = union_evidence(i, [od.matched, *od.parts]).explain(od.key, od.matched)
-        # Second round: an object cut into pieces on the new version matches their union.
-        left = [i for i, (od, _) in enumerate(trained) if od.matched is None]
-        groups = [
-            g
-            for g in _adjacent_groups(adjacency, [k for k in things if k not in claimed], size)
-            if len(g) > 1
-        ]
-        if left and groups:
-            unions = [merged_shape([new_shapes[col[k]] for k in g], g[0]) for g in groups]
-            w = [np.array([new_shapes[col[k]].n_voxels for k in g], float) for g in groups]
-            model_u = np.array(
-                [
-                    [
-                        float(np.average(model_d[i, [col[k] for k in g]], weights=wg))
-                        for g, wg in zip(groups, w, strict=True)
-                    ]
-                    for i in left
-                ]
-            )
-            olds = [old_shapes[i] for i in left]
-            ev2 = gather_evidence(olds, unions, refs, model_u, model_scale)
-            ip2 = _in_place(olds, unions, r, cfg.in_place_fraction)
-            for a, b in _assign(ev2.combined, ip2, cfg):
-                od = trained[left[a]][0]
-                od.matched, od.parts, od.in_place = (
-                    groups[b][0],
-                    list(groups[b][1:]),
-                    bool(ip2[a, b]),
-                )
-                od.evidence = ev2.explain(od.key, groups[b][0])
-                claimed.update(groups[b])
+        matcher = _Matcher(
+            old_shapes, new_shapes, refs, model_d, between_object_distance(model), r, cfg
+        )
+        matcher.match_singles([od for od, _ in trained], claimed)
+        matcher.grow([od for od, _ in trained], claimed, object_adjacency(new, things))
+        matcher.match_unions([od for od, _ in trained], claimed)
         up = up_axis(old)
         for i, (od, _) in enumerate(trained):
-            if od.matched is None:
-                continue
-            old_pts = old_shapes[i].points
-            _place(
-                od,
-                old_pts,
-                np.concatenate([new_pts[k] for k in [od.matched, *od.parts]]),
-                thr,
-                up,
-                vs,
-            )
-            # Fragments: unmatched pieces on the surface the object has now.
-            tree = cKDTree(transform_points(od.motion, old_pts))
-            pieces = []
-            for k in things:
-                if k not in claimed:
-                    d, _ = tree.query(new_pts[k], k=1, distance_upper_bound=r)
-                    if np.mean(np.isfinite(d)) >= cfg.in_place_fraction:
-                        pieces.append(k)
-            if pieces:
-                od.parts += pieces
-                claimed.update(pieces)
-                found = np.concatenate([new_pts[k] for k in [od.matched, *od.parts]])
-                _place(od, old_pts, found, thr, up, vs)
+            if od.matched is not None:
+                _settle(od, old_shapes[i].points, new_pts, things, claimed, thr, up, vs, cfg)
     _occupancy(results, old, old_mem, new, reg, cfg)
     # Surfaces the old version still has: all but those of remembered objects now gone.
     gone = [old.object(od.key).object_id for od in results if od.state in ("missing", "moved")]
@@ -460,6 +375,114 @@ def diff_versions(
         if o.key in look and o.n_voxels >= cfg.min_new_voxels
     ]
     return Diff(results, new_list, reg, thr, ids, lookalikes)
+
+
+class _Matcher:
+    """Pairs remembered objects (old) with thing objects of the new version (see the module
+    docstring, steps 1, 3 and 4), writing ``matched``, ``parts``, ``evidence`` and
+    ``in_place`` into the :class:`ObjectDiff` of each remembered object it finds."""
+
+    def __init__(self, old, new, refs, model_d, model_scale: float, r: float, cfg: DiffConfig):
+        self.old, self.new, self.refs = old, new, refs
+        self.model_d, self.model_scale, self.r, self.cfg = model_d, model_scale, r, cfg
+        self.col = {x.key: j for j, x in enumerate(new)}
+        self.adjacency: dict[str, set[str]] = {}
+
+    def evidence(self, rows: list[int], groups: list[list[str]]):
+        """Evidence between old objects ``rows`` and new candidates, each the union of
+        ``groups`` of new keys (the model's distance: the pieces' voxel-weighted mean)."""
+        shapes = [
+            merged_shape([self.new[self.col[k]] for k in g], g[0])
+            if len(g) > 1
+            else self.new[self.col[g[0]]]
+            for g in groups
+        ]
+        md = np.array(
+            [
+                [
+                    float(
+                        np.average(
+                            self.model_d[i, [self.col[k] for k in g]],
+                            weights=[self.new[self.col[k]].n_voxels for k in g],
+                        )
+                    )
+                    for g in groups
+                ]
+                for i in rows
+            ]
+        )
+        olds = [self.old[i] for i in rows]
+        ev = gather_evidence(olds, shapes, self.refs, md, self.model_scale)
+        return ev, _in_place(olds, shapes, self.r, self.cfg.in_place_fraction)
+
+    def _take(self, results, rows, groups, claimed: set[str]) -> None:
+        ev, in_place = self.evidence(rows, groups)
+        for a, b in _assign(ev.combined, in_place, self.cfg):
+            od = results[rows[a]]
+            od.matched, od.parts = groups[b][0], list(groups[b][1:])
+            od.in_place, od.evidence = bool(in_place[a, b]), ev.explain(od.key, groups[b][0])
+            claimed.update(groups[b])
+
+    def match_singles(self, results: list[ObjectDiff], claimed: set[str]) -> None:
+        """One-to-one pairs of remembered objects and single new objects."""
+        self._take(results, list(range(len(results))), [[x.key] for x in self.new], claimed)
+
+    def grow(self, results: list[ObjectDiff], claimed: set[str], adjacency) -> None:
+        """Each match takes the adjacent unmatched pieces that bring it closer to the
+        remembered object, one at a time (an object cut into pieces on the new version)."""
+        self.adjacency = adjacency
+        for i, od in enumerate(results):
+            if od.matched is None:
+                continue
+            best = od.evidence["combined"]
+            while True:
+                mine = [od.matched, *od.parts]
+                trials = sorted({m for k in mine for m in adjacency[k]} - claimed)
+                if not trials:
+                    break
+                ev, _ = self.evidence([i], [[*mine, k] for k in trials])
+                j = int(np.argmin(ev.combined[0]))
+                if float(ev.combined[0, j]) > best:
+                    break
+                best = float(ev.combined[0, j])
+                od.parts.append(trials[j])
+                od.evidence = _explain_col(ev, j)
+                claimed.add(trials[j])
+
+    def match_unions(self, results: list[ObjectDiff], claimed: set[str]) -> None:
+        """Remembered objects still unmatched against unions of adjacent unmatched pieces."""
+        rows = [i for i, od in enumerate(results) if od.matched is None]
+        size = {x.key: x.n_voxels for x in self.new}
+        free = [x.key for x in self.new if x.key not in claimed]
+        groups = [g for g in _adjacent_groups(self.adjacency, free, size) if len(g) > 1]
+        if rows and groups:
+            self._take(results, rows, groups, claimed)
+
+
+def _explain_col(ev, j: int) -> dict[str, float]:
+    """The scaled cues of column ``j`` of a one-row :class:`Evidence`."""
+    out = {c: round(float(ev.cues[k, 0, j]), 4) for k, c in enumerate(CUES)}
+    out["combined"] = round(float(ev.combined[0, j]), 4)
+    return out
+
+
+def _settle(od: ObjectDiff, old_pts, new_pts: dict, things, claimed: set[str], thr, up, vs, cfg):
+    """Unchanged or moved; then the unmatched pieces lying on the surface the object has
+    now (its old voxels after its motion) join it as fragments, and it is placed again."""
+    r = cfg.surface_voxels * vs
+    _place(od, old_pts, np.concatenate([new_pts[k] for k in [od.matched, *od.parts]]), thr, up, vs)
+    tree = cKDTree(transform_points(od.motion, old_pts))
+    pieces = []
+    for k in things:
+        if k not in claimed:
+            d, _ = tree.query(new_pts[k], k=1, distance_upper_bound=r)
+            if np.mean(np.isfinite(d)) >= cfg.in_place_fraction:
+                pieces.append(k)
+    if pieces:
+        od.parts += pieces
+        claimed.update(pieces)
+        found = np.concatenate([new_pts[k] for k in [od.matched, *od.parts]])
+        _place(od, old_pts, found, thr, up, vs)
 
 
 def _in_place(old: list[ObjectShape], new: list[ObjectShape], r: float, frac: float) -> np.ndarray:
