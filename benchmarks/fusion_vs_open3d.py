@@ -35,13 +35,15 @@ def peak_rss_mb() -> float:
 
 
 def run_one(voxel: float, frames: int, stride: int, ours_only: bool) -> dict:
-    import torch
-
+    # insitu first, as the CLI loads it: its thread budget is in place before torch's
+    # OpenMP pool starts (a pool started by torch first spins when idle, and a search timed
+    # under other load then measures the contention, not the search).
     from insitu.capture import CaptureOptions, open_capture
     from insitu.fusion import FusionConfig, Volume
     from insitu.scene import extract_mesh
+    from insitu.threads import apply_thread_budget
 
-    torch.set_num_threads(2)
+    apply_thread_budget(2)
     reader = open_capture(DATA, CaptureOptions(max_frames=frames, stride=stride))
     vol = Volume(
         FusionConfig(voxel_size_m=voxel, trunc_voxels=3, depth_max_m=DEPTH_MAX_M), device="cpu"

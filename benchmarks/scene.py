@@ -84,16 +84,18 @@ QUERIES = [
 
 
 def child(voxel: float, frames: int, encoder_spec: str, cache: str) -> dict:
-    import torch
-
+    # insitu first, as the CLI loads it: its thread budget is in place before torch's
+    # OpenMP pool starts (a pool started by torch first spins when idle, and a search timed
+    # under other load then measures the contention, not the search).
     from insitu.capture import CaptureOptions, open_capture
     from insitu.fusion import FusionConfig
     from insitu.models import ZeroShotSegmenter, coco_panoptic, load_encoder
     from insitu.pipeline import process_frames
     from insitu.query import SceneSearch
     from insitu.scene.io import save_scene
+    from insitu.threads import apply_thread_budget
 
-    torch.set_num_threads(2)
+    apply_thread_budget(2)
     reader = open_capture(
         DATA, CaptureOptions(max_frames=frames, color_intrinsics=(525, 525, 314, 238))
     )

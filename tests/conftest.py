@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+# First, before torch: insitu's thread budget must be in place when OpenMP loads.
+import insitu  # noqa: F401
+
+# isort: split
 from pathlib import Path
 
 import pytest
@@ -18,6 +22,13 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "gpu" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture(autouse=True)
+def _own_feature_cache(tmp_path_factory, monkeypatch):
+    """Commands that cache feature maps by default write into a folder of each test's own,
+    never into the user's cache (and never read maps another test wrote)."""
+    monkeypatch.setenv("INSITU_CACHE", str(tmp_path_factory.mktemp("feature-cache")))
 
 
 @pytest.fixture(scope="session")

@@ -4,11 +4,28 @@ The package follows the data flow, one way:
 ``capture -> models -> fusion -> scene -> query / learn -> store -> server, cli``.
 """
 
-from importlib.metadata import PackageNotFoundError, version
+from functools import cache
 
-try:
-    __version__ = version("insitu")
-except PackageNotFoundError:  # running from a source tree without an install
-    __version__ = "0.0.0+unknown"
+# Before torch or numba load: one thread budget, idle OpenMP threads that sleep (insitu.threads).
+from insitu.threads import default_thread_environment
+
+default_thread_environment()
 
 __all__ = ["__version__"]
+
+
+@cache
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("insitu")
+    except PackageNotFoundError:  # running from a source tree without an install
+        return "0.0.0+unknown"
+
+
+def __getattr__(name: str) -> str:
+    # Looked up on first use: importlib.metadata costs a fifth of `insitu --help`.
+    if name == "__version__":
+        return _version()
+    raise AttributeError(f"module 'insitu' has no attribute {name!r}")

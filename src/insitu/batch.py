@@ -36,6 +36,7 @@ from tqdm import tqdm
 from insitu.capture import CaptureOptions
 from insitu.errors import ConfigError, InsituError, describe
 from insitu.fusion import FusionConfig
+from insitu.models.cache import default_cache_dir
 from insitu.spaces import DEFAULT_ENCODER, ProcessOptions, process_capture
 from insitu.store import Store
 
@@ -50,6 +51,7 @@ class _Options(BaseModel):
     encoder: str | None = None
     vocabulary: str | None = None
     cache: str | None = None
+    no_cache: bool | None = None
     device: str | None = None
     weights: Literal["uniform", "quality"] | None = None
     voxel: float | None = Field(None, gt=0)
@@ -61,7 +63,7 @@ class _Options(BaseModel):
     color_scale: float | None = Field(None, gt=0)
     intrinsics: tuple[float, float, float, float] | None = None
     color_intrinsics: tuple[float, float, float, float] | None = None
-    save_volume: bool | None = None
+    keep_volume: bool | None = None
 
 
 class _Entry(_Options):
@@ -149,8 +151,8 @@ def _options(o: _Options, base: Path) -> ProcessOptions:
         fusion=fusion,
         vocabulary_file=rel(o.vocabulary),
         device=o.device,
-        cache_dir=rel(o.cache),
-        save_volume=True if o.save_volume is None else o.save_volume,
+        cache_dir=None if o.no_cache else (rel(o.cache) or str(default_cache_dir())),
+        keep_volume=bool(o.keep_volume),
     )
 
 

@@ -1,14 +1,17 @@
 """Operations on spaces, shared by the CLI and the server: process a capture into a new
-version, open a version's scene, search it.
+version, open a version's scene or its kept volume, search it.
 
-They compose the library (capture, models, pipeline, scene, query) with the store; they hold
-no state of their own.
+They compose the library (capture, models, pipeline, scene, query) with the store. The only
+state they keep is derived and safe to lose: one loaded encoder per spec and the searchers of
+a few recently searched versions (versions never change once written).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -17,9 +20,11 @@ import numpy as np
 
 from insitu import __version__
 from insitu.capture import CaptureOptions, open_capture
-from insitu.errors import CaptureError, ConfigError
+from insitu.defaults import DEFAULT_ENCODER
+from insitu.errors import CaptureError, ConfigError, NotFound
 from insitu.execution import FuseBackend, LocalBackend
-from insitu.fusion import FusionConfig, save_volume
+from insitu.fusion import FusionConfig, Volume, load_volume, save_volume
+from insitu.models.cache import CachedEncoder, TextMemo, default_cache_dir, weights_fingerprint
 from insitu.models.registry import check_weights, full_spec, load_encoder, weights_sha256
 from insitu.models.vocabulary import Vocabulary, coco_panoptic
 from insitu.pipeline import ProgressFn, describe_objects, scene_from_volume
@@ -30,7 +35,8 @@ from insitu.scene.io import load_scene, save_scene
 from insitu.scene.scene import Scene
 from insitu.store import Store, Version
 
-DEFAULT_ENCODER = "bridge"
+VOLUME_DIR = "volume"
+"""Sub-folder of a version holding its fused volume, when kept."""
 
 
 @dataclass(frozen=True)
@@ -47,8 +53,10 @@ class ProcessOptions:
     device: str | None = None
     cache_dir: str | None = None
     """Feature-map cache (re-processing a capture then costs no re-encoding)."""
-    save_volume: bool = True
-    """Keep the fused volume in the version (needed to re-extract, larger on disk)."""
+    keep_volume: bool = False
+    """Also store the fused volume (compressed) in the version: needed only to re-extract or
+    extend it later (:func:`open_volume`); search, objects, labels, learning and diff work on
+    the scene alone. About twice the size of the scene (RedKitchen, 4 cm)."""
     object_views: bool = True
     """Encode each object's best object-centred views into its feature and name
     (:mod:`insitu.scene.appearance`; re-reads a sample of the capture's frames)."""
@@ -91,8 +99,17 @@ def process_capture(
         spec = None
     weights = weights_sha256(spec) if spec is not None else None
     vocab = load_vocabulary(opts.vocabulary_file)
-    fused = (backend or LocalBackend()).fuse(
-        capture, opts, vocab, encoder=encoder, progress=progress, on_progress=on_progress
+    backend = backend or LocalBackend()
+    fuse_encoder = encoder
+    if isinstance(backend, LocalBackend):
+        # One model per process for fusion and the object views (loading takes seconds),
+        # reading and writing the feature cache when the options name one.
+        encoder = encoder or _process_encoder(opts)
+        fuse_encoder = encoder
+        if opts.cache_dir and not isinstance(encoder, CachedEncoder):
+            fuse_encoder = CachedEncoder(encoder, opts.cache_dir)
+    fused = backend.fuse(
+        capture, opts, vocab, encoder=fuse_encoder, progress=progress, on_progress=on_progress
     )
     volume, timings = fused.volume, fused.timings
     scene = scene_from_volume(
@@ -110,7 +127,7 @@ def process_capture(
         )
     if opts.object_views:
         t1 = time.perf_counter()
-        enc = encoder or cached_encoder(opts.encoder, opts.device)
+        enc = encoder or _process_encoder(opts)
         describe_objects(scene, _view_frames(capture, opts), enc)
         timings.extra["views_s"] = round(time.perf_counter() - t1, 3)
     if not any(s.name == space for s in store.list_spaces()):
@@ -118,8 +135,8 @@ def process_capture(
     with store.new_version(space, capture_name=Path(capture).name) as draft:
         t1 = time.perf_counter()
         save_scene(scene, draft.path)
-        if opts.save_volume:
-            save_volume(volume, draft.path / "volume")
+        if opts.keep_volume:
+            save_volume(volume, draft.path / VOLUME_DIR, compact=True)
         draft.manifest = {
             "encoder": fused.encoder_name,
             "encoder_spec": spec or fused.encoder_name,
@@ -147,6 +164,7 @@ def process_capture(
                 "objects": len(scene.objects),
             },
             "software": f"insitu {__version__}",
+            "volume_kept": opts.keep_volume,
         }
         if job is not None:
             draft.manifest["job"] = job
@@ -168,10 +186,42 @@ def open_scene(store: Store, space: str, version: str | int = "latest") -> tuple
     return v, load_scene(v.path)
 
 
+def open_volume(
+    store: Store, space: str, version: str | int = "latest", *, device=None
+) -> tuple[Version, Volume]:
+    """A version's fused volume, to re-extract its mesh and scene or to fuse more frames in.
+
+    Raises:
+        NotFound: the version was processed without ``keep_volume`` (the default).
+    """
+    v = store.get_version(space, version)
+    folder = v.path / VOLUME_DIR
+    if not (folder / "volume.json").is_file():
+        raise NotFound(
+            f"{space}/{v.name} has no fused volume: it was processed without --keep-volume. "
+            "Search, objects, labels, learning and diff work without it; re-extracting or "
+            "extending the version needs it (process the capture again with --keep-volume)"
+        )
+    return v, load_volume(folder, device=device)
+
+
 @lru_cache(maxsize=4)
-def cached_encoder(spec: str, device: str | None = None):
+def loaded_encoder(spec: str, device: str | None = None):
     """One loaded encoder per spec per process (models take seconds to load)."""
     return load_encoder(spec, device=device)
+
+
+@lru_cache(maxsize=4)
+def cached_encoder(spec: str, device: str | None = None):
+    """The searching encoder: :func:`loaded_encoder` remembering its text embeddings, in
+    memory and in the user cache folder: every search of every version shares the class-name
+    negatives, and a new process embeds only texts never seen before."""
+    return TextMemo(loaded_encoder(spec, device), root=default_cache_dir())
+
+
+def _process_encoder(opts: ProcessOptions) -> TextMemo:
+    # Texts kept on disk only where the options let the feature cache be (--no-cache: none).
+    return TextMemo(loaded_encoder(opts.encoder, opts.device), root=opts.cache_dir)
 
 
 def version_encoder_spec(v: Version, scene: Scene) -> str:
@@ -195,12 +245,49 @@ def search(
     encoder=None,
     config: QueryConfig | None = None,
 ):
-    """Search a version; returns (version, scene, QueryResult)."""
-    v, scene = open_scene(store, space, version)
-    enc = encoder or cached_encoder(version_encoder_spec(v, scene))
-    if enc.name != scene.encoder_name:
-        raise ConfigError(f"version {v.name} was made with encoder {scene.encoder_name!r}")
-    return v, scene, SceneSearch(scene, enc, config)(text)
+    """Search a version; returns (version, scene, QueryResult).
+
+    The version's searcher (its scene, fp32 features and embedded class-name negatives) is
+    kept for the next call, as the server keeps it: a new text then costs its own embedding
+    and one scoring pass, not a scene load and 133 negative embeddings.
+    """
+    v = store.get_version(space, version)
+    key = (str(v.path), v.created.isoformat(), id(encoder), config)
+    with _SEARCHERS_LOCK:
+        searcher, weights = _SEARCHERS.get(key, (None, None))
+    # Weights replaced on disk since (a stat, not a hash): open afresh, which checks them.
+    if searcher is not None and _weights_stamp(searcher.encoder) != weights:
+        searcher = None
+    if searcher is None:
+        scene = load_scene(v.path)
+        enc = encoder or cached_encoder(version_encoder_spec(v, scene))
+        if enc.name != scene.encoder_name:
+            raise ConfigError(f"version {v.name} was made with encoder {scene.encoder_name!r}")
+        searcher = SceneSearch(scene, enc, config)
+        weights = _weights_stamp(enc)
+    with _SEARCHERS_LOCK:
+        _SEARCHERS[key] = (searcher, weights)
+        _SEARCHERS.move_to_end(key)
+        while len(_SEARCHERS) > _SEARCHERS_KEPT:
+            _SEARCHERS.popitem(last=False)
+    return v, searcher.scene, searcher(text)
+
+
+def _weights_stamp(encoder) -> str | None:
+    files = tuple(getattr(encoder, "weights_files", ()))
+    try:
+        return weights_fingerprint(files) if files else None
+    except OSError:  # a weight file is gone: never equal, so the version is opened (checked)
+        return "missing"
+
+
+_SEARCHERS: OrderedDict[tuple, tuple[SceneSearch, str | None]] = OrderedDict()
+"""Recently searched versions (versions never change; the key has the creation time, so a
+deleted and re-made version is a new entry). ``id(encoder)``: a caller's own encoder object
+is kept alive by its searcher, so its id is not reused while the entry lives. Each searcher
+is kept with the stamp of its encoder's weight files."""
+_SEARCHERS_KEPT = 4
+_SEARCHERS_LOCK = threading.Lock()
 
 
 def carry_over(store: Store, space: str, base: str, version: str, diff) -> list:

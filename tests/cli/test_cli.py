@@ -77,3 +77,45 @@ def test_process_objects_and_views_options(redkitchen, tmp_path, capsys):
     assert default.object_features.shape == (len(default.objects) + 1, 384)
     assert flood.object_features is None
     assert default.up is not None and abs(np.linalg.norm(default.up) - 1) < 1e-6
+
+
+def test_process_uses_the_user_feature_cache_by_default(redkitchen, tmp_path, monkeypatch, capsys):
+    """With no --cache, maps go to the platform's user cache (XDG on Linux), and a second
+    process of the same capture reads every map back."""
+    from insitu.store import Store
+
+    monkeypatch.delenv("INSITU_CACHE", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    base = ["process", str(redkitchen), "--max-frames", "2", "--stride", "20", "--voxel", "0.08"]
+    base += ["--data", str(data := tmp_path / "data"), "--space", "k", "--encoder", "bridge:lite0"]
+    base += ["--no-object-views", "--no-progress"]
+    for _ in range(2):
+        assert main(base) == 0
+    folder = tmp_path / "xdg" / "insitu" / "features"
+    assert len(list(folder.glob("*/*/*.npz"))) == 2
+    caches = [v.manifest["timings"]["feature_cache"] for v in Store(data).list_versions("k")]
+    assert [(c["hits"], c["misses"]) for c in caches] == [(0, 2), (2, 0)]
+    assert caches[0]["folder"].startswith(str(folder))
+    assert f"2 of 2 feature maps from {folder}" in capsys.readouterr().out
+
+
+def test_query_writes_a_heat_map_only_when_asked(redkitchen, tmp_path, monkeypatch, capsys):
+    from insitu.store import Store
+
+    monkeypatch.delenv("INSITU_CACHE", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    data = tmp_path / "data"
+    args = ["process", str(redkitchen), "--max-frames", "2", "--stride", "20", "--voxel", "0.08"]
+    args += ["--data", str(data), "--space", "k", "--encoder", "bridge:lite0"]
+    assert main([*args, "--no-object-views", "--no-progress", "--no-cache"]) == 0
+    assert not (tmp_path / "xdg").exists()  # --no-cache: nothing written
+    assert "feature_cache" not in Store(data).get_version("k", "latest").manifest["timings"]
+    monkeypatch.chdir(tmp_path)
+    capsys.readouterr()
+    assert main(["query", "--data", str(data), "k", "a chair", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["objects"] and "mesh" not in res
+    assert not list(tmp_path.glob("*.glb"))
+    out = tmp_path / "heat.glb"
+    assert main(["query", "--data", str(data), "k", "a chair", "--out", str(out)]) == 0
+    assert out.stat().st_size > 0 and f"heat map -> {out}" in capsys.readouterr().out

@@ -10,6 +10,7 @@ from execution_helpers import broken_copy
 from insitu.batch import load_batch
 from insitu.cli import main
 from insitu.errors import ConfigError
+from insitu.models.cache import default_cache_dir
 from insitu.store import Store
 
 
@@ -32,7 +33,7 @@ defaults:
   vocabulary: classes.txt
 captures:
   - {capture: scans/a, space: a}
-  - {capture: /abs/b, space: b, stride: 1, max_frames: 10, weights: quality}
+  - {capture: /abs/b, space: b, stride: 1, max_frames: 10, weights: quality, no_cache: true}
 """,
     )
     spec = load_batch(f)
@@ -43,6 +44,8 @@ captures:
     assert a.options.vocabulary_file == str(tmp_path / "classes.txt")
     assert (a.options.capture.stride, b.options.capture.stride) == (2, 1)
     assert b.options.capture.max_frames == 10 and b.options.fusion.weight_mode == "quality"
+    # As insitu process: the user feature cache unless the entry says no_cache.
+    assert (a.options.cache_dir, b.options.cache_dir) == (str(default_cache_dir()), None)
 
 
 @pytest.mark.parametrize(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import zipfile
+
 import numpy as np
 import pytest
 import torch
@@ -216,8 +218,8 @@ class TestBackends:
 
 
 class TestIO:
-    @pytest.mark.parametrize("pooled", [False, True])
-    def test_save_load_round_trip(self, tmp_path, pooled):
+    @pytest.mark.parametrize(("pooled", "compact"), [(False, False), (True, False), (True, True)])
+    def test_save_load_round_trip(self, tmp_path, pooled, compact):
         spec = ChannelSpec("feat", 4, pooled=pooled)
         vol = Volume(
             FusionConfig(voxel_size_m=0.02), channels=(ChannelSpec("color", 3), spec), device="cpu"
@@ -225,20 +227,44 @@ class TestIO:
         fmap = FeatureMap.regular(torch.rand(6, 8, 4), (48, 64))
         vol.integrate(plane_frame(1.0), maps={"feat": fmap})
         vol.integrate(plane_frame(1.2, T=translated(0.3)), maps={"feat": fmap})
-        save_volume(vol, tmp_path / "v")
+        save_volume(vol, tmp_path / "v", compact=compact)
         back = load_volume(tmp_path / "v")
         assert back.n_blocks == vol.n_blocks
-        torch.testing.assert_close(back.tsdf_sum, vol.tsdf_sum)
+        torch.testing.assert_close(back.tsdf_sum, vol.tsdf_sum)  # geometry: exact either way
         flat = torch.arange(vol.n_voxels)
-        for name in ("color", "feat"):
-            torch.testing.assert_close(
-                back.channels[name].mean(flat), vol.channels[name].mean(flat)
-            )
+        torch.testing.assert_close(
+            back.channels["color"].mean(flat), vol.channels["color"].mean(flat)
+        )
+        # Compact: pooled means to fp16 precision (what the scene stores), weights exact.
+        tol = {"atol": 1e-3, "rtol": 1e-3} if compact else {}
+        (m0, w0), (m1, w1) = vol.channels["feat"].mean(flat), back.channels["feat"].mean(flat)
+        torch.testing.assert_close(m1, m0, **tol)
+        torch.testing.assert_close(w1, w0)
         # Integration continues after loading (the index is rebuilt).
         np.testing.assert_array_equal(back.view_down_sum, vol.view_down_sum)
         np.testing.assert_array_equal(back.view_origin_sum, vol.view_origin_sum)
         back.integrate(plane_frame(1.0), maps={"feat": fmap})
         assert back.frames_integrated == 3
+
+    def test_compact_is_smaller_and_compressed(self, redkitchen, tmp_path):
+        frames = list(open_capture(redkitchen, CaptureOptions(max_frames=2, stride=20)))
+        spec = ChannelSpec("feat", 64, pooled=True)
+        vol = Volume(FusionConfig(voxel_size_m=0.04), channels=(ChannelSpec("color", 3), spec))
+        fmap = FeatureMap.regular(
+            torch.nn.functional.normalize(torch.rand(15, 20, 64), dim=-1), (480, 640)
+        )
+        for f in frames:
+            vol.integrate(f, maps={"feat": fmap})
+        exact = (save_volume(vol, tmp_path / "exact") / "volume.npz").stat().st_size
+        compact = (
+            (save_volume(vol, tmp_path / "compact", compact=True) / "volume.npz").stat().st_size
+        )
+        assert compact < 0.5 * exact
+        with zipfile.ZipFile(tmp_path / "compact" / "volume.npz") as z:
+            kinds = {i.filename: i.compress_type for i in z.infolist()}
+        # fp16 means barely deflate: stored; geometry, colour and weights are compressed.
+        assert kinds.pop("feat.mean.npy") == zipfile.ZIP_STORED
+        assert set(kinds.values()) == {zipfile.ZIP_DEFLATED} and "tsdf_sum.npy" in kinds
 
     def test_load_rejects_garbage(self, tmp_path):
         from insitu.errors import InsituError

@@ -69,6 +69,17 @@ class TestTextEmbedder:
         e = lite0.encode_text(["word " * 600, ""])
         assert e.shape == (2, 384) and torch.isfinite(e).all()
 
+    def test_texts_need_no_image_side(self):
+        """A search embeds texts only: the classifier and the 1000 class embeddings (seconds
+        on a CPU) load on the first image."""
+        from insitu.models import load_encoder
+
+        enc = load_encoder("bridge:lite0", device="cpu")
+        enc.encode_text(["a cup of coffee"])
+        assert not {"net", "class_embeddings"} & set(vars(enc))
+        assert enc.encode_image_dense(skdata.coffee()).dim == 384
+        assert enc.class_embeddings.shape == (1000, 384)
+
 
 class TestCellCentres:
     def test_matches_gradient_support(self):

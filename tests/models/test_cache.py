@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 from encoder_fakes import FakeEncoder, random_rgb
 
+from insitu import __version__
 from insitu.models import CachedEncoder, FeatureCache, default_cache_dir, frame_hash
-from insitu.models.cache import encoder_key
+from insitu.models.cache import TextMemo, encoder_key
 
 
 @pytest.fixture
@@ -87,9 +90,31 @@ class TestCachedEncoder:
 
 def test_encoder_key_prefers_cache_key():
     fake = FakeEncoder()
-    assert encoder_key(fake) == "fake"
+    assert encoder_key(fake) == f"fake|insitu={__version__}"
     fake.cache_key = "fake?mode=dense"
-    assert encoder_key(fake) == "fake?mode=dense"
+    assert encoder_key(fake) == f"fake?mode=dense|insitu={__version__}"
+
+
+def test_replaced_weights_are_a_new_key(tmp_path, frames):
+    """Maps computed with other weights (a re-downloaded or swapped checkpoint at the same
+    path) are never read back."""
+    weights = tmp_path / "model.safetensors"
+    weights.write_bytes(b"first")
+    fake = FakeEncoder()
+    fake.weights_files = (str(weights),)
+    CachedEncoder(fake, tmp_path / "cache").encode_image_dense(frames[0])
+    CachedEncoder(fake, tmp_path / "cache").encode_image_dense(frames[0])
+    assert fake.image_calls == 1
+    weights.write_bytes(b"second, longer")
+    again = CachedEncoder(fake, tmp_path / "cache")
+    again.encode_image_dense(frames[0])
+    assert fake.image_calls == 2 and again.cache.stats.misses == 1
+
+
+def test_bridge_key_names_its_weight_files(lite0):
+    files = lite0.weights_files
+    assert len(files) == 2 and all(Path(f).is_file() for f in files)
+    assert "|weights=" in encoder_key(lite0)
 
 
 def test_frame_hash():
@@ -111,3 +136,35 @@ def test_dimension_mismatch_is_a_miss(tmp_path, frames):
     enc.encode_image_dense(frames[0])
     other = FeatureCache(tmp_path, "fake", dim=32)
     assert other.get(frame_hash(frames[0])) is None
+
+
+class TestTextMemo:
+    def test_remembers_texts_and_passes_the_rest_through(self, frames):
+        fake = FakeEncoder()
+        fake.zero_shot_temperature = 0.3
+        memo = TextMemo(fake, max_texts=2)
+        a = memo.encode_text(["a", "b", "a"])
+        assert fake.text_calls == 1 and torch.equal(a[0], a[2])
+        assert torch.equal(memo.encode_text(["b"])[0], a[1]) and fake.text_calls == 1
+        memo.encode_text(["c"])  # over max_texts: "a", the least recently used, is dropped
+        memo.encode_text(["b"])
+        assert fake.text_calls == 2
+        memo.encode_text(["a"])
+        assert fake.text_calls == 3
+        assert memo.encode_text([]).shape == (0, 16)
+        assert memo.name == "fake" and memo.zero_shot_temperature == 0.3
+        assert memo.encode_image_dense(frames[0]).dim == 16 and fake.image_calls == 1
+
+    def test_a_new_process_reads_texts_from_disk(self, tmp_path):
+        fake = FakeEncoder()
+        first = TextMemo(fake, root=tmp_path).encode_text(["a cat", "a dog"])
+        again = TextMemo(fake, root=tmp_path)  # what a new process builds
+        assert torch.equal(again.encode_text(["a dog", "a cat"]), first.flip(0))
+        assert fake.text_calls == 1
+        (path,) = [p for p in again.folder.iterdir() if p.name == again._path("a cat").name]
+        path.write_bytes(b"not an array")  # unreadable: embedded again, not an error
+        assert torch.equal(TextMemo(fake, root=tmp_path).encode_text(["a cat"])[0], first[0])
+        assert fake.text_calls == 2
+        other = FakeEncoder("fake-b")  # another encoder never reads these
+        TextMemo(other, root=tmp_path).encode_text(["a cat"])
+        assert other.text_calls == 1

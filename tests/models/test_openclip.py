@@ -55,6 +55,7 @@ class TestLoading:
         for key, value in enc.model.state_dict().items():
             assert torch.equal(value, saved[key]), key
         assert enc.dim == 32 and enc.name == "openclip:insitu-tiny@tiny.pt"
+        assert enc.weights_files == (str(tiny_openclip_ckpt),)  # keys the feature cache
         assert enc.zero_shot_temperature == pytest.approx(1 / 14.2857, rel=1e-3)  # logit_scale init
 
     def test_checkpoint_folder(self, tiny_openclip_ckpt):

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
+from insitu.errors import NotFound
 from insitu.fusion import FusionConfig
-from insitu.spaces import ProcessOptions, open_scene, process_capture, search
+from insitu.scene.build import build_scene
+from insitu.spaces import ProcessOptions, open_scene, open_volume, process_capture, search
 from insitu.store import Store
 from insitu.synth import CLASS_NAMES, make_room, write_capture
 from insitu.synth.oracle import OracleEncoder
@@ -60,7 +64,7 @@ def test_a_crash_while_writing_leaves_no_version(synthetic, tmp_path, monkeypatc
     def boom(*a, **k):
         raise OSError("disk full")
 
-    monkeypatch.setattr("insitu.spaces.save_volume", boom)
+    monkeypatch.setattr("insitu.spaces.save_scene", boom)
     with pytest.raises(OSError, match="disk full"):
         process_capture(store, "home", cap, opts, encoder=enc, progress=False)
     assert [v.name for v in store.list_versions("home")] == ["v000"]
@@ -116,7 +120,6 @@ def test_a_checkpoint_encoder_is_reloaded_from_its_full_spec(synthetic, tmp_path
         fusion=opts.fusion,
         vocabulary_file=opts.vocabulary_file,
         object_views=False,
-        save_volume=False,
     )
     store = Store(tmp_path / "data")
     v = process_capture(store, "home", cap, opts, progress=False)
@@ -143,3 +146,54 @@ def test_a_capture_that_yields_no_surface_stores_no_version(synthetic, tmp_path)
     with pytest.raises(CaptureError, match="no surface was reconstructed"):
         process_capture(store, "home", cap, nothing, encoder=enc, progress=False)
     assert store.list_versions("home") == []
+
+
+def test_versions_keep_no_volume_by_default(synthetic, tmp_path):
+    """The scene alone serves search and objects; asking for the volume says how to keep it."""
+    cap, enc, opts = synthetic
+    store = Store(tmp_path / "data")
+    v = process_capture(store, "home", cap, opts, encoder=enc, progress=False)
+    assert not any(name.startswith("volume/") for name in v.manifest["files"])
+    assert v.manifest["volume_kept"] is False
+    _, scene, res = search(store, "home", "chair", encoder=enc)
+    assert len(res.relevance) == scene.mesh.n_vertices and scene.objects
+    with pytest.raises(NotFound, match=r"home/v000 has no fused volume.*--keep-volume"):
+        open_volume(store, "home")
+
+
+def test_a_kept_volume_re_extracts_the_version(synthetic, tmp_path):
+    cap, enc, opts = synthetic
+    store = Store(tmp_path / "data")
+    v = process_capture(
+        store, "home", cap, replace(opts, keep_volume=True), encoder=enc, progress=False
+    )
+    assert v.manifest["volume_kept"] is True
+    _, volume = open_volume(store, "home", v.name)
+    _, stored = open_scene(store, "home", v.name)
+    again = build_scene(volume, stored.vocabulary, encoder_name=enc.name)
+    np.testing.assert_array_equal(again.mesh.vertices, stored.mesh.vertices)  # exact geometry
+    np.testing.assert_array_equal(again.voxel_coords, stored.voxel_coords)
+    # Features from the fp16 means: the stored (fp16) scene features to fp16 precision.
+    np.testing.assert_allclose(
+        again.voxel_features.astype(np.float32), stored.voxel_features, atol=2e-3
+    )
+
+
+def test_repeated_searches_reuse_the_open_version(synthetic, tmp_path, monkeypatch):
+    """The Python API keeps a searched version open (scene, features, negatives), as the
+    server does; a re-created space is opened afresh."""
+    import insitu.spaces
+
+    cap, enc, opts = synthetic
+    store = Store(tmp_path / "data")
+    process_capture(store, "home", cap, opts, encoder=enc, progress=False)
+    opened = []
+    real = insitu.spaces.load_scene
+    monkeypatch.setattr(insitu.spaces, "load_scene", lambda p: opened.append(p) or real(p))
+    _, _, first = search(store, "home", "chair", encoder=enc)
+    _, _, again = search(store, "home", "a table", encoder=enc)
+    assert len(opened) == 1 and first.text == "chair" and again.text == "a table"
+    store.delete_space("home")
+    process_capture(store, "home", cap, opts, encoder=enc, progress=False)
+    search(store, "home", "chair", encoder=enc)
+    assert len(opened) == 2

@@ -12,8 +12,8 @@ import os
 import sys
 from importlib import import_module
 
-from insitu import __version__
 from insitu.errors import InsituError
+from insitu.threads import apply_thread_budget
 
 # Modules under insitu.cli that each add one or more sub-commands.
 COMMAND_MODULES = [
@@ -29,13 +29,33 @@ COMMAND_MODULES = [
 ]
 
 
+class _VersionAction(argparse.Action):
+    """``--version``, with the version looked up only when asked for."""
+
+    def __init__(self, option_strings, dest, **kwargs) -> None:
+        super().__init__(option_strings, dest, nargs=0, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        import insitu
+
+        print(f"insitu {insitu.__version__}")
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="insitu",
         description="RGB-D scans to searchable, versioned virtual twins.",
     )
-    parser.add_argument("--version", action="version", version=f"insitu {__version__}")
+    parser.add_argument("--version", action=_VersionAction, help="show the version and exit")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        metavar="N",
+        help="CPU threads for torch, numba and BLAS (default: $INSITU_THREADS, else the CPUs "
+        "this process may use: affinity and cgroup quota)",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         import_module(name).register(sub)
@@ -53,6 +73,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        apply_thread_budget(args.threads)
         return int(args.func(args) or 0)
     except InsituError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -6,9 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from insitu.batch import load_batch, run_batch, summary_table
 from insitu.cli.space_cmds import add_data_argument
-from insitu.execution import make_backend
 from insitu.store import Store
 
 
@@ -29,6 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_batch_cmd(args: argparse.Namespace) -> int:
+    from insitu.batch import load_batch, run_batch, summary_table
+    from insitu.execution import make_backend
+
     spec = load_batch(args.file)  # every entry checked before anything runs
     store = Store(args.data or spec.data)
     address = args.address or spec.address

@@ -8,7 +8,6 @@ from pathlib import Path
 
 from insitu.capture import CaptureOptions
 from insitu.cli.common import add_capture_arguments, capture_options
-from insitu.fusion import FusionConfig
 
 DEMO_SPACE = "demo"
 DEMO_QUERIES = ("a chair", "a cat", "a cup of coffee", "things that might be dangerous to babies")
@@ -77,6 +76,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_demo(args: argparse.Namespace) -> int:
+    from insitu.fusion import FusionConfig
     from insitu.spaces import ProcessOptions, process_capture, search
     from insitu.store import Store
 

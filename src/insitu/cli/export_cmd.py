@@ -6,9 +6,6 @@ import argparse
 from pathlib import Path
 
 from insitu.cli.space_cmds import add_data_argument
-from insitu.learn.actions import replay_applicable
-from insitu.scene.export import export_objects, export_points, scene_mesh
-from insitu.spaces import open_scene
 from insitu.store import Store
 
 
@@ -30,6 +27,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_export(args: argparse.Namespace) -> int:
+    # Imported here: the stages load torch, and `insitu --help` must not wait for it.
+    from insitu.learn.actions import replay_applicable
+    from insitu.scene.export import export_objects, export_points, scene_mesh
+    from insitu.spaces import open_scene
+
     store = Store(args.data)
     v, scene = open_scene(store, args.space, args.version)
     # The user's names and merges, as the viewer shows them.

@@ -5,11 +5,12 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from insitu.cli.common import add_capture_arguments, open_from_args
-from insitu.fusion import FusionConfig, save_volume
-from insitu.fusion.pipeline import fuse_frames
-from insitu.scene.mesh import extract_mesh
+
+if TYPE_CHECKING:
+    from insitu.fusion import FusionConfig
 
 
 def add_fusion_arguments(p: argparse.ArgumentParser) -> None:
@@ -24,6 +25,8 @@ def add_fusion_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def fusion_config(args: argparse.Namespace) -> FusionConfig:
+    from insitu.fusion import FusionConfig
+
     return FusionConfig(
         voxel_size_m=args.voxel, trunc_voxels=args.trunc, depth_max_m=args.max_depth
     )
@@ -41,6 +44,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_fuse(args: argparse.Namespace) -> int:
+    from insitu.fusion import save_volume
+    from insitu.fusion.pipeline import fuse_frames
+    from insitu.scene.mesh import extract_mesh
+
     reader = open_from_args(args)
     t0 = time.perf_counter()
     vol, stats = fuse_frames(

@@ -13,11 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from insitu.cli.space_cmds import add_data_argument
-from insitu.learn.actions import applicable, check_action, replay
-from insitu.learn.diff import COLORS, diff_colors
-from insitu.learn.train import TrainConfig
-from insitu.spaces import carry_over, diff_space, learn_space, model_folder, open_scene
 from insitu.store import Store
+
+# insitu.learn and insitu.spaces load torch: imported by the commands that need them.
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -89,6 +87,9 @@ def _payload(args: argparse.Namespace) -> dict:
 
 
 def run_label(args: argparse.Namespace) -> int:
+    from insitu.learn.actions import applicable, check_action, replay
+    from insitu.spaces import open_scene
+
     store = Store(args.data)
     if args.label_action == "undo":
         lab = store.undo_label(args.space, args.id)
@@ -113,6 +114,9 @@ def run_label(args: argparse.Namespace) -> int:
 
 
 def run_learn(args: argparse.Namespace) -> int:
+    from insitu.learn.train import TrainConfig
+    from insitu.spaces import learn_space, model_folder
+
     store = Store(args.data)
     cfg = TrainConfig(
         max_epochs=args.max_epochs,
@@ -134,6 +138,8 @@ def run_learn(args: argparse.Namespace) -> int:
 
 
 def run_diff(args: argparse.Namespace) -> int:
+    from insitu.spaces import carry_over, diff_space
+
     store = Store(args.data)
     b, v = store.get_version(args.space, args.base), store.get_version(args.space, args.version)
     diff, old, new = diff_space(store, args.space, b.name, v.name, device=args.device)
@@ -180,6 +186,7 @@ def print_diff(diff, space: str, base: str, version: str, carried: list) -> None
 
 def _write_view(diff, old, new, out: Path) -> None:
     """The new version's mesh in diff colours, with the missing objects' last geometry."""
+    from insitu.learn.diff import COLORS, diff_colors
     from insitu.scene.mesh import Mesh
 
     view = diff_colors(diff, old, new)

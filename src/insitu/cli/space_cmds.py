@@ -8,14 +8,12 @@ from pathlib import Path
 
 from insitu.cli.common import add_capture_arguments, capture_options
 from insitu.cli.fuse_cmd import add_fusion_arguments, fusion_config
+from insitu.defaults import DEFAULT_ENCODER, DEFAULT_SHARD_FRAMES
 from insitu.errors import ConfigError
-from insitu.execution import make_backend
-from insitu.execution.ray_backend import DEFAULT_SHARD_FRAMES
-from insitu.query import QueryConfig
-from insitu.scene.build import SceneConfig
-from insitu.scene.export import export_objects, scene_mesh
-from insitu.spaces import DEFAULT_ENCODER, ProcessOptions, open_scene, process_capture, search
 from insitu.store import Store
+
+# The stages (torch, numba, trimesh) are imported inside the commands that run them, so
+# `insitu --help` and argument errors answer without loading them.
 
 
 def add_data_argument(p: argparse.ArgumentParser) -> None:
@@ -56,6 +54,8 @@ def add_backend_arguments(p: argparse.ArgumentParser) -> None:
 
 def backend_from_args(args: argparse.Namespace):
     """The backend the execution flags ask for."""
+    from insitu.execution import make_backend
+
     ray_options = {
         k: v
         for k, v in (("workers", args.workers), ("shard_frames", args.shard_frames))
@@ -80,7 +80,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help=f"encoder spec (default {DEFAULT_ENCODER}; see `insitu models`)",
     )
     p.add_argument("--vocabulary", help="class list file (default: the 133 COCO-panoptic classes)")
-    p.add_argument("--cache", help="feature-map cache folder (default: the user cache folder)")
+    p.add_argument(
+        "--cache",
+        metavar="DIR",
+        help="feature-map cache folder (default: $INSITU_CACHE, else the user cache folder, "
+        "~/.cache/insitu/features on Linux); a capture processed again is not re-encoded",
+    )
+    p.add_argument("--no-cache", action="store_true", help="neither read nor write the cache")
     p.add_argument(
         "--weights",
         choices=("uniform", "quality"),
@@ -95,6 +101,20 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="segments: geometry first (structure planes, surface segments, calibrated names; "
         "default); flood: the paper's per-voxel argmax and connected components",
     )
+    volume = p.add_mutually_exclusive_group()
+    volume.add_argument(
+        "--keep-volume",
+        action="store_true",
+        help="also store the fused volume (compact, about twice the size of the scene), "
+        "needed only to re-extract or extend the version later",
+    )
+    volume.add_argument(
+        "--no-volume",
+        dest="keep_volume",
+        action="store_false",
+        help="store the scene only (default): search, objects, labels, learning and diff "
+        "need nothing else",
+    )
     p.add_argument(
         "--no-object-views",
         action="store_true",
@@ -104,7 +124,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run_process)
 
-    q = sub.add_parser("query", help="natural-language search of a space; writes the heat-map mesh")
+    q = sub.add_parser("query", help="natural-language search of a space (--out: heat-map mesh)")
     add_data_argument(q)
     q.add_argument("space")
     q.add_argument("text")
@@ -112,7 +132,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--top", type=int, default=10, help="objects to list (default 10)")
     q.add_argument("--template", default="a photo of {}", help="prompt template")
     q.add_argument(
-        "--out", type=Path, help="heat-map mesh path, .glb or .ply (default ./query.glb)"
+        "--out", type=Path, help="also write the heat-map mesh here, .glb or .ply (default: none)"
     )
     q.add_argument("--json", action="store_true", help="print JSON")
     q.set_defaults(func=run_query)
@@ -138,19 +158,34 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.set_defaults(func=run_spaces)
 
 
+def cache_dir_from_args(args: argparse.Namespace) -> str | None:
+    """The feature cache ``--cache`` / ``--no-cache`` ask for (default: the user cache)."""
+    if args.no_cache:
+        if args.cache:
+            raise ConfigError("--cache and --no-cache exclude each other")
+        return None
+    from insitu.models.cache import default_cache_dir
+
+    return str(Path(args.cache).expanduser() if args.cache else default_cache_dir())
+
+
 def run_process(args: argparse.Namespace) -> int:
-    cfg = fusion_config(args)
     from dataclasses import replace
 
+    from insitu.scene.build import SceneConfig
+    from insitu.spaces import ProcessOptions, process_capture
+
+    cfg = fusion_config(args)
     opts = ProcessOptions(
         encoder=args.encoder,
         capture=capture_options(args),
         fusion=replace(cfg, weight_mode=args.weights),
         vocabulary_file=args.vocabulary,
         device=args.device,
-        cache_dir=args.cache,
+        cache_dir=cache_dir_from_args(args),
         scene=SceneConfig(objects=args.objects),
         object_views=not args.no_object_views,
+        keep_volume=args.keep_volume,
     )
     store = Store(args.data)
     with backend_from_args(args) as backend:
@@ -165,6 +200,9 @@ def run_process(args: argparse.Namespace) -> int:
             f" on {t['workers']} Ray workers ({t['shards']} shards, fusion {t['fuse_wall_s']:.1f} s "
             f"wall, {t['bytes_per_frame'] / 1e6:.1f} MB moved per frame)"
         )
+    cache = t.get("feature_cache")
+    if cache:
+        where += f"; {cache['hits']} of {cache['hits'] + cache['misses']} feature maps from {cache['folder']}"
     print(
         f"{args.space}/{v.name}: {m['capture']['frames_used']} frames "
         f"({m['capture']['frames_skipped']} skipped), {c['objects']} objects, "
@@ -176,6 +214,9 @@ def run_process(args: argparse.Namespace) -> int:
 
 
 def run_query(args: argparse.Namespace) -> int:
+    from insitu.query import QueryConfig
+    from insitu.spaces import search
+
     store = Store(args.data)
     v, scene, res = search(
         store,
@@ -184,22 +225,28 @@ def run_query(args: argparse.Namespace) -> int:
         version=args.version,
         config=QueryConfig(template=args.template, top_k=args.top),
     )
-    out = args.out or Path("query.glb")
-    heat = scene_mesh(scene, relevance=res.relevance)
-    heat.save(out, colors=res.heat_colors(scene.mesh.colors), up=scene.up)
+    if args.out:
+        from insitu.scene.export import scene_mesh
+
+        heat = scene_mesh(scene, relevance=res.relevance)
+        heat.save(args.out, colors=res.heat_colors(scene.mesh.colors), up=scene.up)
     if args.json:
-        print(json.dumps(res.to_dict() | {"version": v.name, "mesh": str(out)}, indent=2))
+        mesh = {"mesh": str(args.out)} if args.out else {}
+        print(json.dumps(res.to_dict() | {"version": v.name} | mesh, indent=2))
         return 0
     print(f'{args.space}/{v.name}: "{res.text}" (negatives: {len(res.negatives)} scene classes)')
     for i, o in enumerate(res.objects, 1):
         print(
             f"{i:>3}. {o.label:<28} {o.class_name:<18} score {o.score:+.3f}  relevance {o.relevance:.2f}"
         )
-    print(f"heat map -> {out}")
+    if args.out:
+        print(f"heat map -> {args.out}")
     return 0
 
 
 def run_objects(args: argparse.Namespace) -> int:
+    from insitu.spaces import open_scene
+
     store = Store(args.data)
     v, scene = open_scene(store, args.space, args.version)
     from insitu.learn.actions import replay_applicable
@@ -208,6 +255,8 @@ def run_objects(args: argparse.Namespace) -> int:
     scene, pers = replay_applicable(scene, store.list_labels(args.space, v.name))
     objs = scene.objects_where(class_name=args.class_name, things_only=args.things)
     if args.export:
+        from insitu.scene.export import export_objects
+
         export_objects(scene, args.export, objects=objs)
     if args.json:
         out = []
@@ -235,7 +284,12 @@ def run_spaces(args: argparse.Namespace) -> int:
     print(f"data: {store.data_dir}")
     for s in spaces:
         versions = store.list_versions(s.name)
-        print(f"  {s.name}: {', '.join(v.name for v in versions) or 'no versions'}")
+        names = [v.name + (" (+volume)" if _has_volume(v) else "") for v in versions]
+        print(f"  {s.name}: {', '.join(names) or 'no versions'}")
     if not spaces:
         print("  no spaces yet (insitu process CAPTURE --space NAME)")
     return 0
+
+
+def _has_volume(version) -> bool:
+    return any(name.startswith("volume/") for name in version.manifest.get("files", {}))

@@ -32,6 +32,8 @@ class LocalBackend:
             encoder = load_encoder(
                 options.encoder, device=options.device, cache_dir=options.cache_dir
             )
+        cache = getattr(encoder, "cache", None)  # a CachedEncoder's FeatureCache
+        hits, misses = (cache.stats.hits, cache.stats.misses) if cache is not None else (0, 0)
         segmenter = ZeroShotSegmenter(encoder, vocabulary)
         volume = semantic_volume(options.fusion, encoder, segmenter, device=options.device)
         timings = fuse_semantic(
@@ -44,6 +46,12 @@ class LocalBackend:
             on_progress=on_progress,
         )
         timings.extra["backend"] = self.name
+        if cache is not None:  # how many of this capture's maps were read back
+            timings.extra["feature_cache"] = {
+                "folder": str(cache.folder),
+                "hits": cache.stats.hits - hits,
+                "misses": cache.stats.misses - misses,
+            }
         return FusedCapture(
             volume=volume,
             timings=timings,

@@ -26,6 +26,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from insitu.capture import CaptureOptions, open_capture
+from insitu.defaults import DEFAULT_SHARD_FRAMES
 from insitu.errors import ConfigError, InsituError, describe
 from insitu.execution.base import FusedCapture, ShardError
 from insitu.execution.shards import Partial, Shard, ShardFuser, ShardReport, plan_shards
@@ -35,8 +36,6 @@ from insitu.models.vocabulary import Vocabulary
 from insitu.pipeline import ProgressFn, Timings
 
 log = logging.getLogger(__name__)
-
-DEFAULT_SHARD_FRAMES = 32
 
 
 def import_ray():
@@ -81,14 +80,9 @@ class FuseWorker:
         import torch
 
         from insitu.models.registry import load_encoder
+        from insitu.threads import apply_thread_budget
 
-        torch.set_num_threads(threads)
-        try:
-            import numba
-
-            numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
-        except (ImportError, ValueError):
-            pass
+        apply_thread_budget(threads)
         if device is None:
             device = "cuda" if torch.cuda.is_available() else "cpu"
         self.device = device

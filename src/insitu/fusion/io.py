@@ -1,10 +1,19 @@
-"""Saving and loading volumes without pickle: one ``.npz`` of arrays plus a JSON header."""
+"""Saving and loading volumes without pickle: one ``.npz`` of arrays plus a JSON header.
+
+Two layouts, both read by :func:`load_volume`:
+
+- exact (format 1): every running sum as fused, fp32 (``insitu fuse``, Ray partials);
+- compact (format 2, the versions that keep their volume): the pooled channels (features,
+  class probabilities) stored as fp16 means beside their fp32 weights, the precision the
+  scene keeps for search anyway; geometry, colour and weights exact and deflate-compressed.
+"""
 
 from __future__ import annotations
 
 import json
 import os
 import warnings
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +25,8 @@ from insitu.fusion.blockindex import pack_keys_torch
 from insitu.fusion.config import ChannelSpec, FusionConfig
 
 FORMAT = "insitu-volume"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""1: exact sums; 2: adds the compact layout (``pooled: "mean_fp16"``)."""
 VIEW_SUMS = ("view_down_sum", "view_origin_sum")
 """Per-frame camera sums a volume keeps beside its voxels (added when volumes merge)."""
 
@@ -182,14 +192,64 @@ def merge_volume_arrays(
     return header, out
 
 
-def save_volume(vol, folder: str | Path) -> Path:
-    """Write ``volume.json`` and ``volume.npz`` into ``folder`` (created if needed)."""
+_MEAN_SUFFIX = ".mean"
+
+
+def _write_npz_deflating(path: Path, arrays: dict[str, np.ndarray], *, keep_stored: str) -> None:
+    """An ``.npz`` (what ``np.load`` reads) whose members are deflated, except those ending in
+    ``keep_stored``: fp16 feature means shrink by under 10% at 10x the write time, while
+    geometry, colour, weights and indices (mostly zeros and small integers) shrink 4-10x."""
+    with zipfile.ZipFile(path, "w", allowZip64=True) as zf:
+        for name, arr in arrays.items():
+            kind = zipfile.ZIP_STORED if name.endswith(keep_stored) else zipfile.ZIP_DEFLATED
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = kind
+            with zf.open(info, "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, np.asanyarray(arr), allow_pickle=False)
+
+
+def compact_arrays(
+    header: dict, arrays: dict[str, np.ndarray]
+) -> tuple[dict, dict[str, np.ndarray]]:
+    """The compact layout of :func:`volume_to_arrays` output: each pooled channel's sums
+    become fp16 means (``NAME.mean``); weights, geometry and dense channels are unchanged."""
+    out = dict(arrays)
+    for c in header["channels"]:
+        if c["pooled"]:
+            name = c["name"]
+            s, w = out.pop(f"{name}.sum"), arrays[f"{name}.weight"]
+            mean = s / np.where(w > 0, w, 1).astype(np.float32)[:, None]
+            out[f"{name}{_MEAN_SUFFIX}"] = mean.astype(np.float16)
+    return header | {"format_version": 2, "pooled": "mean_fp16"}, out
+
+
+def _expand_compact(header: dict, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    out = dict(arrays)
+    for c in header["channels"]:
+        if c["pooled"]:
+            name = c["name"]
+            mean, w = out.pop(f"{name}{_MEAN_SUFFIX}"), arrays[f"{name}.weight"]
+            out[f"{name}.sum"] = mean.astype(np.float32) * w.astype(np.float32)[:, None]
+    return out
+
+
+def save_volume(vol, folder: str | Path, *, compact: bool = False) -> Path:
+    """Write ``volume.json`` and ``volume.npz`` into ``folder`` (created if needed).
+
+    ``compact``: the layout versions keep (fp16 pooled means; the rest deflate-compressed),
+    under half the exact one; re-extracting from it gives the same scene to fp16 precision.
+    """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     header, arrays = volume_to_arrays(vol)
+    if compact:
+        header, arrays = compact_arrays(header, arrays)
     tmp = folder / "volume.npz.tmp"
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
+    if compact:
+        _write_npz_deflating(tmp, arrays, keep_stored=_MEAN_SUFFIX)
+    else:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
     os.replace(tmp, folder / "volume.npz")
     (folder / "volume.json").write_text(json.dumps(header, indent=2))
     return folder
@@ -213,6 +273,11 @@ def load_volume(folder: str | Path, *, device=None):
     try:
         with np.load(apath, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
         raise InsituError(f"{apath}: unreadable array file ({exc})") from None
-    return volume_from_arrays(header, arrays, device=device)
+    try:
+        if header.get("pooled") == "mean_fp16":
+            arrays = _expand_compact(header, arrays)
+        return volume_from_arrays(header, arrays, device=device)
+    except KeyError as exc:
+        raise InsituError(f"{folder}: {exc} is missing from the volume files") from None

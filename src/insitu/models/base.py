@@ -78,8 +78,10 @@ class Encoder(Protocol):
 
     Optional attributes that insitu reads when present (not part of the runtime check):
     ``cache_key: str``, the name plus every option that changes the image features (tiled vs
-    dense, tile size, ...), which keys the feature cache; ``zero_shot_temperature: float``,
-    the softmax temperature that suits the space's cosine similarities (CLIP: 0.01).
+    dense, tile size, ...), which keys the feature cache; ``weights_files: tuple[str, ...]``,
+    the files its weights were loaded from (the cache key fingerprints them, so replaced
+    weights never read stale maps); ``zero_shot_temperature: float``, the softmax
+    temperature that suits the space's cosine similarities (CLIP: 0.01).
     """
 
     name: str

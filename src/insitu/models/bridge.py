@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from functools import cache
+from functools import cache, cached_property
 
 import numpy as np
 import torch
@@ -182,11 +182,30 @@ class BridgeEncoder:
         self.config = config or BridgeConfig()
         self.device = resolve_device(device)
         self.name = "bridge" if self.config.variant == "lite2" else f"bridge:{self.config.variant}"
-        self.net = load_efficientnet(self.config.variant).to(self.device)
         self.text = MiniLMText(device=self.device)
-        self.class_names = imagenet_categories()
+        # Image features depend on both networks (cells mix class-name sentence embeddings).
+        # Checking the classifier's weights now fails early when its package is missing.
+        self.weights_files = (
+            efficientnet_weights_path(self.config.variant),
+            str(self.text.weights_file),
+        )
+
+    # The image side loads on first use: a search only embeds texts, and the 1000 class-name
+    # embeddings cost seconds on a CPU (torchvision's class list alone takes 2-5 s to import).
+    @cached_property
+    def net(self) -> torch.nn.Module:
+        """The EfficientNet-Lite classifier, on :attr:`device`."""
+        return load_efficientnet(self.config.variant).to(self.device)
+
+    @cached_property
+    def class_names(self) -> tuple[str, ...]:
+        return imagenet_categories()
+
+    @cached_property
+    def class_embeddings(self) -> torch.Tensor:
+        """(1000, 384) sentence embeddings of the phrased class names, on :attr:`device`."""
         prompts = [self.config.class_template.format(n) for n in self.class_names]
-        self.class_embeddings = self.text.encode(prompts).to(self.device)  # (1000, 384)
+        return self.text.encode(prompts).to(self.device)
 
     @property
     def cache_key(self) -> str:

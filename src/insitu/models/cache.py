@@ -1,10 +1,14 @@
 """On-disk cache of per-frame feature maps, keyed by (encoder, frame content hash).
 
 Re-processing a capture (another voxel size, another fusion setting) then costs no
-re-encoding. Layout::
+re-encoding. The encoder part of the key (:func:`encoder_key`) is everything that changes the
+maps: the encoder's options, its weight files (path, size, modification time) and the insitu
+version that computed them; the frame part is the image's shape and pixels, so anything that
+changes the image (``--color-scale``, another capture) changes the key. Layout::
 
-    ROOT/<encoder slug>/encoder.json         what produced these maps (name, cache key, dim)
+    ROOT/<encoder slug>/encoder.json         what produced these maps (cache key, dim)
     ROOT/<encoder slug>/<ab>/<hash>.npz      features fp16 (h, w, D), x (w,), y (h,), image_hw
+    ROOT/<encoder slug>/texts/<hash>.npy     one text's embedding, fp32 (D,) (TextMemo)
 
 Files are plain ``.npz`` (loaded with ``allow_pickle=False``) written to a temporary name and
 renamed into place, so an interrupted run never leaves a truncated entry behind.
@@ -16,12 +20,16 @@ import hashlib
 import json
 import os
 import re
+import threading
+from collections import OrderedDict
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from insitu import __version__
 from insitu.models.base import Encoder, FeatureMap
 from insitu.models.tiling import check_rgb
 
@@ -48,10 +56,26 @@ def frame_hash(rgb: np.ndarray) -> str:
     return h.hexdigest()
 
 
+def weights_fingerprint(paths: Iterable[str | Path]) -> str:
+    """Short hash of weight files by (resolved path, size, modification time): a replaced or
+    re-downloaded file changes it without reading gigabytes on every start."""
+    h = hashlib.blake2b(digest_size=8)
+    for p in paths:
+        p = Path(p).expanduser().resolve()
+        st = p.stat()
+        h.update(f"{p}|{st.st_size}|{st.st_mtime_ns};".encode())
+    return h.hexdigest()
+
+
 def encoder_key(encoder: Encoder) -> str:
     """What identifies an encoder's image features: its ``cache_key`` (name plus every option
-    that changes them, e.g. tiled vs dense) when it has one, else its ``name``."""
-    return str(getattr(encoder, "cache_key", encoder.name))
+    that changes them, e.g. tiled vs dense) or else its ``name``; the fingerprint of its
+    ``weights_files`` when it names them; and the insitu version (the code computing them)."""
+    key = str(getattr(encoder, "cache_key", encoder.name))
+    files = tuple(getattr(encoder, "weights_files", ()))
+    if files:
+        key += f"|weights={weights_fingerprint(files)}"
+    return f"{key}|insitu={__version__}"
 
 
 def _slug(key: str) -> str:
@@ -136,6 +160,84 @@ class FeatureCache:
         if not self.folder.is_dir():
             return 0
         return sum(p.stat().st_size for p in self.folder.glob("*/*.npz"))
+
+
+class TextMemo:
+    """An encoder whose text embeddings are remembered (the scene's class-name negatives,
+    repeated queries), at most ``max_texts`` of them in memory, least recently used dropped
+    first, and on disk under ``root`` when given (the feature cache's folder for this encoder,
+    ``texts/<hash>.npy``), so a new process embeds only texts never seen before; everything
+    else passes through to the wrapped encoder.
+    """
+
+    def __init__(
+        self, encoder: Encoder, *, max_texts: int = 4096, root: str | Path | None = None
+    ) -> None:
+        self.encoder = encoder
+        self.name = encoder.name
+        self.dim = encoder.dim
+        self.max_texts = max_texts
+        self.folder = (
+            None
+            if root is None
+            else Path(root).expanduser() / _slug(encoder_key(encoder)) / "texts"
+        )
+        self._texts: OrderedDict[str, torch.Tensor] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def _path(self, text: str) -> Path:
+        return self.folder / f"{hashlib.blake2b(text.encode(), digest_size=16).hexdigest()}.npy"
+
+    def _read(self, texts: list[str]) -> dict[str, torch.Tensor]:
+        out = {}
+        for t in texts if self.folder is not None else ():
+            try:
+                v = np.load(self._path(t), allow_pickle=False)
+            except (OSError, ValueError):  # absent or unreadable: embed it again
+                continue
+            if v.shape == (self.dim,) and v.dtype == np.float32:
+                out[t] = torch.from_numpy(v)
+        return out
+
+    def _write(self, fresh: dict[str, torch.Tensor]) -> None:
+        if self.folder is None or not fresh:
+            return
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            for t, v in fresh.items():
+                path = self._path(t)
+                tmp = path.with_name(f".{path.stem}.{os.getpid()}.{threading.get_ident()}.tmp.npy")
+                np.save(tmp, v.detach().float().cpu().numpy())
+                os.replace(tmp, path)
+        except OSError:  # a read-only or full cache only costs the next process the embedding
+            pass
+
+    def __getattr__(self, item: str):
+        if item == "encoder":  # not set yet (copy, unpickling): no recursion
+            raise AttributeError(item)
+        return getattr(self.encoder, item)
+
+    def encode_text(self, texts: list[str]) -> torch.Tensor:
+        if not texts:
+            return torch.zeros(0, self.dim)
+        unique = list(dict.fromkeys(texts))
+        with self._lock:
+            known = {t: self._texts[t] for t in unique if t in self._texts}
+        # The model runs outside the lock: other threads' remembered texts stay served.
+        missing = [t for t in unique if t not in known]
+        known |= self._read(missing)
+        missing = [t for t in missing if t not in known]
+        if missing:
+            fresh = dict(zip(missing, self.encoder.encode_text(missing), strict=True))
+            self._write(fresh)
+            known |= fresh
+        with self._lock:
+            for t in unique:
+                self._texts[t] = known[t]
+                self._texts.move_to_end(t)
+            while len(self._texts) > self.max_texts:
+                self._texts.popitem(last=False)
+        return torch.stack([known[t] for t in texts])
 
 
 class CachedEncoder:

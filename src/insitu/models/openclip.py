@@ -251,6 +251,7 @@ def load_openclip(
         mean=tuple(cfg.get("mean", OPENAI_MEAN)),
         std=tuple(cfg.get("std", OPENAI_STD)),
         device=dev,
+        weights_files=(ckpt,),
     )
 
 
@@ -289,6 +290,7 @@ class OpenClipEncoder:
         config: mode and tiling options.
         mean, std: the model's input normalisation (RGB, in [0, 1] units).
         device: where to compute; ``None`` picks CUDA when present.
+        weights_files: the checkpoint file(s) the weights came from (keys the feature cache).
     """
 
     def __init__(
@@ -301,8 +303,10 @@ class OpenClipEncoder:
         mean: tuple[float, float, float] = OPENAI_MEAN,
         std: tuple[float, float, float] = OPENAI_STD,
         device=None,
+        weights_files: tuple[str, ...] = (),
     ) -> None:
         self.config = config or OpenClipConfig()
+        self.weights_files = tuple(weights_files)
         self.device = resolve_device(device)
         self.model = model.to(self.device).eval()
         self.tokenizer = tokenizer

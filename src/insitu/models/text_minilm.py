@@ -120,7 +120,8 @@ class MiniLMText:
         self.tokenizer.no_padding()
         config = json.loads((path / "config.json").read_text())
         self.device = torch.device(device)
-        self.model = _Bert(load_file(str(path / "model.safetensors")), config).to(self.device)
+        self.weights_file = path / "model.safetensors"
+        self.model = _Bert(load_file(str(self.weights_file)), config).to(self.device)
         self.batch_size = batch_size
 
     @torch.inference_mode()

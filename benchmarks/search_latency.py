@@ -1,0 +1,181 @@
+"""Search latency with texts never seen before, on the paths users take: the command line
+(``insitu query``, a fresh process each time), the Python API (``insitu.spaces.search``,
+repeated in one process) and the HTTP API (``GET .../search?text=``, the server's scene
+cache), each in its own process, against a searcher built by hand on an open scene (the
+in-process floor) and against ``insitu query`` of the main branch's sources (the peer).
+
+Every path gets texts no other has embedded; the scene's class-name negatives are embedded
+once, by the first path, into a text cache the later ones share (as a user's later searches
+and processes do).
+
+Needs a processed space: ``--data DIR --space NAME`` (e.g. RedKitchen processed with
+``insitu process ../shared/data/7scenes-redkitchen --space kitchen --encoder bridge:lite0``).
+Targets: a new text on an open space p50 <= 20 ms at 4 cm (text embedding included), the
+first search of a space <= 200 ms, a cold ``insitu query`` <= 2 s.
+
+Usage: ``python benchmarks/search_latency.py --data DIR --space NAME [--peer-src ../main/src]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+TEXTS = [
+    "a chair", "a kettle", "a refrigerator", "a microwave", "a coffee machine", "a sink",
+    "a cup", "a bottle", "a cutting board", "a towel", "a trash can", "a pan", "a toaster",
+    "things that might be dangerous to babies", "something to drink from", "where to sit",
+    "food", "a plant", "a window", "a lamp", "a box", "a bag", "a mug", "a radiator", "a knife",
+]  # fmt: skip
+
+
+def new_texts(path: str) -> list[str]:
+    """Texts no earlier path of this run has embedded (the text cache is shared on disk)."""
+    return [f"{t} ({path})" for t in TEXTS]
+
+
+def _ms(seconds: list[float]) -> tuple[float, float]:
+    return 1000 * seconds[0], 1000 * statistics.median(seconds[1:])
+
+
+def child_api(data: str, space: str) -> dict:
+    from insitu.spaces import cached_encoder, search
+    from insitu.store import Store
+
+    store = Store(data)
+    version = store.get_version(space, "latest")
+    cached_encoder(version.manifest["encoder"]).encode_text(["warm-up"])  # model loading
+    times = []
+    for text in new_texts("api"):
+        t0 = time.perf_counter()
+        search(store, space, text)
+        times.append(time.perf_counter() - t0)
+    return dict(zip(("first_ms", "p50_ms"), _ms(times), strict=True))
+
+
+def child_floor(data: str, space: str) -> dict:
+    from insitu.query import SceneSearch
+    from insitu.spaces import cached_encoder, open_scene
+    from insitu.store import Store
+
+    _, scene = open_scene(Store(data), space)
+    enc = cached_encoder(scene.encoder_name)
+    enc.encode_text(["warm-up"])
+    t0 = time.perf_counter()
+    searcher = SceneSearch(scene, enc)
+    searcher.embed(searcher.negatives)
+    setup = time.perf_counter() - t0
+    times = []
+    for text in new_texts("floor"):
+        t0 = time.perf_counter()
+        searcher(text)
+        times.append(time.perf_counter() - t0)
+    return {"setup_ms": 1000 * setup, "p50_ms": 1000 * statistics.median(times)}
+
+
+def child_server(data: str, space: str) -> dict:
+    from fastapi.testclient import TestClient
+
+    from insitu.server import create_app
+    from insitu.server.auth import resolve_token
+    from insitu.server.settings import ServerSettings
+    from insitu.spaces import cached_encoder
+    from insitu.store import Store
+
+    settings = ServerSettings(data=data)
+    token, _ = resolve_token(settings)
+    version = Store(data).get_version(space, "latest")
+    cached_encoder(version.manifest["encoder"]).encode_text(["warm-up"])  # loaded at start
+    url = f"/api/v1/spaces/{space}/versions/{version.name}/search"
+    times = []
+    with TestClient(create_app(settings)) as client:
+        client.headers["Authorization"] = f"Bearer {token}"
+        for text in new_texts("server"):
+            t0 = time.perf_counter()
+            r = client.get(url, params={"text": text})
+            times.append(time.perf_counter() - t0)
+            r.raise_for_status()
+    return dict(zip(("first_ms", "p50_ms"), _ms(times), strict=True))
+
+
+def cli_cold(src: Path, data: str, space: str, repeat: int, env: dict) -> float:
+    env = env | {"PYTHONPATH": str(src)}
+    code = "import sys; from insitu.cli import main; sys.exit(main())"
+    times = []
+    with tempfile.TemporaryDirectory() as cwd:  # older versions wrote ./query.glb
+        for text in new_texts(f"cli {src}")[:repeat]:
+            t0 = time.perf_counter()
+            subprocess.run(
+                [sys.executable, "-c", code, "query", "--data", data, space, text, "--json"],
+                env=env, check=True, capture_output=True, cwd=cwd,
+            )  # fmt: skip
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--space", required=True)
+    ap.add_argument("--peer-src", type=Path, default=ROOT.parent / "main" / "src")
+    ap.add_argument("--repeat", type=int, default=3, help="cold insitu query runs")
+    ap.add_argument("--child", choices=("api", "floor", "server"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        run = {"api": child_api, "floor": child_floor, "server": child_server}[args.child]
+        print(json.dumps(run(args.data, args.space)))
+        return
+    # One text cache for the run, empty at its start: the floor embeds the scene's class-name
+    # negatives (its set-up), the later paths find them as a user's second search would.
+    cache = tempfile.mkdtemp(prefix="insitu-text-cache-")
+    env = os.environ | {"PYTHONPATH": str(ROOT / "src"), "INSITU_CACHE": cache}
+
+    def child(name: str) -> dict:
+        cmd = [
+            sys.executable,
+            __file__,
+            "--child",
+            name,
+            "--data",
+            args.data,
+            "--space",
+            args.space,
+        ]
+        out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
+        return json.loads(out.strip().splitlines()[-1]) | {"load": os.getloadavg()[0]}
+
+    from insitu.store import Store
+
+    v = Store(args.data).get_version(args.space, "latest")
+    print(
+        f"{args.space}/{v.name}: {v.manifest['counts']['vertices']:,} vertices, "
+        f"{v.manifest['voxel_size_m'] * 100:g} cm, {v.manifest['encoder']}; {len(TEXTS)} new texts"
+    )
+    floor, api, server = child("floor"), child("api"), child("server")
+    print(f"floor (SceneSearch on an open scene)  p50 {floor['p50_ms']:6.1f} ms, set-up with an "
+          f"empty text cache {floor['setup_ms']:.0f} ms (load {floor['load']:.2f})")  # fmt: skip
+    for name, r in (("Python API (spaces.search)", api), ("HTTP API (server)", server)):
+        ok = r["p50_ms"] <= 20 and r["first_ms"] <= 200
+        print(f"{name:<37} p50 {r['p50_ms']:6.1f} ms, first search {r['first_ms']:.0f} ms "
+              f"(load {r['load']:.2f}; 4 cm targets 20 / 200 ms: {'met' if ok else 'MISSED'})")  # fmt: skip
+    ours = cli_cold(ROOT / "src", args.data, args.space, args.repeat, env)
+    load = os.getloadavg()[0]
+    line = f"insitu query, cold process: {ours:.2f} s (load {load:.2f}; target 2 s)"
+    if (args.peer_src / "insitu").is_dir():
+        peer = cli_cold(args.peer_src, args.data, args.space, args.repeat, env)
+        line += f"; peer {args.peer_src}: {peer:.2f} s (load {os.getloadavg()[0]:.2f}), ratio {ours / peer:.2f}"
+    print(line)
+    shutil.rmtree(cache, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
