@@ -11,9 +11,8 @@ from insitu.scene.io import save_scene
 from insitu.store import Store
 
 
-@pytest.fixture(scope="module")
-def store_dir(days, tmp_path_factory):
-    data = tmp_path_factory.mktemp("cli_store")
+def _store_of_days(days, data):
+    """A store at ``data`` with the space ``room``: v000 = day 1, v001 = day 2."""
     with Store(data) as store:
         store.create_space("room")
         for scene in (days["scene1"], days["scene2"]):
@@ -21,6 +20,11 @@ def store_dir(days, tmp_path_factory):
                 save_scene(scene, draft.path)
                 draft.manifest = {"encoder": scene.encoder_name}
     return data
+
+
+@pytest.fixture(scope="module")
+def store_dir(days, tmp_path_factory):
+    return _store_of_days(days, tmp_path_factory.mktemp("cli_store"))
 
 
 def test_label_learn_diff(store_dir, days, capsys, tmp_path):
@@ -54,14 +58,7 @@ def test_label_learn_diff(store_dir, days, capsys, tmp_path):
 def test_diff_carries_names_merges_and_labels_over(days, tmp_path, capsys):
     """`insitu diff` gives each object found on v001 the name, label and merge it had on
     v000; `insitu objects` shows them; running the diff again adds nothing."""
-    data = tmp_path / "data"
-    with Store(data) as store:
-        store.create_space("room")
-        for scene in (days["scene1"], days["scene2"]):
-            with store.new_version("room", capture_name="synthetic") as draft:
-                save_scene(scene, draft.path)
-                draft.manifest = {"encoder": scene.encoder_name}
-    d = ["--data", str(data)]
+    d = ["--data", str(_store_of_days(days, tmp_path / "data"))]
     truth = {c.instance_id: c.state for c in days["changes"]}
     stay = [k for k, i in days["tracked"].items() if truth[i] == "unchanged"]
     assert main(["label", *d, "room", "rename", stay[0], "Joe's chair", "--version", "v000"]) == 0
