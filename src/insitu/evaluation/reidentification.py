@@ -30,7 +30,7 @@ def reid_metrics(
     scene1, pers = replay(day1, actions)
     trained = train_model(
         TrainingSource(scene1, pers, "day1"),
-        config=TrainConfig(seed=seed, time_budget_s=time_budget_s),
+        config=TrainConfig(seed=seed, time_budget_s=time_budget_s, progress=False),
     )
     diff = diff_versions(scene1, day2, trained.model, pers)
     scores = score_diff(diff, gt2.changes, tracked, day2, gt1.room, gt2.room)
