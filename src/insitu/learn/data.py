@@ -180,20 +180,22 @@ CANDIDATES_PER_POINT = 4
 
 def farthest_points(p: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tensor:
     """(B, n) indices into the M points of each (B, M, 3) set: farthest-point sampling from
-    a random start (each point the farthest from those already picked)."""
+    a random start (each point the farthest from those already picked). Computed in NumPy
+    on the host: 30 small steps, where a device or a thread pool costs more per step than
+    the arithmetic (the sets are a few hundred points)."""
     B, M, _ = p.shape
-    cur = torch.randint(M, (B,), generator=gen).to(p.device)
-    if p.device.type == "cpu":  # NumPy: 30 small steps, no thread-pool overhead per step
-        return torch.from_numpy(_farthest_points_np(p.numpy(), n, cur.numpy()))
-    pick = torch.empty(B, n, dtype=torch.long, device=p.device)
-    dist = torch.full((B, M), float("inf"), device=p.device)
-    rows = torch.arange(B, device=p.device)
+    start = torch.randint(M, (B,), generator=gen).numpy()
+    pts = p.detach().cpu().numpy()
+    pick = np.empty((B, n), dtype=np.int64)
+    dist = np.full((B, M), np.inf, dtype=np.float32)
+    rows = np.arange(B)
+    cur = start.astype(np.int64)
     for t in range(n):
         pick[:, t] = cur
-        d = ((p - p[rows, cur][:, None, :]) ** 2).sum(2)
-        dist = torch.minimum(dist, d)
+        d = ((pts - pts[rows, cur][:, None, :]) ** 2).sum(2)
+        np.minimum(dist, d, out=dist)
         cur = dist.argmax(1)
-    return pick
+    return torch.from_numpy(pick).to(p.device)
 
 
 def random_rotations(n: int, gen: torch.Generator) -> torch.Tensor:
@@ -203,17 +205,3 @@ def random_rotations(n: int, gen: torch.Generator) -> torch.Tensor:
     det = torch.linalg.det(q)
     q[:, :, 0] *= det[:, None]
     return q
-
-
-def _farthest_points_np(p: np.ndarray, n: int, start: np.ndarray) -> np.ndarray:
-    B, M, _ = p.shape
-    pick = np.empty((B, n), dtype=np.int64)
-    dist = np.full((B, M), np.inf, dtype=np.float32)
-    rows = np.arange(B)
-    cur = start.astype(np.int64)
-    for t in range(n):
-        pick[:, t] = cur
-        d = ((p - p[rows, cur][:, None, :]) ** 2).sum(2)
-        np.minimum(dist, d, out=dist)
-        cur = dist.argmax(1)
-    return pick

@@ -59,7 +59,13 @@ from insitu.errors import ConfigError
 from insitu.learn.actions import Personalization
 from insitu.learn.core import InsituModel
 from insitu.learn.data import object_members
-from insitu.learn.evidence import CUES, ObjectShape, describe, gather_evidence, merged_shape
+from insitu.learn.evidence import (
+    ObjectShape,
+    describe,
+    evidence_scales,
+    gather_evidence,
+    merged_shape,
+)
 from insitu.learn.register import Registration, register_scenes, transform_points, trimmed_icp
 from insitu.learn.reid import Identification, between_object_distance, identify_with_distances
 from insitu.scene.geometry import voxel_edges
@@ -347,11 +353,19 @@ def diff_versions(
         )
         model_d = np.stack([class_dist[[row_of[k] for k in things], c] for _, c in trained])
         matcher = _Matcher(
-            old_shapes, new_shapes, refs, model_d, between_object_distance(model), r, cfg
+            old_shapes,
+            new_shapes,
+            refs,
+            model_d,
+            between_object_distance(model),
+            object_adjacency(new, things),
+            r,
+            cfg,
         )
-        matcher.match_singles([od for od, _ in trained], claimed)
-        matcher.grow([od for od, _ in trained], claimed, object_adjacency(new, things))
-        matcher.match_unions([od for od, _ in trained], claimed)
+        found = [od for od, _ in trained]
+        matcher.match_singles(found, claimed)
+        matcher.grow(found, claimed)
+        matcher.match_unions(found, claimed)
         up = up_axis(old)
         for i, (od, _) in enumerate(trained):
             if od.matched is not None:
@@ -380,39 +394,38 @@ def diff_versions(
 class _Matcher:
     """Pairs remembered objects (old) with thing objects of the new version (see the module
     docstring, steps 1, 3 and 4), writing ``matched``, ``parts``, ``evidence`` and
-    ``in_place`` into the :class:`ObjectDiff` of each remembered object it finds."""
+    ``in_place`` into the :class:`ObjectDiff` of each remembered object it finds.
 
-    def __init__(self, old, new, refs, model_d, model_scale: float, r: float, cfg: DiffConfig):
-        self.old, self.new, self.refs = old, new, refs
-        self.model_d, self.model_scale, self.r, self.cfg = model_d, model_scale, r, cfg
+    The cue scales are computed once, from all remembered objects, so every comparison
+    (single objects, grown matches, unions) is on one scale."""
+
+    def __init__(
+        self, old, new, refs, model_d, model_scale: float, adjacency, r: float, cfg: DiffConfig
+    ):
+        self.old, self.new, self.model_d = old, new, model_d
+        self.adjacency, self.r, self.cfg = adjacency, r, cfg
+        self.scales = evidence_scales(old, refs, model_scale)
         self.col = {x.key: j for j, x in enumerate(new)}
-        self.adjacency: dict[str, set[str]] = {}
 
     def evidence(self, rows: list[int], groups: list[list[str]]):
         """Evidence between old objects ``rows`` and new candidates, each the union of
         ``groups`` of new keys (the model's distance: the pieces' voxel-weighted mean)."""
-        shapes = [
-            merged_shape([self.new[self.col[k]] for k in g], g[0])
-            if len(g) > 1
-            else self.new[self.col[g[0]]]
-            for g in groups
-        ]
+        parts = [[self.new[self.col[k]] for k in g] for g in groups]
+        shapes = [merged_shape(p, p[0].key) if len(p) > 1 else p[0] for p in parts]
         md = np.array(
             [
                 [
-                    float(
-                        np.average(
-                            self.model_d[i, [self.col[k] for k in g]],
-                            weights=[self.new[self.col[k]].n_voxels for k in g],
-                        )
+                    np.average(
+                        self.model_d[i, [self.col[x.key] for x in p]],
+                        weights=[x.n_voxels for x in p],
                     )
-                    for g in groups
+                    for p in parts
                 ]
                 for i in rows
             ]
         )
         olds = [self.old[i] for i in rows]
-        ev = gather_evidence(olds, shapes, self.refs, md, self.model_scale)
+        ev = gather_evidence(olds, shapes, [], md, 0.0, scales=self.scales)
         return ev, _in_place(olds, shapes, self.r, self.cfg.in_place_fraction)
 
     def _take(self, results, rows, groups, claimed: set[str]) -> None:
@@ -420,33 +433,30 @@ class _Matcher:
         for a, b in _assign(ev.combined, in_place, self.cfg):
             od = results[rows[a]]
             od.matched, od.parts = groups[b][0], list(groups[b][1:])
-            od.in_place, od.evidence = bool(in_place[a, b]), ev.explain(od.key, groups[b][0])
+            od.in_place, od.evidence = bool(in_place[a, b]), ev.explain(a, b)
             claimed.update(groups[b])
 
     def match_singles(self, results: list[ObjectDiff], claimed: set[str]) -> None:
         """One-to-one pairs of remembered objects and single new objects."""
         self._take(results, list(range(len(results))), [[x.key] for x in self.new], claimed)
 
-    def grow(self, results: list[ObjectDiff], claimed: set[str], adjacency) -> None:
+    def grow(self, results: list[ObjectDiff], claimed: set[str]) -> None:
         """Each match takes the adjacent unmatched pieces that bring it closer to the
         remembered object, one at a time (an object cut into pieces on the new version)."""
-        self.adjacency = adjacency
         for i, od in enumerate(results):
             if od.matched is None:
                 continue
-            best = od.evidence["combined"]
             while True:
                 mine = [od.matched, *od.parts]
-                trials = sorted({m for k in mine for m in adjacency[k]} - claimed)
+                trials = sorted({m for k in mine for m in self.adjacency[k]} - claimed)
                 if not trials:
                     break
                 ev, _ = self.evidence([i], [[*mine, k] for k in trials])
                 j = int(np.argmin(ev.combined[0]))
-                if float(ev.combined[0, j]) > best:
+                if float(ev.combined[0, j]) > od.evidence["combined"]:
                     break
-                best = float(ev.combined[0, j])
                 od.parts.append(trials[j])
-                od.evidence = _explain_col(ev, j)
+                od.evidence = ev.explain(0, j)
                 claimed.add(trials[j])
 
     def match_unions(self, results: list[ObjectDiff], claimed: set[str]) -> None:
@@ -457,13 +467,6 @@ class _Matcher:
         groups = [g for g in _adjacent_groups(self.adjacency, free, size) if len(g) > 1]
         if rows and groups:
             self._take(results, rows, groups, claimed)
-
-
-def _explain_col(ev, j: int) -> dict[str, float]:
-    """The scaled cues of column ``j`` of a one-row :class:`Evidence`."""
-    out = {c: round(float(ev.cues[k, 0, j]), 4) for k, c in enumerate(CUES)}
-    out["combined"] = round(float(ev.combined[0, j]), 4)
-    return out
 
 
 def _settle(od: ObjectDiff, old_pts, new_pts: dict, things, claimed: set[str], thr, up, vs, cfg):

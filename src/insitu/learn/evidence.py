@@ -137,11 +137,29 @@ class Evidence:
         """(n_old, n_new) median of the scaled cue distances."""
         return np.median(self.cues, axis=0)
 
-    def explain(self, old_key: str, new_key: str) -> dict[str, float]:
-        i, j = self.old_keys.index(old_key), self.new_keys.index(new_key)
+    def explain(self, i: int, j: int) -> dict[str, float]:
+        """The scaled cues and their median for row ``i`` and column ``j``."""
         out = {c: round(float(self.cues[k, i, j]), 4) for k, c in enumerate(CUES)}
         out["combined"] = round(float(self.combined[i, j]), 4)
         return out
+
+
+def evidence_scales(
+    old: list[ObjectShape], references: list[ObjectShape], model_scale: float
+) -> np.ndarray:
+    """(len(CUES),) what each cue's distance is divided by: ``model_scale`` for the model,
+    and for the others the median distance between the ``old`` objects and the other
+    thing objects of their version (``references``)."""
+    scales = np.ones(len(CUES))
+    scales[0] = model_scale
+    if old and references:
+        between = cue_distances(old, references)
+        own = np.array([[x.key == r.key for r in references] for x in old])
+        for k in range(3):
+            d = between[k][~own]
+            if d.size:
+                scales[k + 1] = float(np.median(d))
+    return np.maximum(scales, 1e-6)
 
 
 def gather_evidence(
@@ -150,6 +168,8 @@ def gather_evidence(
     references: list[ObjectShape],
     model_distance: np.ndarray,
     model_scale: float,
+    *,
+    scales: np.ndarray | None = None,
 ) -> Evidence:
     """Scaled evidence between ``old`` and ``new`` objects.
 
@@ -159,18 +179,12 @@ def gather_evidence(
         model_distance: (n_old, n_new) the model's distance of each new object to each
             old object's class.
         model_scale: the model's distance between different training objects.
+        scales: :func:`evidence_scales` computed once for several calls (then
+            ``references`` and ``model_scale`` are not used).
     """
+    if scales is None:
+        scales = evidence_scales(old, references, model_scale)
     raw = cue_distances(old, new)
-    scales = np.ones(len(CUES))
-    scales[0] = model_scale
-    if references:
-        between = cue_distances(old, references)
-        own = np.array([[x.key == r.key for r in references] for x in old])
-        for k in range(3):
-            d = between[k][~own]
-            if d.size:
-                scales[k + 1] = float(np.median(d))
-    scales = np.maximum(scales, 1e-6)
     cues = np.concatenate([np.asarray(model_distance)[None], raw]) / scales[:, None, None]
     return Evidence([x.key for x in old], [x.key for x in new], cues, scales)
 
@@ -181,6 +195,7 @@ __all__ = [
     "ObjectShape",
     "cue_distances",
     "describe",
+    "evidence_scales",
     "gather_evidence",
     "merged_shape",
 ]
