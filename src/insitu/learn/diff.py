@@ -345,6 +345,7 @@ def diff_versions(
     ]
     claimed: set[str] = set()
     r = cfg.surface_voxels * vs
+    adjacency = object_adjacency(new, things)
     if trained and new_shapes:
         refs = describe(
             old,
@@ -358,7 +359,7 @@ def diff_versions(
             refs,
             model_d,
             between_object_distance(model),
-            object_adjacency(new, things),
+            adjacency,
             r,
             cfg,
         )
@@ -382,7 +383,7 @@ def diff_versions(
         for k in things
         if k not in claimed and by_key[k].index in tracked_index
     }
-    new_list = _new_objects(new, by_key, claimed, look, new_pts, on_old, cfg)
+    new_list = _new_objects(new, by_key, claimed, look, new_pts, on_old, adjacency, cfg)
     lookalikes = [
         NewObject(o.key, o.class_name, o.n_voxels, np.array(o.centroid), look[o.key], by_key[o.key])
         for o in new.objects
@@ -407,9 +408,10 @@ class _Matcher:
         self.scales = evidence_scales(old, refs, model_scale)
         self.col = {x.key: j for j, x in enumerate(new)}
 
-    def evidence(self, rows: list[int], groups: list[list[str]]):
+    def evidence(self, rows: list[int], groups: list[list[str]], *, place: bool = True):
         """Evidence between old objects ``rows`` and new candidates, each the union of
-        ``groups`` of new keys (the model's distance: the pieces' voxel-weighted mean)."""
+        ``groups`` of new keys (the model's distance: the pieces' voxel-weighted mean), and
+        which pairs are in place (None without ``place``)."""
         parts = [[self.new[self.col[k]] for k in g] for g in groups]
         shapes = [merged_shape(p, p[0].key) if len(p) > 1 else p[0] for p in parts]
         md = np.array(
@@ -426,6 +428,8 @@ class _Matcher:
         )
         olds = [self.old[i] for i in rows]
         ev = gather_evidence(olds, shapes, [], md, 0.0, scales=self.scales)
+        if not place:
+            return ev, None
         return ev, _in_place(olds, shapes, self.r, self.cfg.in_place_fraction)
 
     def _take(self, results, rows, groups, claimed: set[str]) -> None:
@@ -451,7 +455,7 @@ class _Matcher:
                 trials = sorted({m for k in mine for m in self.adjacency[k]} - claimed)
                 if not trials:
                     break
-                ev, _ = self.evidence([i], [[*mine, k] for k in trials])
+                ev, _ = self.evidence([i], [[*mine, k] for k in trials], place=False)
                 j = int(np.argmin(ev.combined[0]))
                 if float(ev.combined[0, j]) > od.evidence["combined"]:
                     break
@@ -587,14 +591,14 @@ def _surface_distance(a: np.ndarray, b: np.ndarray) -> float:
     return float(min(np.median(da), np.median(db)))
 
 
-def _new_objects(new: Scene, by_key, claimed, look: dict, new_pts, on_old: cKDTree, cfg):
+def _new_objects(new: Scene, by_key, claimed, look: dict, new_pts, on_old: cKDTree, adjacency, cfg):
     """Unmatched thing objects, adjacent pieces grouped: big enough, mostly off the old
     surfaces."""
     out = []
     r = cfg.surface_voxels * new.voxel_size_m
     free = [o.key for o in new.objects if not o.stuff and o.key not in claimed and o.key in by_key]
     size = {o.key: o.n_voxels for o in new.objects}
-    for group in _adjacent_groups(object_adjacency(new, free), free, size):
+    for group in _adjacent_groups(adjacency, free, size):
         n = sum(new.object(k).n_voxels for k in group)
         if n < cfg.min_new_voxels:
             continue
