@@ -114,9 +114,10 @@ def main() -> None:
         )
         print(f"  training: {time.perf_counter() - t0:.1f} s, {res.epochs} epochs; {load()}")
         t0 = time.perf_counter()
-        diff, _, _ = diff_space(store, "kitchen", "v000", "v001")
+        run = diff_space(store, "kitchen", "v000", "v001")
+        diff = run.diff
         t_diff = time.perf_counter() - t0
-        carried = carry_over(store, "kitchen", "v000", "v001", diff)
+        carried = carry_over(store, run)
         from insitu.learn.actions import replay_applicable
 
         _, now = open_scene(store, "kitchen", "v001")

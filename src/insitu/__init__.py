@@ -11,7 +11,7 @@ from insitu.threads import default_thread_environment
 
 default_thread_environment()
 
-__all__ = ["__version__"]
+__all__ = ["Space", "__version__", "open_space"]
 
 
 @cache
@@ -24,8 +24,13 @@ def _version() -> str:
         return "0.0.0+unknown"
 
 
-def __getattr__(name: str) -> str:
-    # Looked up on first use: importlib.metadata costs a fifth of `insitu --help`.
+def __getattr__(name: str):
+    # Looked up on first use: importlib.metadata costs a fifth of `insitu --help`, and the
+    # Python API (insitu.open_space) loads torch.
     if name == "__version__":
         return _version()
+    if name in ("open_space", "Space"):
+        from insitu import spaces
+
+        return getattr(spaces, name)
     raise AttributeError(f"module 'insitu' has no attribute {name!r}")

@@ -34,10 +34,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from tqdm import tqdm
 
 from insitu.capture import CaptureOptions
+from insitu.defaults import DEFAULT_ENCODER
 from insitu.errors import ConfigError, InsituError, describe
 from insitu.fusion import FusionConfig
 from insitu.models.cache import default_cache_dir
-from insitu.spaces import DEFAULT_ENCODER, ProcessOptions, process_capture
+from insitu.spaces import ProcessOptions, process_capture
 from insitu.store import Store
 
 log = logging.getLogger(__name__)

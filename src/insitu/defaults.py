@@ -9,3 +9,5 @@ DEFAULT_ENCODER = "bridge"
 """Encoder spec of ``insitu process``, ``batch`` and the server (offline, no download)."""
 DEFAULT_SHARD_FRAMES = 32
 """Frames per shard on the Ray backend."""
+DEMO_SEED = 7
+"""Seed of the demo's synthetic room (``insitu demo`` and ``insitu serve --demo`` agree)."""

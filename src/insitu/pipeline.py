@@ -11,7 +11,9 @@ from dataclasses import dataclass, field
 
 from tqdm import tqdm
 
+from insitu.capture.base import CaptureOptions
 from insitu.capture.frame import Frame
+from insitu.defaults import DEFAULT_ENCODER
 from insitu.fusion import COLOR, ChannelSpec, FusionConfig, Volume
 from insitu.models.base import Encoder
 from insitu.models.segment import PROMPT_TEMPLATE, Segmenter
@@ -22,6 +24,29 @@ from insitu.scene.scene import FEATURE, SEMANTIC, Scene
 
 ProgressFn = Callable[[float, str], None]
 """``progress(fraction in [0, 1], stage name)``."""
+
+
+@dataclass(frozen=True)
+class ProcessOptions:
+    """Everything that decides how a capture becomes a version."""
+
+    encoder: str = DEFAULT_ENCODER
+    """Encoder spec (``bridge``, ``bridge:lite0``, ``openclip:MODEL/PRETRAINED``)."""
+    capture: CaptureOptions = field(default_factory=CaptureOptions)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    vocabulary_file: str | None = None
+    """Class list file (default: the 133 COCO-panoptic classes)."""
+    device: str | None = None
+    cache_dir: str | None = None
+    """Feature-map cache (re-processing a capture then costs no re-encoding)."""
+    keep_volume: bool = False
+    """Also store the fused volume (compressed) in the version: needed only to re-extract or
+    extend it later (:func:`insitu.spaces.open_volume`); search, objects, labels, learning and diff work on
+    the scene alone. About twice the size of the scene (RedKitchen, 4 cm)."""
+    object_views: bool = True
+    """Encode each object's best object-centred views into its feature and name
+    (:mod:`insitu.scene.appearance`; re-reads a sample of the capture's frames)."""
 
 
 @dataclass

@@ -68,6 +68,10 @@ class RankedObject:
     scene's mean, 0, by the size prior)."""
     relevance: float
     """The same on the heat map's [0, 1] scale."""
+    name: str | None = None
+    """The user's personal name for the object (set by :func:`insitu.spaces.search`)."""
+    by_name: bool = False
+    """Ranked first because the text names it (its personal name), not by its features."""
 
     def to_dict(self) -> dict:
         return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in self.__dict__.items()}

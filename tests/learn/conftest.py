@@ -58,6 +58,7 @@ def days(tmp_path_factory):
         "tracked": tracked,
         "taught": taught,
         "pers": pers,
+        "encoder": encoder,
     }
 
 

@@ -68,7 +68,7 @@ def install_kill_point(point: str, encoder) -> None:
     import insitu.server.jobs as jobs
     import insitu.server.routers.versions as versions
     import insitu.server.uploads as uploads
-    import insitu.spaces as spaces
+    import insitu.spaces.process as spaces
     import insitu.store.store as store_mod
     from insitu.store import _versions
 

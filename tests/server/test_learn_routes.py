@@ -9,7 +9,7 @@ import pytest
 import trimesh
 from server_helpers import API, client_for, copy_data, wait_job
 
-from insitu.server.learning import MODEL_DIR
+from insitu.learn.persist import MODEL_DIR
 from insitu.store import Store
 
 HOME = f"{API}/spaces/home"

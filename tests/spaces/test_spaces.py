@@ -64,7 +64,7 @@ def test_a_crash_while_writing_leaves_no_version(synthetic, tmp_path, monkeypatc
     def boom(*a, **k):
         raise OSError("disk full")
 
-    monkeypatch.setattr("insitu.spaces.save_scene", boom)
+    monkeypatch.setattr("insitu.spaces.process.save_scene", boom)
     with pytest.raises(OSError, match="disk full"):
         process_capture(store, "home", cap, opts, encoder=enc, progress=False)
     assert [v.name for v in store.list_versions("home")] == ["v000"]
@@ -182,14 +182,16 @@ def test_a_kept_volume_re_extracts_the_version(synthetic, tmp_path):
 def test_repeated_searches_reuse_the_open_version(synthetic, tmp_path, monkeypatch):
     """The Python API keeps a searched version open (scene, features, negatives), as the
     server does; a re-created space is opened afresh."""
-    import insitu.spaces
+    import insitu.spaces.named_search
 
     cap, enc, opts = synthetic
     store = Store(tmp_path / "data")
     process_capture(store, "home", cap, opts, encoder=enc, progress=False)
     opened = []
-    real = insitu.spaces.load_scene
-    monkeypatch.setattr(insitu.spaces, "load_scene", lambda p: opened.append(p) or real(p))
+    real = insitu.spaces.named_search.load_scene
+    monkeypatch.setattr(
+        insitu.spaces.named_search, "load_scene", lambda p: opened.append(p) or real(p)
+    )
     _, _, first = search(store, "home", "chair", encoder=enc)
     _, _, again = search(store, "home", "a table", encoder=enc)
     assert len(opened) == 1 and first.text == "chair" and again.text == "a table"

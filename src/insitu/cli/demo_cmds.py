@@ -8,6 +8,7 @@ from pathlib import Path
 
 from insitu.capture import CaptureOptions
 from insitu.cli.common import add_capture_arguments, capture_options
+from insitu.defaults import DEMO_SEED
 
 DEMO_SPACE = "demo"
 DEMO_QUERIES = ("a chair", "a cat", "a cup of coffee", "things that might be dangerous to babies")
@@ -36,7 +37,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="bridge:lite0",
         help="encoder spec (default bridge:lite0, the fast offline one)",
     )
-    p.add_argument("--seed", type=int, default=7, help="seed of the synthetic room (default 7)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=DEMO_SEED,
+        help=f"seed of the synthetic room (default {DEMO_SEED})",
+    )
     p.add_argument(
         "--frames", type=int, default=40, help="frames per synthetic capture (default 40)"
     )
@@ -84,7 +90,11 @@ def run_demo(args: argparse.Namespace) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     if args.capture is None:
-        day1, day2 = _synthetic_captures(out, args.seed, args.frames)
+        from insitu.synth.demo import demo_captures
+
+        made = demo_captures(out, args.seed, args.frames)
+        print(f"synthetic room (seed {args.seed}): {made.summary()} -> {out / 'captures'}/")
+        day1, day2 = made.day1, made.day2
         captures, options = [day1, day2], CaptureOptions()
     else:
         captures, options = [args.capture], CaptureOptions(max_frames=args.max_frames)
@@ -134,37 +144,24 @@ def run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-DEMO_REMEMBERED = 5
-"""Objects the demo's user remembers on day 1 (the largest things)."""
-
-
 def _teach_and_diff(store, space: str, day1: str, day2: str) -> None:
-    """Play a user on day 1 (remember the largest objects, name one), train the space's
-    in-situ model, diff day 2 against day 1 and carry the names over."""
+    """Play the demo's user on day 1, train, diff day 2 and carry the names over
+    (:func:`insitu.spaces.demo.play_demo_user`), printing each step."""
     from insitu.cli.learn_cmds import print_diff
-    from insitu.learn.train import TrainConfig
-    from insitu.spaces import carry_over, diff_space, learn_space, open_scene
+    from insitu.spaces.demo import play_demo_user
 
-    _, scene = open_scene(store, space, day1)
-    things = sorted(
-        (o for o in scene.objects if not o.stuff), key=lambda o: o.n_voxels, reverse=True
-    )[:DEMO_REMEMBERED]
-    if not things:
+    user = play_demo_user(store, space, day1, day2)
+    if not user.remembered:
         print("  day 1 has no objects to remember: no in-situ learning in this demo")
         return
-    first = things[0]
-    store.add_label(space, day1, "rename", {"key": first.key, "name": f"my {first.class_name}"})
-    for o in things[1:]:
-        store.add_label(space, day1, "remember", {"key": o.key})
+    ((key, name),) = user.named.items()
     print(
-        f"remembering {len(things)} objects of {space}/{day1}: "
-        f"{', '.join(o.key for o in things)} (and naming {first.key} 'my {first.class_name}')"
+        f"remembered {len(user.remembered)} objects of {space}/{day1}: "
+        f"{', '.join(user.remembered)} (and named {key} {name!r})"
     )
-    res = learn_space(store, space, [day1], config=TrainConfig(progress=False))
+    res = user.training
     print(f"  in-situ model trained in {res.seconds:.1f} s ({res.epochs} epochs)")
-    diff, _, _ = diff_space(store, space, day1, day2)
-    carried = carry_over(store, space, day1, day2, diff)
-    print_diff(diff, space, day1, day2, carried)
+    print_diff(user.run, space, user.carried)
 
 
 def demo_space_name(store, wanted: str, *, replace: bool) -> str:
@@ -213,33 +210,6 @@ def _serve(data_dir: Path, port: int, encoder: str) -> int:
     print(f"(the token is kept in {settings.token_path}; Ctrl-C stops the server)")
     uvicorn.run(create_app(settings), host="127.0.0.1", port=port, log_level="warning")
     return 0
-
-
-def _synthetic_captures(out: Path, seed: int, frames: int) -> Path:
-    from insitu.synth import SensorEffects, make_day2, make_room, write_capture
-
-    room = make_room(seed, n_objects=12)
-    day2, changes = make_day2(room, seed + 1, n_moved=2, n_removed=1, n_added=1)
-    effects = SensorEffects.realistic()
-    paths = {}
-    for name, r, ch in (("day1", room, None), ("day2", day2, changes)):
-        paths[name] = out / "captures" / name
-        if not (paths[name] / "ground_truth.json").is_file():
-            write_capture(
-                r,
-                paths[name],
-                n_frames=frames,
-                seed=seed,
-                effects=effects,
-                changes=ch,
-                overwrite=True,
-            )
-    print(
-        f"synthetic room (seed {seed}): {len(room.objects)} objects; day 2 moves "
-        f"{sum(c.state == 'moved' for c in changes)}, removes {sum(c.state == 'removed' for c in changes)}, "
-        f"adds {sum(c.state == 'added' for c in changes)} -> {out / 'captures'}/"
-    )
-    return paths["day1"], paths["day2"]
 
 
 def run_eval(args: argparse.Namespace) -> int:

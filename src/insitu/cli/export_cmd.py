@@ -28,20 +28,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run_export(args: argparse.Namespace) -> int:
     # Imported here: the stages load torch, and `insitu --help` must not wait for it.
-    from insitu.learn.actions import replay_applicable
-    from insitu.scene.export import export_objects, export_points, scene_mesh
-    from insitu.spaces import open_scene
+    from insitu.spaces.process import export_version
 
     store = Store(args.data)
-    v, scene = open_scene(store, args.space, args.version)
-    # The user's names and merges, as the viewer shows them.
-    scene, _ = replay_applicable(scene, store.list_labels(args.space, v.name))
-    out: Path = args.out
-    mesh = scene_mesh(scene)
-    written = [mesh.save(out / "mesh.glb", up=scene.up), mesh.save(out / "mesh.ply", up=scene.up)]
-    written.append(export_objects(scene, out / "objects"))
-    if args.points:
-        written.append(export_points(scene, out / "points.ply", features=args.features))
+    v, scene, written = export_version(
+        store, args.space, args.out, args.version, points=args.points, features=args.features
+    )
+    mesh = scene.mesh
     up = "gravity-aligned" if scene.up is not None else "in world axes (no up recorded)"
     print(
         f"{args.space}/{v.name}: {mesh.n_vertices:,} vertices, {len(scene.objects)} objects, {up}"

@@ -68,8 +68,9 @@ def _register_label(sub: argparse._SubParsersAction) -> None:
     r.add_argument("name")
     action("remember", "track objects as they are").add_argument("keys", nargs="+")
     action("forget", "stop tracking an object").add_argument("key")
-    u = acts.add_parser("undo", help="undo a label by its id")
-    u.add_argument("id", type=int)
+    u = acts.add_parser("undo", help="undo an action: by its id, or the version's last one")
+    u.add_argument("id", type=int, nargs="?", help="the label id (`label list`); default: the last")
+    u.add_argument("--version", help="the version whose last action to undo (default latest)")
     u.set_defaults(func=run_label)
     ls = action("list", "the version's labels")
     ls.add_argument("--all", action="store_true", help="also the undone ones")
@@ -87,35 +88,43 @@ def _payload(args: argparse.Namespace) -> dict:
 
 
 def run_label(args: argparse.Namespace) -> int:
-    from insitu.learn.actions import applicable, check_action, replay
-    from insitu.spaces import open_scene
+    from insitu.spaces.labels import act, acted_on, current_objects, undo
 
     store = Store(args.data)
     if args.label_action == "undo":
-        lab = store.undo_label(args.space, args.id)
-        print(f"undone label {lab.id} ({lab.action} {json.dumps(lab.payload)})")
+        # An id names one action of the space; without one, the version's last is undone.
+        version = args.version or (None if args.id is not None else "latest")
+        name = store.get_version(args.space, version).name if version else None
+        lab = undo(store, args.space, name, args.id)
+        print(f"{args.space}: undone label {lab.id} ({lab.action} {json.dumps(lab.payload)})")
         return 0
-    v, scene = open_scene(store, args.space, args.version)
+    v = store.get_version(args.space, args.version)
     if args.label_action == "list":
-        for lab in store.list_labels(args.space, v.name, include_undone=args.all):
+        labels = store.list_labels(v.space, v.name, include_undone=args.all)
+        for lab in labels:
             state = "" if lab.active else "  (undone)"
             print(f"{lab.id:>5}  {lab.action:<9} {json.dumps(lab.payload)}{state}")
+        if not labels:
+            print(
+                f"{v.space}/{v.name} has no labels{'' if args.all else ' (active)'} yet: "
+                f"`insitu label {v.space} rename|remember|merge ...` teaches it objects"
+            )
         return 0
-    payload = _payload(args)
-    check_action({"action": args.label_action, **payload})
-    log = applicable(scene, store.list_labels(args.space, v.name))
-    _, pers = replay(scene, [*log, {"action": args.label_action, **payload}])  # checks keys
-    lab = store.add_label(args.space, v.name, args.label_action, payload)
+    lab = act(store, v.space, v.name, args.label_action, _payload(args))
+    objects = current_objects(store, v.space, v.name)
+    obj = acted_on(objects, lab)
+    tracked = sum(o["remembered"] and o["merged_into"] is None for o in objects.values())
+    shown = f"{obj['name']} ({obj['key']})" if obj and obj.get("name") else lab.payload
     print(
-        f"{args.space}/{v.name}: label {lab.id} {lab.action} {json.dumps(payload)}; "
-        f"{len(pers.tracked)} objects tracked"
+        f"{v.space}/{v.name}: label {lab.id} {lab.action} {json.dumps(shown)}; "
+        f"{tracked} objects remembered"
     )
     return 0
 
 
 def run_learn(args: argparse.Namespace) -> int:
     from insitu.learn.train import TrainConfig
-    from insitu.spaces import learn_space, model_folder
+    from insitu.spaces.learning import learn_space, model_folder
 
     store = Store(args.data)
     cfg = TrainConfig(
@@ -138,27 +147,26 @@ def run_learn(args: argparse.Namespace) -> int:
 
 
 def run_diff(args: argparse.Namespace) -> int:
-    from insitu.spaces import carry_over, diff_space
+    from insitu.spaces.learning import carry_over, diff_mesh, diff_space
 
     store = Store(args.data)
-    b, v = store.get_version(args.space, args.base), store.get_version(args.space, args.version)
-    diff, old, new = diff_space(store, args.space, b.name, v.name, device=args.device)
-    carried = [] if args.no_carry_over else carry_over(store, args.space, b.name, v.name, diff)
+    run = diff_space(store, args.space, args.base, args.version, device=args.device)
+    carried = [] if args.no_carry_over else carry_over(store, run)
     if args.out:
-        _write_view(diff, old, new, args.out)
+        diff_mesh(run).save(args.out)
     if args.json:
         carried_json = [{"id": lab.id, "action": lab.action, **lab.payload} for lab in carried]
-        out = {"base": b.name, "version": v.name, **diff.to_dict(), "carried_over": carried_json}
-        print(json.dumps(out, indent=2))
+        print(json.dumps(run.to_dict() | {"carried_over": carried_json}, indent=2))
         return 0
-    print_diff(diff, args.space, b.name, v.name, carried)
+    print_diff(run, args.space, carried)
     if args.out:
         print(f"mesh -> {args.out}")
     return 0
 
 
-def print_diff(diff, space: str, base: str, version: str, carried: list) -> None:
+def print_diff(run, space: str, carried: list) -> None:
     """The diff as the user reads it: one line per remembered object, then the new ones."""
+    diff, base, version = run.diff, run.base.name, run.version.name
     reg = diff.registration
     print(
         f"{space}: {version} against {base} (registration residual "
@@ -182,21 +190,3 @@ def print_diff(diff, space: str, base: str, version: str, carried: list) -> None
             f"{version}: {kept} objects keep their names and labels from {base} "
             f"({len(carried)} labels; `insitu label {space} list --version {version}`)"
         )
-
-
-def _write_view(diff, old, new, out: Path) -> None:
-    """The new version's mesh in diff colours, with the missing objects' last geometry."""
-    from insitu.learn.diff import COLORS, diff_colors
-    from insitu.scene.mesh import Mesh
-
-    view = diff_colors(diff, old, new)
-    verts = [np.asarray(new.mesh.vertices, np.float32)]
-    faces = [np.asarray(new.mesh.faces, np.int64)]
-    cols = [view.vertex_colors]
-    n = len(verts[0])
-    for m in view.missing:
-        verts.append(m["vertices"])
-        faces.append(m["faces"] + n)
-        cols.append(np.tile(np.array(COLORS["missing"], np.uint8), (len(m["vertices"]), 1)))
-        n += len(m["vertices"])
-    Mesh(np.concatenate(verts), np.concatenate(faces), np.concatenate(cols)).save(out)

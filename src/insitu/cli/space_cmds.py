@@ -236,8 +236,11 @@ def run_query(args: argparse.Namespace) -> int:
         return 0
     print(f'{args.space}/{v.name}: "{res.text}" (negatives: {len(res.negatives)} scene classes)')
     for i, o in enumerate(res.objects, 1):
+        shown = f"{o.name} ({o.key})" if o.name else o.key
+        why = "  (by its name)" if o.by_name else ""
         print(
-            f"{i:>3}. {o.label:<28} {o.class_name:<18} score {o.score:+.3f}  relevance {o.relevance:.2f}"
+            f"{i:>3}. {shown:<28} {o.class_name:<18} score {o.score:+.3f}  "
+            f"relevance {o.relevance:.2f}{why}"
         )
     if args.out:
         print(f"heat map -> {args.out}")
@@ -245,14 +248,11 @@ def run_query(args: argparse.Namespace) -> int:
 
 
 def run_objects(args: argparse.Namespace) -> int:
-    from insitu.spaces import open_scene
+    from insitu.spaces.process import user_scene
 
     store = Store(args.data)
-    v, scene = open_scene(store, args.space, args.version)
-    from insitu.learn.actions import replay_applicable
-
     # The objects as the user made them: merges, names and remembered objects applied.
-    scene, pers = replay_applicable(scene, store.list_labels(args.space, v.name))
+    v, scene, pers = user_scene(store, args.space, args.version)
     objs = scene.objects_where(class_name=args.class_name, things_only=args.things)
     if args.export:
         from insitu.scene.export import export_objects

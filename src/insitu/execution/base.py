@@ -4,15 +4,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Protocol
+from typing import Protocol
 
-from insitu.errors import ConfigError, InsituError
+from insitu.errors import InsituError
 from insitu.fusion import Volume
 from insitu.models.vocabulary import Vocabulary
-from insitu.pipeline import ProgressFn, Timings
-
-if TYPE_CHECKING:
-    from insitu.spaces import ProcessOptions
+from insitu.pipeline import ProcessOptions, ProgressFn, Timings
 
 BACKENDS = ("local", "ray")
 
@@ -52,18 +49,3 @@ class FuseBackend(Protocol):
     def close(self) -> None:
         """Release workers (a no-op for the local backend)."""
         ...
-
-
-def make_backend(name: str = "local", *, address: str | None = None, **ray_options):
-    """``local`` or ``ray`` (``address``: an existing cluster; None starts a local one)."""
-    if name == "local":
-        if address is not None:
-            raise ConfigError("--address needs --backend ray")
-        from insitu.execution.local import LocalBackend
-
-        return LocalBackend()
-    if name == "ray":
-        from insitu.execution.ray_backend import RayBackend
-
-        return RayBackend(address, **ray_options)
-    raise ConfigError(f"backend must be one of {', '.join(BACKENDS)}, got {name!r}")

@@ -14,12 +14,13 @@ from fastapi import Depends, Request
 
 from insitu.capture import CaptureOptions
 from insitu.fusion import FusionConfig
+from insitu.pipeline import ProcessOptions
 from insitu.server.archive import ArchiveLimits
 from insitu.server.jobs import JobRunner
 from insitu.server.scenes import EncoderFactory, SceneCache
 from insitu.server.settings import ServerSettings
 from insitu.server.uploads import CaptureLimits
-from insitu.spaces import ProcessOptions
+from insitu.spaces.learning import DiffCache, ModelCache
 from insitu.store import Store, Version
 
 
@@ -48,6 +49,10 @@ class ServerContext:
     scenes: SceneCache
     encoder_for: EncoderFactory
     locks: SpaceLocks = field(default_factory=SpaceLocks)
+    models: ModelCache = field(default_factory=ModelCache)
+    """Loaded in-situ models, by their files."""
+    diffs: DiffCache = field(default_factory=DiffCache)
+    """Recent diffs (the missing-objects mesh after a diff is then cheap)."""
     fuse_backend: Any = None
     """The Ray backend processing jobs fuse on (``settings.backend == "ray"``); None: local."""
 
@@ -78,6 +83,21 @@ class ServerContext:
 
     def version(self, space: str, version: str) -> Version:
         return self.store.get_version(space, version)
+
+    def diff(self, space: str, base: str, version: str):
+        """:func:`insitu.spaces.diff_space` with this server's scene, model and diff caches."""
+        from insitu.spaces.learning import diff_space
+
+        return diff_space(
+            self.store,
+            space,
+            base,
+            version,
+            device=self.settings.device,
+            scene_of=self.scenes.scene,
+            models=self.models,
+            cache=self.diffs,
+        )
 
 
 def get_context(request: Request) -> ServerContext:

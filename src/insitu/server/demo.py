@@ -1,14 +1,15 @@
 """``--demo``: the space ``demo`` as ``insitu demo`` makes it (the synthetic room's day 1 and
-day 2 captures, processed into v000 and v001), by a background job on the first start; the
+day 2 captures, processed into v000 and v001; day 1's largest objects remembered, the model
+trained and the names carried over to day 2), by a background job on the first start; the
 server is usable meanwhile."""
 
 from __future__ import annotations
 
 import contextlib
 import logging
-from pathlib import Path
 from typing import Any
 
+from insitu.defaults import DEMO_SEED
 from insitu.errors import Conflict, NotFound
 from insitu.server.context import ServerContext
 from insitu.server.jobs import Reporter
@@ -18,8 +19,6 @@ from insitu.store import Job
 log = logging.getLogger("insitu.server")
 
 DEMO_SPACE = "demo"
-DEMO_SEED = 7
-"""The seed ``insitu demo`` uses by default, so both make the same room."""
 
 
 def ensure_demo(ctx: ServerContext) -> Job | None:
@@ -40,11 +39,12 @@ def ensure_demo(ctx: ServerContext) -> Job | None:
     frames = ctx.settings.demo_frames
 
     def work(report: Reporter) -> dict[str, Any]:
-        from insitu.cli.demo_cmds import _synthetic_captures
+        from insitu.spaces.demo import play_demo_user
+        from insitu.synth.demo import demo_captures
 
         report(0.0, "render synthetic captures")
-        made = _synthetic_captures(folder, DEMO_SEED, frames)
-        captures = [made] if isinstance(made, Path) else list(made)
+        made = demo_captures(folder, DEMO_SEED, frames)
+        captures = [made.day1, made.day2]
         report(0.0, "load encoder")
         encoder = ctx.encoder_for(options.encoder)
         versions = []
@@ -64,7 +64,15 @@ def ensure_demo(ctx: ServerContext) -> Job | None:
                 on_progress=on_progress,
             )
             versions.append(v.name)
-        return {"version": versions[0], "versions": versions}
+        report(0.96, "remember, train, diff")
+        with ctx.locks.write(DEMO_SPACE):
+            user = play_demo_user(ctx.store, DEMO_SPACE, versions[0], versions[1])
+        return {
+            "version": versions[0],
+            "versions": versions,
+            "remembered": user.remembered,
+            "carried_over": len(user.carried),
+        }
 
     params = {"demo": True, "frames": frames, "seed": DEMO_SEED, "encoder": options.encoder}
     job = ctx.jobs.submit("process", DEMO_SPACE, work, params=params)

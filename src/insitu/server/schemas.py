@@ -200,6 +200,10 @@ class RankedObjectPublic(BaseModel):
     relevance: float = Field(
         description="The same on the heat map's [0, 1] scale (1 = 3 standard deviations)."
     )
+    name: str | None = Field(None, description="The user's personal name for the object.")
+    by_name: bool = Field(
+        False, description="First because the text says its personal name (not by features)."
+    )
 
 
 class SearchPublic(BaseModel):

@@ -11,7 +11,7 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from insitu.spaces import DEFAULT_ENCODER
+from insitu.defaults import DEFAULT_ENCODER
 from insitu.store import resolve_data_dir
 
 API_PREFIX = "/api/v1"

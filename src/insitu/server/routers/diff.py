@@ -7,10 +7,12 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query, Request, Response
 
-from insitu.server import learning
 from insitu.server.context import Ctx
 from insitu.server.routers.meshes import MESH_RESPONSES, Format, mesh_response
 from insitu.server.schemas import CarryOverPublic, DiffPublic, LabelPublic
+from insitu.spaces.learning import carry_over as carry
+from insitu.spaces.learning import missing_mesh as missing_objects_mesh
+from insitu.spaces.learning import previous_version
 
 router = APIRouter(prefix="/spaces/{space}", tags=["diff"])
 
@@ -26,8 +28,7 @@ def diff_versions(
     ``version`` unchanged or moved (with its motion), or missing; and the objects the
     space's in-situ model does not know (``new``). 404: unknown version; 409: no model yet
     (POST /learn first); 422: base and version are the same."""
-    run = learning.compute_diff(ctx, space, base, version)
-    return DiffPublic(**learning.diff_public(run))
+    return DiffPublic(**ctx.diff(space, base, version).to_dict())
 
 
 @router.post("/diff/carry-over", summary="Keep what was taught on base for the objects found")
@@ -42,8 +43,9 @@ def carry_over(
     personal name (each label's payload says ``carried_from``). Objects already taught on
     ``version`` keep what the user did there; a second call adds nothing. 404: unknown
     version; 409: no model yet; 422: base and version are the same."""
-    run = learning.compute_diff(ctx, space, base, version)
-    added = learning.carry_over(ctx, run)
+    run = ctx.diff(space, base, version)
+    with ctx.locks.write(run.base.space):
+        added = carry(ctx.store, run, scene_of=ctx.scenes.scene)
     return CarryOverPublic(
         space=run.base.space,
         base=run.base.name,
@@ -73,9 +75,9 @@ def missing_mesh(
     header X-Missing-Keys lists them. 404: none is missing; 409: no model yet, or no
     earlier version."""
     v = ctx.version(space, version)
-    b = ctx.version(v.space, base) if base is not None else learning.previous_version(ctx, v)
-    run = learning.compute_diff(ctx, v.space, b.name, v.name)
-    mesh, keys = learning.missing_mesh(run)
+    b = ctx.version(v.space, base) if base is not None else previous_version(ctx.store, v)
+    run = ctx.diff(v.space, b.name, v.name)
+    mesh, keys = missing_objects_mesh(run)
     name = f"{v.space}-{v.name}-missing-from-{b.name}"
     up, accept = ctx.scenes.scene(v).up, request.headers.get("accept")
     response = mesh_response(mesh, format, name, up=up, accept=accept)

@@ -15,9 +15,9 @@ from insitu.scene.colors import vertex_colors
 from insitu.scene.export import faces_of, scene_mesh
 from insitu.scene.mesh import Mesh
 from insitu.server.context import Ctx, ServerContext
-from insitu.server.labels import check_live, current_objects, merged_ids
 from insitu.server.scenes import MEDIA, encode_mesh
 from insitu.server.schemas import BINARY
+from insitu.spaces.labels import check_live, current_objects, merged_ids
 from insitu.store import Version
 
 OCTET = "application/octet-stream"

@@ -7,9 +7,8 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Query
 
-from insitu.errors import ConfigError, Conflict, NotFound
+from insitu.errors import ConfigError
 from insitu.server.context import Ctx, ServerContext, StoreDep
-from insitu.server.labels import check_live, current_objects
 from insitu.server.schemas import (
     ActionPublic,
     LabelPublic,
@@ -21,6 +20,7 @@ from insitu.server.schemas import (
     RenameCreate,
     UndoCreate,
 )
+from insitu.spaces.labels import act, acted_on, check_live, current_objects, undo
 from insitu.store import Label
 
 router = APIRouter(prefix="/spaces/{space}/versions/{version}", tags=["objects"])
@@ -72,29 +72,20 @@ def get_object(space: str, version: str, key: str, ctx: Ctx) -> ObjectPublic:
 
 
 def _act(
-    ctx: ServerContext,
-    space: str,
-    version: str,
-    action: str,
-    payload: dict[str, Any],
-    keys: list[str],
-    *,
-    check=None,
+    ctx: ServerContext, space: str, version: str, action: str, payload: dict[str, Any]
 ) -> ActionPublic:
     v = ctx.version(space, version)
     with ctx.locks.write(v.space):
-        objects = current_objects(ctx.store, v.space, v.name)
-        check_live(ctx.store, v.space, v.name, objects, keys)
-        if check is not None:
-            check(objects)
-        label = ctx.store.add_label(v.space, v.name, action, payload)
-        objects = current_objects(ctx.store, v.space, v.name)
-    return ActionPublic(label=label_public(label), object=object_public(objects[keys[0]]))
+        label = act(ctx.store, v.space, v.name, action, payload)
+        obj = acted_on(current_objects(ctx.store, v.space, v.name), label)
+    return ActionPublic(label=label_public(label), object=object_public(obj) if obj else None)
 
 
 @router.post("/objects/{key}/rename", summary="Give an object a personal name")
 def rename_object(space: str, version: str, key: str, body: RenameCreate, ctx: Ctx) -> ActionPublic:
-    return _act(ctx, space, version, "rename", {"key": key, "name": body.name}, [key])
+    """The name also remembers the object (it is then tracked across versions); search
+    finds it by its name."""
+    return _act(ctx, space, version, "rename", {"key": key, "name": body.name})
 
 
 @router.post("/objects/{key}/remember", summary="Remember an object (track it across versions)")
@@ -102,37 +93,19 @@ def remember_object(
     space: str, version: str, key: str, ctx: Ctx, body: RememberCreate | None = None
 ) -> ActionPublic:
     label = body.label if body else None
-
-    def check(objects: dict) -> None:
-        if objects[key]["remembered"] and label is None:
-            raise Conflict(f"object {key!r} is already remembered")
-
-    return _act(ctx, space, version, "remember", {"key": key, "label": label}, [key], check=check)
+    return _act(ctx, space, version, "remember", {"key": key, "label": label})
 
 
 @router.post("/objects/{key}/forget", summary="Forget a remembered object")
 def forget_object(space: str, version: str, key: str, ctx: Ctx) -> ActionPublic:
-    def check(objects: dict) -> None:
-        if not objects[key]["remembered"]:
-            raise Conflict(f"object {key!r} is not remembered")
-
-    return _act(ctx, space, version, "forget", {"key": key}, [key], check=check)
+    return _act(ctx, space, version, "forget", {"key": key})
 
 
 @router.post("/objects/merge", summary="Merge objects into the first one")
 def merge_objects(space: str, version: str, body: MergeCreate, ctx: Ctx) -> ActionPublic:
     """All keys must be live objects of this version (not already merged away); the first
     keeps its key and gets the others as members."""
-    if len(set(body.keys)) != len(body.keys):
-        raise ConfigError(f"merge: a key is given twice in {body.keys}")
-
-    def check(objects: dict) -> None:
-        stuff = [k for k in body.keys if objects[k].get("stuff")]
-        if stuff:
-            raise ConfigError(f"merge: walls, floor and other stuff cannot be merged: {stuff}")
-
-    payload = {"keys": body.keys, "name": body.name}
-    return _act(ctx, space, version, "merge", payload, body.keys, check=check)
+    return _act(ctx, space, version, "merge", {"keys": body.keys, "name": body.name})
 
 
 @router.post("/objects/undo", summary="Undo an action on this version, by its label id")
@@ -147,15 +120,8 @@ def undo_action(space: str, version: str, ctx: Ctx, body: UndoCreate | None = No
         )
     v = ctx.version(space, version)
     with ctx.locks.write(v.space):
-        label_id = body.label_id
-        if label_id not in {
-            lab.id for lab in ctx.store.list_labels(v.space, v.name, include_undone=True)
-        }:
-            raise NotFound(f"{v.space}/{v.name} has no action {label_id}")
-        label = ctx.store.undo_label(v.space, label_id)
-        objects = current_objects(ctx.store, v.space, v.name)
-    keys = label.payload.get("keys") or [label.payload.get("key")]
-    obj = objects.get(keys[0]) if keys and isinstance(keys[0], str) else None
+        label = undo(ctx.store, v.space, v.name, body.label_id)
+        obj = acted_on(current_objects(ctx.store, v.space, v.name), label)
     return ActionPublic(label=label_public(label), object=object_public(obj) if obj else None)
 
 

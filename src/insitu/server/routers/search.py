@@ -8,12 +8,13 @@ from typing import Annotated
 import numpy as np
 from fastapi import APIRouter, Query, Request, Response
 
-from insitu.query import QueryResult
+from insitu.query import QueryConfig, QueryResult
 from insitu.scene.export import scene_mesh
 from insitu.server.context import Ctx, ServerContext
-from insitu.server.labels import current_objects
 from insitu.server.routers.meshes import MESH_RESPONSES, Format, mesh_response
 from insitu.server.schemas import BINARY, RankedObjectPublic, SearchPublic
+from insitu.spaces.named_search import ALL_OBJECTS
+from insitu.spaces.named_search import search as spaces_search
 from insitu.store import Version
 
 router = APIRouter(prefix="/spaces/{space}/versions/{version}/search", tags=["search"])
@@ -32,48 +33,33 @@ RELEVANCE_DOC = (
 
 
 def run_search(
-    ctx: ServerContext, space: str, version: str, text: str
+    ctx: ServerContext, space: str, version: str, text: str, top_k: int = ALL_OBJECTS
 ) -> tuple[Version, QueryResult]:
+    """:func:`insitu.spaces.search` on the version's searcher of the scene cache."""
     v = ctx.version(space, version)
-    return v, ctx.scenes.search(v)(text)
-
-
-def ranked(
-    ctx: ServerContext, v: Version, result: QueryResult, top_k: int
-) -> list[RankedObjectPublic]:
-    """The result's objects with the user's names; parts of merged objects count for the
-    object they were merged into (its best part decides its place)."""
-    objects = current_objects(ctx.store, v.space, v.name)
-    out: dict[str, RankedObjectPublic] = {}
-    for r in result.objects:
-        key = r.key
-        if key in objects and objects[key]["merged_into"]:
-            key = objects[key]["merged_into"]
-        if key in out:
-            continue
-        rec = objects.get(key, {})
-        out[key] = RankedObjectPublic(
-            key=key,
-            label=rec.get("name") or key,
-            class_name=rec.get("class_name", r.class_name),
-            score=round(r.score, 5),
-            relevance=round(r.relevance, 5),
-        )
-    return list(out.values())[:top_k]
+    _, _, result = spaces_search(
+        ctx.store,
+        v.space,
+        text,
+        version=v.name,
+        config=QueryConfig(top_k=top_k),
+        searcher=ctx.scenes.search(v),
+    )
+    return v, result
 
 
 @router.get("", summary="Search: ranked objects for a text")
 def search(space: str, version: str, text: Text, ctx: Ctx, top_k: TopK = 10) -> SearchPublic:
     """Ranked objects (walls, floor and other stuff left out). The per-vertex relevance is at
     `.../search/relevance`, the heat-map mesh at `.../search/mesh`."""
-    v, result = run_search(ctx, space, version, text)
+    v, result = run_search(ctx, space, version, text, top_k)
     low, high = result.heat_range()
     return SearchPublic(
         space=v.space,
         version=v.name,
         text=result.text,
         negatives=result.negatives,
-        objects=ranked(ctx, v, result, top_k),
+        objects=[RankedObjectPublic(**o.to_dict()) for o in result.objects],
         vertex_count=len(result.relevance),
         heat_low=low,
         heat_high=high,

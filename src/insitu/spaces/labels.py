@@ -1,4 +1,5 @@
-"""User actions on objects as labels in the store, and the objects as the user sees them.
+"""The user's actions on objects (labels in the store) and the objects as the user sees them:
+one implementation for the CLI, the server and the Python API.
 
 Each action is ONE :meth:`Store.add_label` (one SQLite transaction), so a crash never leaves
 half an action; the objects a client sees are the version's records as captured with the
@@ -8,8 +9,8 @@ Label payloads (``Label.action``: payload), the format :mod:`insitu.learn.action
 on a scene for in-situ learning (same meaning here, computed from the records alone):
 
 - ``rename``: ``{"key": K, "name": N}`` (a personal name; also remembers the object);
-- ``remember``: ``{"key": K, "label": L | None}`` (track it across versions; ``label`` is
-  its identity in the in-situ model, default the key);
+- ``remember``: ``{"key": K, "label": L | None}`` or ``{"keys": [K, ...]}`` (track it
+  across versions; ``label`` is its identity in the in-situ model, default the key);
 - ``forget``: ``{"key": K}`` (stop tracking it; the name stays);
 - ``merge``: ``{"keys": [K0, K1, ...], "name": N | None}`` (K1... become part of K0, which
   is remembered; stuff such as walls cannot be merged).
@@ -25,7 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from insitu.errors import Conflict, NotFound
+from insitu.errors import ConfigError, Conflict, NotFound
+from insitu.learn.actions import check_action
 from insitu.scene.geometry import box_corners, upright_box
 from insitu.store import Label, Store
 
@@ -83,19 +85,20 @@ def apply_labels(records: Iterable[dict[str, Any]], labels: Iterable[Label]) -> 
             if p.get("name"):
                 target["name"] = p["name"]
         elif label.action in ("rename", "remember", "forget"):
-            key = p.get("key")
-            if not _live(objects, key):
-                continue
-            obj = objects[key]
-            if p.get("carried_from"):
-                obj["carried_from"] = p["carried_from"]
-            if label.action == "rename":
-                obj["name"] = p.get("name") or None
-                obj["remembered"] = True
-            elif label.action == "remember":
-                obj["remembered"] = True
-            else:
-                obj["remembered"] = False
+            keys = p.get("keys") if label.action == "remember" and "keys" in p else [p.get("key")]
+            for key in keys if isinstance(keys, list) else ():
+                if not _live(objects, key):
+                    continue
+                obj = objects[key]
+                if p.get("carried_from"):
+                    obj["carried_from"] = p["carried_from"]
+                if label.action == "rename":
+                    obj["name"] = p.get("name") or None
+                    obj["remembered"] = True
+                elif label.action == "remember":
+                    obj["remembered"] = True
+                else:
+                    obj["remembered"] = False
     return objects
 
 
@@ -145,3 +148,67 @@ def merged_ids(objects: dict[str, dict]) -> dict[int, int]:
         if into is not None and "object_id" in obj and "object_id" in objects[into]:
             out[int(obj["object_id"])] = int(objects[into]["object_id"])
     return out
+
+
+def act(store: Store, space: str, version: str, action: str, payload: dict[str, Any]) -> Label:
+    """Log one user action on a version's objects, after checking it against the objects as
+    they are now; returns its label. The caller serialises writes to a space (the server
+    holds the space's write lock).
+
+    ``payload``: ``rename`` ``{"key", "name"}``; ``remember`` ``{"key", "label"?}`` or
+    ``{"keys"}``; ``forget`` ``{"key"}``; ``merge`` ``{"keys", "name"?}``.
+
+    Raises:
+        ConfigError: unknown action or malformed payload; a key given twice; stuff merged.
+        NotFound: unknown version or key.
+        Conflict: a key was merged into another; remember of a remembered object (without
+            a new label), forget of one not remembered.
+    """
+    keys = payload.get("keys")
+    if isinstance(keys, list) and len(set(map(str, keys))) != len(keys):
+        raise ConfigError(f"{action}: a key is given twice in {keys}")
+    check_action({"action": action, **payload})
+    keys = list(payload["keys"]) if "keys" in payload else [payload["key"]]
+    objects = current_objects(store, space, version)
+    check_live(store, space, version, objects, keys)
+    if action == "merge":
+        stuff = [k for k in keys if objects[k].get("stuff")]
+        if stuff:
+            raise ConfigError(f"merge: walls, floor and other stuff cannot be merged: {stuff}")
+    elif action == "remember" and payload.get("label") is None:
+        done = [k for k in keys if objects[k]["remembered"]]
+        if done:
+            raise Conflict(f"object {done[0]!r} is already remembered")
+    elif action == "forget" and not objects[keys[0]]["remembered"]:
+        raise Conflict(f"object {keys[0]!r} is not remembered")
+    return store.add_label(space, version, action, payload)
+
+
+def undo(store: Store, space: str, version: str | None, label_id: int | None = None) -> Label:
+    """Undo one action: ``label_id`` (of ``version``, or of any version when ``version`` is
+    None), or the version's last active action.
+
+    Raises:
+        NotFound: the version has no such action, or no action left to undo.
+        Conflict: it is already undone.
+    """
+    if version is None:
+        if label_id is None:
+            raise ConfigError("undo: give the label id or the version whose last action to undo")
+        return store.undo_label(space, label_id)
+    labels = store.list_labels(space, version, include_undone=True)
+    if label_id is None:
+        active = [lab for lab in labels if lab.active]
+        if not active:
+            raise NotFound(f"{space}/{version} has no action to undo")
+        label_id = active[-1].id
+    elif label_id not in {lab.id for lab in labels}:
+        raise NotFound(f"{space}/{version} has no action {label_id}")
+    return store.undo_label(space, label_id)
+
+
+def acted_on(objects: dict[str, dict], label: Label) -> dict | None:
+    """The object an action was about (the merge's kept object), as it is now."""
+    keys = label.payload.get("keys") or [label.payload.get("key")]
+    key = keys[0] if keys and isinstance(keys[0], str) else None
+    return objects.get(key) if key is not None else None
