@@ -9,7 +9,7 @@ once, by the first path, into a text cache the later ones share (as a user's lat
 and processes do).
 
 Needs a processed space: ``--data DIR --space NAME`` (e.g. RedKitchen processed with
-``insitu process ../shared/data/7scenes-redkitchen --space kitchen --encoder bridge:lite0``).
+``insitu process ../shared/data/7scenes-redkitchen --space kitchen --create --encoder bridge:lite0``).
 Targets: a new text on an open space p50 <= 20 ms at 4 cm (text embedding included), the
 first search of a space <= 200 ms, a cold ``insitu query`` <= 2 s.
 

@@ -67,7 +67,15 @@ def test_process_objects_and_views_options(redkitchen, tmp_path, capsys):
     from insitu.store import Store
 
     base = ["process", str(redkitchen), "--max-frames", "3", "--stride", "10", "--voxel", "0.08"]
-    base += ["--data", str(tmp_path / "data"), "--space", "k", "--encoder", "bridge:lite0"]
+    base += [
+        "--data",
+        str(tmp_path / "data"),
+        "--space",
+        "k",
+        "--create",
+        "--encoder",
+        "bridge:lite0",
+    ]
     base += ["--cache", str(tmp_path / "cache"), "--no-progress"]
     assert main(base) == 0
     assert main([*base, "--objects", "flood", "--no-object-views"]) == 0
@@ -87,7 +95,15 @@ def test_process_uses_the_user_feature_cache_by_default(redkitchen, tmp_path, mo
     monkeypatch.delenv("INSITU_CACHE", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     base = ["process", str(redkitchen), "--max-frames", "2", "--stride", "20", "--voxel", "0.08"]
-    base += ["--data", str(data := tmp_path / "data"), "--space", "k", "--encoder", "bridge:lite0"]
+    base += [
+        "--data",
+        str(data := tmp_path / "data"),
+        "--space",
+        "k",
+        "--create",
+        "--encoder",
+        "bridge:lite0",
+    ]
     base += ["--no-object-views", "--no-progress"]
     for _ in range(2):
         assert main(base) == 0
@@ -106,7 +122,7 @@ def test_query_writes_a_heat_map_only_when_asked(redkitchen, tmp_path, monkeypat
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     data = tmp_path / "data"
     args = ["process", str(redkitchen), "--max-frames", "2", "--stride", "20", "--voxel", "0.08"]
-    args += ["--data", str(data), "--space", "k", "--encoder", "bridge:lite0"]
+    args += ["--data", str(data), "--space", "k", "--create", "--encoder", "bridge:lite0"]
     assert main([*args, "--no-object-views", "--no-progress", "--no-cache"]) == 0
     assert not (tmp_path / "xdg").exists()  # --no-cache: nothing written
     assert "feature_cache" not in Store(data).get_version("k", "latest").manifest["timings"]

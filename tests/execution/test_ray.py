@@ -132,6 +132,7 @@ def test_cli_process_on_ray(backend, capture, vocabulary_file, tmp_path, capsys)
             str(capture),
             "--space",
             "room",
+            "--create",
             "--data",
             str(tmp_path / "data"),
             "--encoder",

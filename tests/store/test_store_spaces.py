@@ -117,6 +117,25 @@ class TestSpaces:
         with pytest.raises(NotFound, match=r"'garage'.*kitchen, office"):
             store.get_space("garage")
 
+    def test_not_found_suggests_the_closest(self, store):
+        store.create_space("kitchen")
+        store.create_space("office")
+        with pytest.raises(NotFound, match=r"'Kitchn'.*; did you mean 'kitchen'\?"):
+            store.get_space("Kitchn")
+        with pytest.raises(NotFound) as err:
+            store.get_space("garage")
+        assert "did you mean" not in str(err.value)  # nothing close: no guess
+
+    def test_delete_if_idle_refuses_while_a_job_runs(self, store, data_dir):
+        store.create_space("kitchen")
+        job = store.create_job("process", "kitchen")
+        with pytest.raises(Conflict, match=f"unfinished jobs \\({job.id}\\)"):
+            store.delete_space("kitchen", if_idle=True)
+        assert (data_dir / "kitchen").is_dir()
+        store.update_job(job.id, state="done")
+        store.delete_space("kitchen", if_idle=True)
+        assert store.list_spaces() == []
+
     def test_delete(self, store, data_dir):
         store.create_space("kitchen")
         write_version(store, "kitchen")

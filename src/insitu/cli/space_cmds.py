@@ -4,22 +4,26 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from insitu.cli.common import add_capture_arguments, capture_options
 from insitu.cli.fuse_cmd import add_fusion_arguments, fusion_config
 from insitu.defaults import DEFAULT_ENCODER, DEFAULT_SHARD_FRAMES
-from insitu.errors import ConfigError
+from insitu.errors import ConfigError, NotFound
 from insitu.store import Store
 
 # The stages (torch, numba, trimesh) are imported inside the commands that run them, so
 # `insitu --help` and argument errors answer without loading them.
 
 
-def add_data_argument(p: argparse.ArgumentParser) -> None:
+def add_data_argument(p: argparse.ArgumentParser, *, inherited: bool = False) -> None:
+    """``--data DIR``; ``inherited``: on a sub-command whose parent has it too, so that an
+    absent one keeps the parent's value (``insitu spaces --data D rm X``)."""
     p.add_argument(
         "--data",
         type=Path,
+        default=argparse.SUPPRESS if inherited else None,
         help="data directory (default: $INSITU_DATA, else the user data folder)",
     )
 
@@ -73,7 +77,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_capture_arguments(p)
     add_fusion_arguments(p)
     add_data_argument(p)
-    p.add_argument("--space", required=True, help="space name (created if missing)")
+    p.add_argument(
+        "--space", required=True, help="the space the new version goes into (it must exist)"
+    )
+    p.add_argument(
+        "--create",
+        action="store_true",
+        help="create the space if it does not exist yet (without it a mistyped name is an "
+        "error, not a new space)",
+    )
     p.add_argument(
         "--encoder",
         default=DEFAULT_ENCODER,
@@ -153,9 +165,38 @@ def register(sub: argparse._SubParsersAction) -> None:
     o.add_argument("--json", action="store_true")
     o.set_defaults(func=run_objects)
 
-    s = sub.add_parser("spaces", help="list spaces and their versions")
+    s = sub.add_parser(
+        "spaces",
+        help="list spaces and their versions (insitu spaces), or delete one (insitu spaces rm)",
+    )
     add_data_argument(s)
     s.set_defaults(func=run_spaces)
+    actions = s.add_subparsers(dest="action", metavar="ACTION")
+    listing = actions.add_parser("list", help="list spaces and their versions (the default)")
+    add_data_argument(listing, inherited=True)
+    listing.set_defaults(func=run_spaces)
+    rm = actions.add_parser(
+        "rm", help="delete a space with all its versions, labels, jobs and in-situ model"
+    )
+    add_data_argument(rm, inherited=True)
+    rm.add_argument("space")
+    rm.add_argument("--yes", action="store_true", help="delete without asking")
+    rm.set_defaults(func=run_spaces_rm)
+
+    vs = sub.add_parser("versions", help="list a space's versions, or delete some")
+    vactions = vs.add_subparsers(dest="action", metavar="ACTION", required=True)
+    vlist = vactions.add_parser("list", help="a space's versions: when, from what, how much")
+    add_data_argument(vlist)
+    vlist.add_argument("space")
+    vlist.set_defaults(func=run_versions_list)
+    vrm = vactions.add_parser(
+        "rm", help="delete versions with their objects and labels (numbers are never reused)"
+    )
+    add_data_argument(vrm)
+    vrm.add_argument("space")
+    vrm.add_argument("versions", nargs="+", metavar="VERSION", help="vNNN, a number or latest")
+    vrm.add_argument("--yes", action="store_true", help="delete without asking")
+    vrm.set_defaults(func=run_versions_rm)
 
 
 def cache_dir_from_args(args: argparse.Namespace) -> str | None:
@@ -188,6 +229,11 @@ def run_process(args: argparse.Namespace) -> int:
         keep_volume=args.keep_volume,
     )
     store = Store(args.data)
+    if not args.create:  # checked before any work; the message names the closest space
+        try:
+            store.get_space(args.space)
+        except NotFound as exc:
+            raise NotFound(f"{exc}; to make a new space, add --create") from None
     with backend_from_args(args) as backend:
         v = process_capture(
             store, args.space, args.capture, opts, backend=backend, progress=not args.no_progress
@@ -287,7 +333,65 @@ def run_spaces(args: argparse.Namespace) -> int:
         names = [v.name + (" (+volume)" if _has_volume(v) else "") for v in versions]
         print(f"  {s.name}: {', '.join(names) or 'no versions'}")
     if not spaces:
-        print("  no spaces yet (insitu process CAPTURE --space NAME)")
+        print("  no spaces yet (insitu process CAPTURE --space NAME --create)")
+    return 0
+
+
+def _confirmed(args: argparse.Namespace, what: str) -> bool:
+    """``--yes``, or a "y" typed at a terminal; anything else deletes nothing."""
+    if args.yes:
+        return True
+    if not sys.stdin.isatty():
+        raise ConfigError(f"not deleting {what} without --yes")
+    answer = input(f"delete {what}? this cannot be undone [y/N] ")
+    return answer.strip().lower() in ("y", "yes")
+
+
+def run_spaces_rm(args: argparse.Namespace) -> int:
+    store = Store(args.data)
+    space = store.get_space(args.space)  # NotFound suggests the closest name
+    n_labels = sum(
+        len(store.list_labels(space.name, v.name)) for v in store.list_versions(space.name)
+    )
+    what = (
+        f"space {space.name!r} ({space.n_versions} versions, {n_labels} labels) in {store.data_dir}"
+    )
+    if not _confirmed(args, what):
+        print("nothing deleted")
+        return 1
+    store.delete_space(space.name, if_idle=True)  # a server's job under way: refused
+    print(f"deleted {what}")
+    return 0
+
+
+def run_versions_list(args: argparse.Namespace) -> int:
+    store = Store(args.data)
+    space = store.get_space(args.space)
+    versions = store.list_versions(space.name)
+    print(f"{space.name}: {len(versions)} versions in {space.path}")
+    for v in versions:
+        counts = v.manifest.get("counts", {})
+        volume = ", +volume" if _has_volume(v) else ""
+        print(
+            f"  {v.name}  {v.created:%Y-%m-%d %H:%M}  {v.capture_name or '-'}: "
+            f"{counts.get('objects', '?')} objects, {len(store.list_labels(space.name, v.name))} "
+            f"labels{volume}"
+        )
+    return 0
+
+
+def run_versions_rm(args: argparse.Namespace) -> int:
+    store = Store(args.data)
+    space = store.get_space(args.space)
+    # All named versions are resolved before any is deleted: a typo deletes nothing.
+    versions = list({v.name: v for v in (store.get_version(space.name, n) for n in args.versions)})
+    what = f"{space.name} {', '.join(versions)}"
+    if not _confirmed(args, what):
+        print("nothing deleted")
+        return 1
+    for name in versions:
+        store.delete_version(space.name, name)
+    print(f"deleted {what}; {space.name} keeps {len(store.list_versions(space.name))} versions")
     return 0
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import difflib
 import json
 import operator
 import os
@@ -142,7 +143,10 @@ class Store(ActivityMixin):
         if row is None:
             names = [r[0] for r in conn.execute("SELECT name FROM spaces ORDER BY name")]
             known = ", ".join(names[:20]) + (" ..." if len(names) > 20 else "") or "none"
-            raise NotFound(f"no space named {name!r} in {self.data_dir} (spaces: {known})")
+            raise NotFound(
+                f"no space named {name!r} in {self.data_dir}{did_you_mean(name, names)} "
+                f"(spaces: {known})"
+            )
         return row
 
     def _space_record(self, row: sqlite3.Row) -> Space:
@@ -223,11 +227,26 @@ class Store(ActivityMixin):
         """The space called ``name`` (any letter case); :class:`NotFound` lists the others."""
         return self._space_record(self._space_row(self._conn(), name))
 
-    def delete_space(self, name: str) -> None:
-        """Delete a space with all its versions, objects, labels and jobs."""
+    def delete_space(self, name: str, *, if_idle: bool = False) -> None:
+        """Delete a space with all its versions, objects, labels, jobs and in-situ model.
+
+        Args:
+            if_idle: refuse while one of its jobs is queued or running (in a live process:
+                a store that is gone had its jobs marked failed when this one opened).
+
+        Raises:
+            NotFound: no such space (the message suggests the closest name).
+            Conflict: ``if_idle`` and a job of the space is unfinished; cancel it first.
+        """
         with self._space_lock(name):
             conn = self._conn()
             row = self._space_row(conn, name)
+            busy = [j.id for j in self.list_jobs(row["name"]) if not j.finished]
+            if if_idle and busy:
+                raise Conflict(
+                    f"space {row['name']!r} has unfinished jobs ({', '.join(busy)}); "
+                    "cancel them first"
+                )
             trash = self._trash_path(row["name"])
             folder = self.data_dir / row["name"]
             self._move_inside(conn, "DELETE FROM spaces WHERE id = ?", (row["id"],), folder, trash)
@@ -434,12 +453,21 @@ def _version_index(version: object) -> int:
         with contextlib.suppress(TypeError):
             index = operator.index(version)  # int, numpy integers
     if index is None:
-        raise ConfigError(f"a version is 'vNNN', a number or 'latest', got {_shown(version)}")
+        hint = did_you_mean(version, ["latest"]) if isinstance(version, str) else ""
+        raise ConfigError(f"a version is 'vNNN', a number or 'latest', got {_shown(version)}{hint}")
     if index < 0:
         raise ConfigError(f"version numbers start at 0, got {_shown(version)}")
     if index > MAX_VERSION_INDEX:
         raise ConfigError(f"version numbers go up to {MAX_VERSION_INDEX}, got {_shown(version)}")
     return index
+
+
+def did_you_mean(wanted: str, known: list[str]) -> str:
+    """``"; did you mean 'kitchen'?"`` for the known name closest to a mistyped one (letter
+    case ignored), else ``""``."""
+    lowered = {k.lower(): k for k in known}
+    close = difflib.get_close_matches(str(wanted).lower()[:100], list(lowered), n=1, cutoff=0.6)
+    return f"; did you mean {lowered[close[0]]!r}?" if close else ""
 
 
 def _shown(value: object, limit: int = 40) -> str:

@@ -79,7 +79,7 @@ async function loadSpaces() {
   const { data } = await api('/spaces');
   const sel = $('space');
   sel.replaceChildren(...data.map((s) => new Option(`${s.name} (${s.n_versions})`, s.name)));
-  if (!data.length) { say('No spaces yet: process a capture (insitu process CAPTURE --space NAME), upload one (POST /api/v1/spaces/NAME/versions, see /api/v1/docs) or start the server with --demo.', 'info', 0); return; }
+  if (!data.length) { say('No spaces yet: process a capture (insitu process CAPTURE --space NAME --create), upload one (POST /api/v1/spaces/NAME/versions, see /api/v1/docs) or start the server with --demo.', 'info', 0); return; }
   const keep = data.find((s) => s.name === state.space) ?? data.find((s) => s.name === 'demo') ?? data[0];
   sel.value = keep.name;
   await selectSpace(keep.name);
