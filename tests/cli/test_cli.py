@@ -135,3 +135,31 @@ def test_query_writes_a_heat_map_only_when_asked(redkitchen, tmp_path, monkeypat
     out = tmp_path / "heat.glb"
     assert main(["query", "--data", str(data), "k", "a chair", "--out", str(out)]) == 0
     assert out.stat().st_size > 0 and f"heat map -> {out}" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--voxel", "0"], "--voxel must be in [0.001, 1] m, got 0.0"),
+        (["--trunc", "0.5"], "--trunc must be in [1, 20], got 0.5"),
+        (["--max-depth", "-1"], "--max-depth must be > 0, got -1.0"),
+        (["--stride", "0"], "--stride must be >= 1, got 0"),
+        (["--max-frames", "0"], "--max-frames must be >= 1, got 0"),
+        (["--color-scale", "5"], "--color-scale must be in (0, 4], got 5.0"),
+        (["--color-intrinsics", "0,525,314,238"], "--color-intrinsics: fx, fy, cx and cy"),
+    ],
+)
+def test_option_errors_name_the_flag(redkitchen, tmp_path, capsys, flags, message):
+    assert main(["fuse", str(redkitchen), *flags, "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert message in err
+    assert "_m " not in err and "voxels " not in err and "color_" not in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_an_empty_folder_is_called_empty(tmp_path, capsys):
+    (tmp_path / "scan").mkdir()
+    assert main(["info", str(tmp_path / "scan")]) == 1
+    err = capsys.readouterr().err
+    assert "the folder is empty" in err and "colour and depth images" in err
+    assert "frame-NNNNNN" in err and "rgb.txt, depth.txt" in err  # what each layout needs

@@ -188,7 +188,7 @@ CASES: dict[str, Case] = {
     "no capture inside": Case(
         422, "not a known capture format", post_zip(lambda s, r: zip_of({"readme.txt": b"hi"}))
     ),
-    "empty archive": Case(422, "not a known capture format", post_zip(lambda s, r: zip_of({}))),
+    "empty archive": Case(422, "the folder is empty", post_zip(lambda s, r: zip_of({}))),
     "empty capture": Case(
         422, "capture format", post_zip(lambda s, r: broken_capture(r, s, "empty", _empty_capture))
     ),

@@ -31,7 +31,16 @@ def detect_format(path: str | Path) -> str:
         raise CaptureError(f"{path}: not a folder (a capture is a folder of frames)")
     matches = [name for name, reader in READERS.items() if reader.probe(path)]
     if not matches:
-        raise CaptureError(f"{path}: not a known capture format; supported: {', '.join(READERS)}")
+        layouts = "; ".join(f"{name}: {r.description}" for name, r in READERS.items())
+        if not any(path.iterdir()):
+            raise CaptureError(
+                f"{path}: the folder is empty; a capture is a folder of colour and depth images "
+                f"with camera poses and intrinsics, in one of these layouts: {layouts}"
+            )
+        raise CaptureError(
+            f"{path}: not a known capture format (none of its files match a layout); "
+            f"supported: {layouts}"
+        )
     if len(matches) > 1:
         raise CaptureError(
             f"{path}: ambiguous capture format, matches {', '.join(matches)}; pass the format"

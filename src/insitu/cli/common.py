@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+from collections.abc import Iterator
 
 from insitu.capture import READERS, CaptureOptions, CaptureReader, open_capture
 from insitu.errors import ConfigError
@@ -53,21 +55,49 @@ def add_capture_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def capture_options(args: argparse.Namespace) -> CaptureOptions:
+FLAG_OF_FIELD = {
+    "stride": "--stride",
+    "max_frames": "--max-frames",
+    "max_depth_m": "--max-depth",
+    "min_confidence": "--min-confidence",
+    "color_scale": "--color-scale",
+    "intrinsics": "--intrinsics",
+    "color_intrinsics": "--color-intrinsics",
+    "voxel_size_m": "--voxel",
+    "trunc_voxels": "--trunc",
+    "depth_max_m": "--max-depth",
+}
+"""The flag that sets each option field (CaptureOptions, FusionConfig), for error messages."""
+
+
+@contextlib.contextmanager
+def flag_errors() -> Iterator[None]:
+    """Inside, a ConfigError that starts with an option's field name (``voxel_size_m must be
+    ...``) is re-raised naming the flag the user typed (``--voxel must be ...``)."""
     try:
-        return CaptureOptions(
-            stride=args.stride,
-            max_frames=args.max_frames,
-            max_depth_m=args.max_depth,
-            min_confidence=args.min_confidence,
-            color_scale=args.color_scale,
-            intrinsics=args.intrinsics,
-            color_intrinsics=args.color_intrinsics,
-        )
-    except ConfigError:
-        raise
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(str(exc)) from None
+        yield
+    except ConfigError as exc:
+        text = str(exc)
+        field = text.split(" ", 1)[0].rstrip(":,")
+        if field not in FLAG_OF_FIELD:
+            raise
+        raise ConfigError(FLAG_OF_FIELD[field] + text[len(field) :]) from None
+
+
+def capture_options(args: argparse.Namespace) -> CaptureOptions:
+    with flag_errors():
+        try:
+            return CaptureOptions(
+                stride=args.stride,
+                max_frames=args.max_frames,
+                max_depth_m=args.max_depth,
+                min_confidence=args.min_confidence,
+                color_scale=args.color_scale,
+                intrinsics=args.intrinsics,
+                color_intrinsics=args.color_intrinsics,
+            )
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(str(exc)) from None
 
 
 def open_from_args(args: argparse.Namespace) -> CaptureReader:

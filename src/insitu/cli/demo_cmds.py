@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from insitu.capture import CaptureOptions
-from insitu.cli.common import add_capture_arguments, capture_options
+from insitu.cli.common import add_capture_arguments, capture_options, flag_errors
 
 DEMO_SPACE = "demo"
 DEMO_QUERIES = ("a chair", "a cat", "a cup of coffee", "things that might be dangerous to babies")
@@ -90,10 +90,12 @@ def run_demo(args: argparse.Namespace) -> int:
         captures, options = [args.capture], CaptureOptions(max_frames=args.max_frames)
     store = Store(args.data)
     space = demo_space_name(store, args.space, replace=args.replace)
+    with flag_errors():
+        fusion = FusionConfig(voxel_size_m=args.voxel)
     opts = ProcessOptions(
         encoder=args.encoder,
         capture=options,
-        fusion=FusionConfig(voxel_size_m=args.voxel),
+        fusion=fusion,
         cache_dir=str(out / "feature-cache"),
     )
     versions = []

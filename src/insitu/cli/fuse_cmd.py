@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from insitu.cli.common import add_capture_arguments, open_from_args
+from insitu.cli.common import add_capture_arguments, flag_errors, open_from_args
 
 if TYPE_CHECKING:
     from insitu.fusion import FusionConfig
@@ -27,9 +27,10 @@ def add_fusion_arguments(p: argparse.ArgumentParser) -> None:
 def fusion_config(args: argparse.Namespace) -> FusionConfig:
     from insitu.fusion import FusionConfig
 
-    return FusionConfig(
-        voxel_size_m=args.voxel, trunc_voxels=args.trunc, depth_max_m=args.max_depth
-    )
+    with flag_errors():
+        return FusionConfig(
+            voxel_size_m=args.voxel, trunc_voxels=args.trunc, depth_max_m=args.max_depth
+        )
 
 
 def register(sub: argparse._SubParsersAction) -> None:
