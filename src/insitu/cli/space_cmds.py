@@ -303,7 +303,16 @@ def run_objects(args: argparse.Namespace) -> int:
     if args.export:
         from insitu.scene.export import export_objects
 
-        export_objects(scene, args.export, objects=objs)
+        index = export_objects(scene, args.export, objects=objs)
+        entries = json.loads(index.read_text())["objects"]
+        meshed = sum(e["file"] is not None for e in entries)
+        small = f" ({len(entries) - meshed} too small to mesh)" if meshed < len(entries) else ""
+        exported = (
+            f"wrote {meshed} object meshes (GLB, +Y up){small} and {index.name} "
+            f"(key, name, class, box, centroid) -> {args.export}/"
+        )
+        if args.json:  # stdout stays one JSON document
+            print(exported, file=sys.stderr)
     if args.json:
         out = []
         for o in objs:
@@ -313,15 +322,28 @@ def run_objects(args: argparse.Namespace) -> int:
         print(json.dumps(out, indent=2))
         return 0
     print(f"{args.space}/{v.name}: {len(objs)} objects")
-    for o in objs:
-        size = "x".join(f"{s:.2f}" for s in o.size_m)
-        mark = "  remembered" if o.key in pers.tracked else ""
-        shown = f"{o.name} ({o.key})" if o.name else o.key
-        print(
-            f"  {shown:<28} {o.class_name:<18} {o.n_voxels:>7} voxels  {size} m  score {o.score:.2f}"
-            f"{mark}"
-        )
+    if objs:
+        rows = [_object_row(o, scene.voxel_size_m, o.key in pers.tracked) for o in objs]
+        width = max(28, *(len(r[0]) for r in rows))
+        print(f"  {'object':<{width}} {'class':<18} {'voxels':>7}  {'size (cm)':<17} score")
+        for shown, class_name, n_voxels, size, score, mark in rows:
+            print(f"  {shown:<{width}} {class_name:<18} {n_voxels:>7}  {size:<17} {score}{mark}")
+        print("  size: length x width x height of the object's upright box, in cm")
+        print("  score: how sure its class is (mean class probability over its voxels, 0-1)")
+    if args.export:
+        print(exported)
     return 0
+
+
+def _object_row(o, voxel_size_m: float, remembered: bool) -> tuple:
+    """One line of ``insitu objects``: the size of the upright box (about the scene's up;
+    else the world-axis bounds), grown by one voxel, since the bounds run through the
+    centres of the outermost voxels and a one-voxel-thick patch would measure 0."""
+    extent = o.box["size"] if o.box is not None else o.size_m
+    size = " x ".join(f"{100 * (float(e) + voxel_size_m):.0f}" for e in extent)
+    shown = f"{o.name} ({o.key})" if o.name else o.key
+    mark = "  remembered" if remembered else ""
+    return shown, o.class_name, o.n_voxels, size, f"{o.score:.2f}", mark
 
 
 def run_spaces(args: argparse.Namespace) -> int:
