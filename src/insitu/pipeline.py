@@ -69,7 +69,7 @@ def fuse_semantic(
 ) -> Timings:
     """Encode each frame and integrate geometry, colour, features and class probabilities."""
     t = timings or Timings()
-    bar = tqdm(frames, total=total, desc="fuse", unit="frame", disable=not progress)
+    bar = tqdm(frames, total=total, desc="encode+fuse", unit="frame", disable=not progress)
     for i, frame in enumerate(bar):
         t0 = time.perf_counter()
         fmap = encoder.encode_image_dense(frame.rgb)

@@ -86,6 +86,9 @@ def process_capture(
         backend: where fusion runs (default :class:`~insitu.execution.LocalBackend`; a
             :class:`~insitu.execution.ray_backend.RayBackend` shards it over a cluster).
             Post-processing runs here, once, on the fused volume.
+        on_progress: ``on_progress(fraction, stage)`` at each stage: ``encoder`` (loading
+            it), ``fuse`` (each frame: encoded and fused), ``scene`` (mesh and objects),
+            ``done`` (the scene is built), ``views`` (object views encoded), ``save``.
         job: the id of the store job doing this; the manifest names it, so that recovery
             can finish the job's record when a crash came after the version was written.
     """
@@ -104,10 +107,14 @@ def process_capture(
     if isinstance(backend, LocalBackend):
         # One model per process for fusion and the object views (loading takes seconds),
         # reading and writing the feature cache when the options name one.
+        if encoder is None and on_progress is not None:
+            on_progress(0.0, "encoder")
         encoder = encoder or _process_encoder(opts)
         fuse_encoder = encoder
         if opts.cache_dir and not isinstance(encoder, CachedEncoder):
             fuse_encoder = CachedEncoder(encoder, opts.cache_dir)
+    if on_progress is not None:
+        on_progress(0.0, "fuse")
     fused = backend.fuse(
         capture, opts, vocab, encoder=fuse_encoder, progress=progress, on_progress=on_progress
     )
@@ -126,12 +133,16 @@ def process_capture(
             "and the camera's intrinsics right?); no version is stored"
         )
     if opts.object_views:
+        if on_progress is not None:
+            on_progress(0.95, "views")
         t1 = time.perf_counter()
         enc = encoder or _process_encoder(opts)
         describe_objects(scene, _view_frames(capture, opts), enc)
         timings.extra["views_s"] = round(time.perf_counter() - t1, 3)
     if not any(s.name == space for s in store.list_spaces()):
         store.create_space(space)
+    if on_progress is not None:
+        on_progress(0.98, "save")
     with store.new_version(space, capture_name=Path(capture).name) as draft:
         t1 = time.perf_counter()
         save_scene(scene, draft.path)

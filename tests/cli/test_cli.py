@@ -76,9 +76,24 @@ def test_process_objects_and_views_options(redkitchen, tmp_path, capsys):
         "--encoder",
         "bridge:lite0",
     ]
-    base += ["--cache", str(tmp_path / "cache"), "--no-progress"]
+    base += ["--cache", str(tmp_path / "cache")]
+    capsys.readouterr()
     assert main(base) == 0
-    assert main([*base, "--objects", "flood", "--no-object-views"]) == 0
+    # Every stage says so as it starts (loading the model takes seconds before any bar).
+    err = capsys.readouterr().err
+    starts = [
+        "loading encoder bridge:lite0 ...",
+        "encoding and fusing frames",
+        "encode+fuse",  # its bar
+        "meshing and finding objects ...",
+        "encoding each object's best views ...",
+        "saving the version into space 'k' ...",
+        "  save: ",
+    ]
+    at = [err.find(s) for s in starts]
+    assert -1 not in at and at == sorted(at), err
+    assert main([*base, "--objects", "flood", "--no-object-views", "--no-progress"]) == 0
+    assert capsys.readouterr().err == ""
     store = Store(tmp_path / "data")
     default, flood = (load_scene(store.get_version("k", v).path) for v in ("v000", "v001"))
     assert default.object_features is not None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 from insitu.cli.common import add_capture_arguments, capture_options
@@ -234,10 +235,19 @@ def run_process(args: argparse.Namespace) -> int:
             store.get_space(args.space)
         except NotFound as exc:
             raise NotFound(f"{exc}; to make a new space, add --create") from None
+    stages = None if args.no_progress else StageLines(args)
     with backend_from_args(args) as backend:
         v = process_capture(
-            store, args.space, args.capture, opts, backend=backend, progress=not args.no_progress
+            store,
+            args.space,
+            args.capture,
+            opts,
+            backend=backend,
+            progress=not args.no_progress,
+            on_progress=stages,
         )
+    if stages is not None:
+        stages.finish()
     m = v.manifest
     t, c = m["timings"], m["counts"]
     where = ""
@@ -257,6 +267,40 @@ def run_process(args: argparse.Namespace) -> int:
         f"total {t['total_s']:.1f} s{where} -> {v.path}"
     )
     return 0
+
+
+class StageLines:
+    """``insitu process``'s progress on stderr: a line as each stage starts, with the time
+    the one before it took (the frames' stage also has its bar)."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.what = {
+            "encoder": f"loading encoder {args.encoder}",
+            # The image model loads on the first frame not in the feature cache.
+            "fuse": "encoding and fusing frames (depth, colour, features, classes; the first "
+            "frame to encode also loads the image model)",
+            "scene": "meshing and finding objects",
+            "views": "encoding each object's best views",
+            "save": f"saving the version into space {args.space!r}",
+        }
+        self.stage: str | None = None
+        self.started = 0.0
+
+    def __call__(self, fraction: float, stage: str) -> None:
+        if stage == self.stage or stage not in self.what:
+            return
+        self._took()
+        self.stage, self.started = stage, time.perf_counter()
+        print(f"{self.what[stage]} ...", file=sys.stderr, flush=True)
+
+    def _took(self) -> None:
+        if self.stage is not None:
+            took = time.perf_counter() - self.started
+            print(f"  {self.stage}: {took:.1f} s", file=sys.stderr, flush=True)
+
+    def finish(self) -> None:
+        self._took()
+        self.stage = None
 
 
 def run_query(args: argparse.Namespace) -> int:

@@ -325,7 +325,7 @@ class RayBackend:
         timings = Timings()
         skipped = 0
         moved = merged = 0
-        bar = tqdm(total=len(reader), desc="fuse (ray)", unit="frame", disable=not progress)
+        bar = tqdm(total=len(reader), desc="encode+fuse (ray)", unit="frame", disable=not progress)
 
         def submit(method: str, *args) -> None:
             i = pool.least_busy()
