@@ -94,6 +94,9 @@ class CaptureReader(ABC):
     format_name: ClassVar[str]
     """Short identifier, e.g. ``"7scenes"``."""
     description: ClassVar[str]
+    color_intrinsics_file: ClassVar[str | None] = None
+    """The file (in the capture folder) whose 3x3 colour K the reader uses when present,
+    where ``insitu calibrate`` writes fitted intrinsics; ``None``: the format has none."""
 
     def __init__(self, path: str | Path, options: CaptureOptions | None = None) -> None:
         self.path = Path(path)
@@ -178,7 +181,10 @@ class CaptureReader(ABC):
                 "depth_resolution": f"{first.depth.shape[1]}x{first.depth.shape[0]}",
                 "K_color": np.round(first.K_color, 3).tolist(),
                 "K_depth": np.round(first.K_depth, 3).tolist(),
-                "registered": bool(np.allclose(first.T_color_depth, np.eye(4))),
+                # What the files say; whether the data agree is insitu.capture.calibration's.
+                "depth_to_color": "identity"
+                if np.allclose(first.T_color_depth, np.eye(4))
+                else np.round(first.T_color_depth, 4).tolist(),
             }
         return out
 

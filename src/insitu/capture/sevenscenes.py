@@ -26,6 +26,7 @@ _DEPTH = re.compile(r"^frame-(\d+)\.depth\.png$")
 class SevenScenesReader(CaptureReader):
     format_name = "7scenes"
     description = "7-Scenes / tsdf-fusion layout (frame-NNNNNN.{color.jpg,depth.png,pose.txt})"
+    color_intrinsics_file = "color-intrinsics.txt"
 
     @classmethod
     def probe(cls, path: Path) -> bool:
@@ -33,7 +34,7 @@ class SevenScenesReader(CaptureReader):
 
     def _list(self) -> list[tuple[str, Path, Path, Path]]:
         self.K_depth = read_matrix(self.path / "camera-intrinsics.txt", (3, 3))
-        kc = self.path / "color-intrinsics.txt"
+        kc = self.path / self.color_intrinsics_file
         self.K_color_file = read_matrix(kc, (3, 3)) if kc.is_file() else None
         d2c = self.path / "depth-to-color.txt"
         self.T_color_depth = (
