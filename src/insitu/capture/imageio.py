@@ -1,5 +1,7 @@
-"""Image file reading with errors that name the file, under pixel limits checked from the
-header before anything is decoded.
+"""The one image reader of every capture format: colour, 16-bit depth and 8-bit maps (and
+the small text files beside them), with errors that name the file, under pixel limits checked
+from the header before anything is decoded. The rules for what a depth image may be live
+here only (:data:`DEPTH_MODES`).
 
 :func:`image_limits` sets, for the reads of the current thread (or task) inside it, the most
 pixels one image and all images together may have; the server wraps every upload's check in
@@ -109,11 +111,41 @@ def _open(path: Path) -> Image.Image:
     return img
 
 
+DEPTH_MODES = frozenset({"I;16", "I;16B", "I;16L", "I;16N", "I"})
+"""Pillow modes of a single-channel 16-bit image (older Pillow opens 16-bit PNGs as "I"):
+the only depth images accepted, since an 8-bit or colour rendering of depth lost its units."""
+
+
+def _depth_mode_error(path: Path, img: Image.Image, shape: str = "") -> CaptureError:
+    return CaptureError(
+        f"{path}: depth must be a single-channel 16-bit image, got mode {img.mode}{shape} "
+        "(an 8-bit or colour rendering of depth has lost its units)"
+    )
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image as stored, from its header."""
+    with open_header(path) as img:
+        return int(img.width), int(img.height)
+
+
+def aspect_matches(a: tuple[int, int], b: tuple[int, int]) -> bool:
+    """True when two (w, h) sizes have the same aspect ratio within 1% (K scales between them)."""
+    return abs(a[0] * b[1] - a[1] * b[0]) <= 0.01 * a[0] * b[1]
+
+
+def check_depth_header(path: Path) -> None:
+    """Fail early (at open time, from the header) when a depth image is not 16-bit."""
+    with open_header(path) as img:
+        if img.mode not in DEPTH_MODES:
+            raise _depth_mode_error(path, img)
+
+
 def read_color(path: Path, scale: float = 1.0) -> np.ndarray:
     """(H, W, 3) uint8 RGB, optionally resized by ``scale`` (area filter when shrinking)."""
     img = _open(path)
     if img.mode != "RGB":
-        if img.mode in ("I;16", "I;16B", "I", "F"):
+        if img.mode in DEPTH_MODES or img.mode == "F":
             raise CaptureError(f"{path}: expected a colour image, got a {img.mode} image")
         img = img.convert("RGB")
     if scale != 1.0:
@@ -130,15 +162,25 @@ def read_depth_u16(path: Path) -> np.ndarray:
     """
     img = _open(path)
     arr = np.asarray(img)
-    if arr.ndim != 2 or arr.dtype not in (np.uint16, np.int32):
-        raise CaptureError(
-            f"{path}: depth must be a single-channel 16-bit image, got mode {img.mode} "
-            f"with shape {arr.shape}"
-        )
-    if arr.dtype == np.int32:  # PIL opens some 16-bit PNGs as mode "I"
-        if arr.min() < 0 or arr.max() > 65535:
+    if img.mode not in DEPTH_MODES or arr.ndim != 2 or arr.dtype not in (np.uint16, np.int32):
+        raise _depth_mode_error(path, img, f" with shape {arr.shape}")
+    if arr.dtype == np.int32:  # mode "I": 32-bit storage, so the 16-bit range is checked
+        if arr.size and (arr.min() < 0 or arr.max() > 65535):
             raise CaptureError(f"{path}: depth values outside the 16-bit range")
         arr = arr.astype(np.uint16)
+    return arr
+
+
+def read_u8_map(path: Path, *, max_value: int | None = None) -> np.ndarray:
+    """(h, w) uint8 single-channel image, e.g. a confidence map, optionally range-checked."""
+    img = _open(path)
+    arr = np.asarray(img)
+    if arr.ndim != 2 or arr.dtype != np.uint8:
+        raise CaptureError(
+            f"{path}: expected a single-channel 8-bit image, got shape {arr.shape} {arr.dtype}"
+        )
+    if max_value is not None and arr.size and int(arr.max()) > max_value:
+        raise CaptureError(f"{path}: values up to {int(arr.max())}, expected 0..{max_value}")
     return arr
 
 

@@ -17,18 +17,17 @@ from pathlib import Path
 
 import numpy as np
 
-from insitu.capture._files import (
-    aspect_matches,
-    check_depth_header,
-    image_size,
-    json_number,
-    json_numbers,
-    load_json,
-)
+from insitu.capture._files import json_number, json_numbers, load_json
 from insitu.capture.base import CaptureOptions, CaptureReader, check_pose
 from insitu.capture.conventions import intrinsics_matrix, opengl_to_opencv, scale_intrinsics
 from insitu.capture.frame import Frame
-from insitu.capture.imageio import read_color, read_depth_u16
+from insitu.capture.imageio import (
+    aspect_matches,
+    check_depth_header,
+    image_size,
+    read_color,
+    read_depth_u16,
+)
 from insitu.errors import CaptureError
 
 log = logging.getLogger(__name__)

@@ -16,11 +16,16 @@ from pathlib import Path
 
 import numpy as np
 
-from insitu.capture._files import check_depth_header, image_size
 from insitu.capture.base import CaptureOptions, CaptureReader, check_pose
 from insitu.capture.conventions import scale_intrinsics
 from insitu.capture.frame import Frame
-from insitu.capture.imageio import read_color, read_depth_u16, read_matrix
+from insitu.capture.imageio import (
+    check_depth_header,
+    image_size,
+    read_color,
+    read_depth_u16,
+    read_matrix,
+)
 from insitu.errors import CaptureError
 
 log = logging.getLogger(__name__)

@@ -17,7 +17,6 @@ from typing import NamedTuple
 
 import numpy as np
 
-from insitu.capture._files import check_depth_header, image_size
 from insitu.capture.base import CaptureOptions, CaptureReader, check_pose
 from insitu.capture.conventions import (
     intrinsics_matrix,
@@ -25,7 +24,13 @@ from insitu.capture.conventions import (
     scale_intrinsics,
 )
 from insitu.capture.frame import Frame
-from insitu.capture.imageio import read_color, read_depth_u16, read_text
+from insitu.capture.imageio import (
+    check_depth_header,
+    image_size,
+    read_color,
+    read_depth_u16,
+    read_text,
+)
 from insitu.errors import CaptureError, ConfigError
 
 DEPTH_SCALE = 5000.0
