@@ -112,8 +112,8 @@ class ColorFit:
 
 
 def depth_edge_points(frame: Frame, *, max_points: int = _POINTS_PER_FRAME, seed: int = 0):
-    """(N, 2) colour-camera normalised coordinates (x/z, y/z) and (N,) depths of the near
-    side of the frame's depth discontinuities (a neighbour 2 px away at least 10 cm and 5 %
+    """(N, 2) colour-camera normalised coordinates (x/z, y/z) of the near side of the
+    frame's depth discontinuities (a neighbour 2 px away at least 10 cm and 5 %
     farther; pixels next to invalid depth are left out: they are no silhouette)."""
     d = frame.depth
     h, w = d.shape
@@ -132,9 +132,8 @@ def depth_edge_points(frame: Frame, *, max_points: int = _POINTS_PER_FRAME, seed
     x = (vu[:, 1] - K[0, 2]) / K[0, 0] * z
     y = (vu[:, 0] - K[1, 2]) / K[1, 1] * z
     cam = np.stack([x, y, z], axis=1) @ frame.T_color_depth[:3, :3].T + frame.T_color_depth[:3, 3]
-    ok = cam[:, 2] > 0.05
-    cam = cam[ok]
-    return cam[:, :2] / cam[:, 2:], cam[:, 2]
+    cam = cam[cam[:, 2] > 0.05]
+    return cam[:, :2] / cam[:, 2:]
 
 
 def color_edge_distance(rgb: np.ndarray) -> np.ndarray:
@@ -154,14 +153,10 @@ class _Evidence:
     """Every frame's depth-edge points and colour-edge distance map, scored together."""
 
     def __init__(self, frames: Sequence[Frame]) -> None:
-        xy, z, which = [], [], []
         self.maps = np.stack([color_edge_distance(f.rgb) for f in frames])
-        for i, f in enumerate(frames):
-            p, d = depth_edge_points(f, seed=i)
-            xy.append(p)
-            z.append(d)
-            which.append(np.full(len(p), i))
-        self.xy, self.z, self.frame = np.concatenate(xy), np.concatenate(z), np.concatenate(which)
+        xy = [depth_edge_points(f, seed=i) for i, f in enumerate(frames)]
+        self.xy = np.concatenate(xy)
+        self.frame = np.concatenate([np.full(len(p), i) for i, p in enumerate(xy)])
         self.h, self.w = self.maps.shape[1:]
 
     def cost(self, params, cap: float) -> float:
@@ -224,6 +219,7 @@ def check_color_registration(reader: CaptureReader, *, frames: int = 6) -> Color
     sample = [f for f in (reader.frame(k) for k in picks) if f is not None]
     if not sample:
         raise CaptureError(f"{reader.path}: no readable frame to check the colour camera on")
+    sample = [f for f in sample if f.rgb.shape == sample[0].rgb.shape]  # one colour camera
     K_given = np.asarray(sample[0].K_color, dtype=np.float64)
     ev = _Evidence(sample)
     given = np.array([K_given[0, 0], K_given[1, 1], K_given[0, 2], K_given[1, 2]])
