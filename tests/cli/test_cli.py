@@ -67,10 +67,33 @@ def test_process_objects_and_views_options(redkitchen, tmp_path, capsys):
     from insitu.store import Store
 
     base = ["process", str(redkitchen), "--max-frames", "3", "--stride", "10", "--voxel", "0.08"]
-    base += ["--data", str(tmp_path / "data"), "--space", "k", "--encoder", "bridge:lite0"]
-    base += ["--cache", str(tmp_path / "cache"), "--no-progress"]
+    base += [
+        "--data",
+        str(tmp_path / "data"),
+        "--space",
+        "k",
+        "--create",
+        "--encoder",
+        "bridge:lite0",
+    ]
+    base += ["--cache", str(tmp_path / "cache")]
+    capsys.readouterr()
     assert main(base) == 0
-    assert main([*base, "--objects", "flood", "--no-object-views"]) == 0
+    # Every stage says so as it starts (loading the model takes seconds before any bar).
+    err = capsys.readouterr().err
+    starts = [
+        "loading encoder bridge:lite0 ...",
+        "encoding and fusing frames",
+        "encode+fuse",  # its bar
+        "meshing and finding objects ...",
+        "encoding each object's best views ...",
+        "saving the version into space 'k' ...",
+        "  save: ",
+    ]
+    at = [err.find(s) for s in starts]
+    assert -1 not in at and at == sorted(at), err
+    assert main([*base, "--objects", "flood", "--no-object-views", "--no-progress"]) == 0
+    assert capsys.readouterr().err == ""
     store = Store(tmp_path / "data")
     default, flood = (load_scene(store.get_version("k", v).path) for v in ("v000", "v001"))
     assert default.object_features is not None
@@ -87,7 +110,15 @@ def test_process_uses_the_user_feature_cache_by_default(redkitchen, tmp_path, mo
     monkeypatch.delenv("INSITU_CACHE", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     base = ["process", str(redkitchen), "--max-frames", "2", "--stride", "20", "--voxel", "0.08"]
-    base += ["--data", str(data := tmp_path / "data"), "--space", "k", "--encoder", "bridge:lite0"]
+    base += [
+        "--data",
+        str(data := tmp_path / "data"),
+        "--space",
+        "k",
+        "--create",
+        "--encoder",
+        "bridge:lite0",
+    ]
     base += ["--no-object-views", "--no-progress"]
     for _ in range(2):
         assert main(base) == 0
@@ -106,7 +137,7 @@ def test_query_writes_a_heat_map_only_when_asked(redkitchen, tmp_path, monkeypat
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     data = tmp_path / "data"
     args = ["process", str(redkitchen), "--max-frames", "2", "--stride", "20", "--voxel", "0.08"]
-    args += ["--data", str(data), "--space", "k", "--encoder", "bridge:lite0"]
+    args += ["--data", str(data), "--space", "k", "--create", "--encoder", "bridge:lite0"]
     assert main([*args, "--no-object-views", "--no-progress", "--no-cache"]) == 0
     assert not (tmp_path / "xdg").exists()  # --no-cache: nothing written
     assert "feature_cache" not in Store(data).get_version("k", "latest").manifest["timings"]
@@ -119,3 +150,31 @@ def test_query_writes_a_heat_map_only_when_asked(redkitchen, tmp_path, monkeypat
     out = tmp_path / "heat.glb"
     assert main(["query", "--data", str(data), "k", "a chair", "--out", str(out)]) == 0
     assert out.stat().st_size > 0 and f"heat map -> {out}" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--voxel", "0"], "--voxel must be in [0.001, 1] m, got 0.0"),
+        (["--trunc", "0.5"], "--trunc must be in [1, 20], got 0.5"),
+        (["--max-depth", "-1"], "--max-depth must be > 0, got -1.0"),
+        (["--stride", "0"], "--stride must be >= 1, got 0"),
+        (["--max-frames", "0"], "--max-frames must be >= 1, got 0"),
+        (["--color-scale", "5"], "--color-scale must be in (0, 4], got 5.0"),
+        (["--color-intrinsics", "0,525,314,238"], "--color-intrinsics: fx, fy, cx and cy"),
+    ],
+)
+def test_option_errors_name_the_flag(redkitchen, tmp_path, capsys, flags, message):
+    assert main(["fuse", str(redkitchen), *flags, "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert message in err
+    assert "_m " not in err and "voxels " not in err and "color_" not in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_an_empty_folder_is_called_empty(tmp_path, capsys):
+    (tmp_path / "scan").mkdir()
+    assert main(["info", str(tmp_path / "scan")]) == 1
+    err = capsys.readouterr().err
+    assert "the folder is empty" in err and "colour and depth images" in err
+    assert "frame-NNNNNN" in err and "rgb.txt, depth.txt" in err  # what each layout needs
