@@ -107,12 +107,12 @@ def child_server(data: str, space: str) -> dict:
     return dict(zip(("first_ms", "p50_ms"), _ms(times), strict=True))
 
 
-def cli_cold(src: Path, data: str, space: str, repeat: int, env: dict) -> float:
+def cli_cold(src: Path, data: str, space: str, repeat: int, env: dict, tag: str = "") -> float:
     env = env | {"PYTHONPATH": str(src)}
     code = "import sys; from insitu.cli import main; sys.exit(main())"
     times = []
     with tempfile.TemporaryDirectory() as cwd:  # older versions wrote ./query.glb
-        for text in new_texts(f"cli {src}")[:repeat]:
+        for text in new_texts(f"cli {src}{tag}")[:repeat]:
             t0 = time.perf_counter()
             subprocess.run(
                 [sys.executable, "-c", code, "query", "--data", data, space, text, "--json"],
@@ -174,7 +174,40 @@ def main() -> None:
         peer = cli_cold(args.peer_src, args.data, args.space, args.repeat, env)
         line += f"; peer {args.peer_src}: {peer:.2f} s (load {os.getloadavg()[0]:.2f}), ratio {ours / peer:.2f}"
     print(line)
+    served = cli_with_server(args.data, args.space, args.repeat, env)
+    print(
+        f"insitu query, cold process, `insitu serve` running: {served:.2f} s "
+        f"(load {os.getloadavg()[0]:.2f}; target 2 s; ratio to its own process {served / ours:.2f})"
+    )
     shutil.rmtree(cache, ignore_errors=True)
+
+
+def cli_with_server(data: str, space: str, repeat: int, env: dict) -> float:
+    """Cold ``insitu query`` while ``insitu serve`` runs on the data (it asks the server)."""
+    import socket
+    import urllib.request
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    code = "import sys; from insitu.cli import main; sys.exit(main())"
+    serve = subprocess.Popen(
+        [sys.executable, "-c", code, "serve", "--data", data, "--port", str(port)],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            try:
+                urllib.request.urlopen(f"http://127.0.0.1:{port}/api/v1/health", timeout=1)
+                break
+            except OSError:
+                time.sleep(0.2)
+        cli_cold(ROOT / "src", data, space, 1, env, " warm-up")  # the server opens the version
+        return cli_cold(ROOT / "src", data, space, repeat, env, " served")
+    finally:
+        serve.terminate()
+        serve.wait(30)
 
 
 if __name__ == "__main__":

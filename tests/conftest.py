@@ -24,11 +24,19 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip)
 
 
+@pytest.fixture(scope="session")
+def _bridge_classes(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("bridge-classes")
+
+
 @pytest.fixture(autouse=True)
-def _own_feature_cache(tmp_path_factory, monkeypatch):
+def _own_feature_cache(tmp_path_factory, monkeypatch, _bridge_classes):
     """Commands that cache feature maps by default write into a folder of each test's own,
-    never into the user's cache (and never read maps another test wrote)."""
-    monkeypatch.setenv("INSITU_CACHE", str(tmp_path_factory.mktemp("feature-cache")))
+    never into the user's cache (and never read maps another test wrote). The bridge's
+    class-name embeddings, a pure function of its weights, are shared by the session."""
+    cache = tmp_path_factory.mktemp("feature-cache")
+    (cache / "bridge-classes").symlink_to(_bridge_classes, target_is_directory=True)
+    monkeypatch.setenv("INSITU_CACHE", str(cache))
 
 
 @pytest.fixture(scope="session")

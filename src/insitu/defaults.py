@@ -11,3 +11,5 @@ DEFAULT_SHARD_FRAMES = 32
 """Frames per shard on the Ray backend."""
 DEMO_SEED = 7
 """Seed of the demo's synthetic room (``insitu demo`` and ``insitu serve --demo`` agree)."""
+DEFAULT_TEMPLATE = "a photo of {}"
+"""Prompt template of class probabilities and search (one policy for both)."""

@@ -123,3 +123,22 @@ class TestConfig:
     def test_cache_key_names_the_options(self, lite0):
         assert lite0.name == "bridge:lite0"
         assert lite0.cache_key.startswith("bridge:lite0?") and "mode=dense" in lite0.cache_key
+
+
+def test_class_embeddings_are_kept_in_the_cache(tmp_path, monkeypatch):
+    """A new process reads the 1000 class-name embeddings instead of embedding them again;
+    an unreadable file is embedded again."""
+    from insitu.models.bridge import BridgeEncoder
+
+    monkeypatch.setenv("INSITU_CACHE", str(tmp_path))
+    first = BridgeEncoder(BridgeConfig(variant="lite0"), device="cpu")
+    made = first.class_embeddings
+    (path,) = (tmp_path / "bridge-classes").glob("*.npy")
+    second = BridgeEncoder(BridgeConfig(variant="lite0"), device="cpu")
+    second.text.encode = None  # reading the file must not embed anything
+    assert torch.equal(second.class_embeddings, made)
+    path.write_bytes(b"not an array")
+    third = BridgeEncoder(BridgeConfig(variant="lite0"), device="cpu")
+    assert torch.allclose(third.class_embeddings, made, atol=1e-6)
+    other = BridgeEncoder(BridgeConfig(variant="lite0", class_template="a {} here"), device="cpu")
+    assert other._class_embeddings_path() != path

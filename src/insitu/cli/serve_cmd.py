@@ -94,6 +94,14 @@ def run_serve(args: argparse.Namespace) -> int:
     url = f"http://{host}:{settings.port}"
     log.info("insitu viewer on %s/ , API on %s/api/v1 (docs: %s/api/v1/docs), data %s",
              url, url, url, settings.data_dir)  # fmt: skip
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level,
-                access_log=args.log_level == "debug")  # fmt: skip
+    # `insitu query` on this machine asks this server instead of loading a model itself.
+    from insitu.cli import local_server
+
+    here = "127.0.0.1" if settings.host in ("0.0.0.0", "::", "") else host
+    local_server.announce(settings.data_dir, f"http://{here}:{settings.port}", settings.token_path)
+    try:
+        uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level,
+                    access_log=args.log_level == "debug")  # fmt: skip
+    finally:
+        local_server.withdraw(settings.data_dir)
     return 0

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from insitu.cli.common import add_capture_arguments, capture_options
 from insitu.cli.fuse_cmd import add_fusion_arguments, fusion_config
-from insitu.defaults import DEFAULT_ENCODER, DEFAULT_SHARD_FRAMES
+from insitu.defaults import DEFAULT_ENCODER, DEFAULT_SHARD_FRAMES, DEFAULT_TEMPLATE
 from insitu.errors import ConfigError, NotFound
 from insitu.store import Store
 
@@ -143,11 +143,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("text")
     q.add_argument("--version", default="latest", help="version (default latest)")
     q.add_argument("--top", type=int, default=10, help="objects to list (default 10)")
-    q.add_argument("--template", default="a photo of {}", help="prompt template")
+    q.add_argument("--template", default=DEFAULT_TEMPLATE, help="prompt template")
     q.add_argument(
         "--out", type=Path, help="also write the heat-map mesh here, .glb or .ply (default: none)"
     )
     q.add_argument("--json", action="store_true", help="print JSON")
+    q.add_argument(
+        "--no-server",
+        action="store_true",
+        help="search in this process even when `insitu serve` runs on this data directory "
+        "(by default it is asked: it has the model and the scene loaded)",
+    )
     q.set_defaults(func=run_query)
 
     o = sub.add_parser("objects", help="list the objects of a space's version")
@@ -304,6 +310,14 @@ class StageLines:
 
 
 def run_query(args: argparse.Namespace) -> int:
+    if args.out is None and args.template == DEFAULT_TEMPLATE and not args.no_server:
+        from insitu.cli import local_server
+        from insitu.store import resolve_data_dir
+
+        data_dir = resolve_data_dir(args.data)
+        got = local_server.search(data_dir, args.space, args.version, args.text, args.top)
+        if got is not None:
+            return _print_query(args, got["version"], got["text"], got["negatives"], got["objects"])
     from insitu.query import QueryConfig
     from insitu.spaces import search
 
@@ -320,20 +334,28 @@ def run_query(args: argparse.Namespace) -> int:
 
         heat = scene_mesh(scene, relevance=res.relevance)
         heat.save(args.out, colors=res.heat_colors(scene.mesh.colors), up=scene.up)
+    objects = [o.to_dict() for o in res.objects]
+    _print_query(args, v.name, res.text, res.negatives, objects)
+    if args.out and not args.json:
+        print(f"heat map -> {args.out}")
+    return 0
+
+
+def _print_query(args, version: str, text: str, negatives: list, objects: list[dict]) -> int:
+    """One search's answer, from this process or from a running server alike."""
     if args.json:
         mesh = {"mesh": str(args.out)} if args.out else {}
-        print(json.dumps(res.to_dict() | {"version": v.name} | mesh, indent=2))
+        out = {"text": text, "negatives": negatives, "objects": objects, "version": version}
+        print(json.dumps(out | mesh, indent=2))
         return 0
-    print(f'{args.space}/{v.name}: "{res.text}" (negatives: {len(res.negatives)} scene classes)')
-    for i, o in enumerate(res.objects, 1):
-        shown = f"{o.name} ({o.key})" if o.name else o.key
-        why = "  (by its name)" if o.by_name else ""
+    print(f'{args.space}/{version}: "{text}" (negatives: {len(negatives)} scene classes)')
+    for i, o in enumerate(objects, 1):
+        shown = f"{o['name']} ({o['key']})" if o.get("name") else o["key"]
+        why = "  (by its name)" if o.get("by_name") else ""
         print(
-            f"{i:>3}. {shown:<28} {o.class_name:<18} score {o.score:+.3f}  "
-            f"relevance {o.relevance:.2f}{why}"
+            f"{i:>3}. {shown:<28} {o['class_name']:<18} score {o['score']:+.3f}  "
+            f"relevance {o['relevance']:.2f}{why}"
         )
-    if args.out:
-        print(f"heat map -> {args.out}")
     return 0
 
 

@@ -11,9 +11,13 @@ and no CLIP weights. The image side is closed-set: it only "sees" the 1000 Image
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
+import os
+import threading
 from dataclasses import dataclass
 from functools import cache, cached_property
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -203,9 +207,43 @@ class BridgeEncoder:
 
     @cached_property
     def class_embeddings(self) -> torch.Tensor:
-        """(1000, 384) sentence embeddings of the phrased class names, on :attr:`device`."""
+        """(1000, 384) sentence embeddings of the phrased class names, on :attr:`device`.
+
+        Kept in the user cache folder (:func:`~insitu.models.cache.default_cache_dir`, by
+        the text model's weights, the template and torchvision's class list): embedding them
+        costs 5-20 s of CPU and importing the class list a few more, in every process that
+        encodes images."""
+        path = self._class_embeddings_path()
+        try:
+            cached = np.load(path, allow_pickle=False)
+            if cached.shape == (1000, self.dim) and cached.dtype == np.float32:
+                return torch.from_numpy(cached).to(self.device)
+        except (OSError, ValueError):  # absent or unreadable: embed them again
+            pass
         prompts = [self.config.class_template.format(n) for n in self.class_names]
-        return self.text.encode(prompts).to(self.device)
+        emb = self.text.encode(prompts)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.stem}.{os.getpid()}.{threading.get_ident()}.tmp.npy")
+            np.save(tmp, emb.float().numpy())
+            os.replace(tmp, path)
+        except OSError:  # a read-only or full cache only costs the next process the time
+            pass
+        return emb.to(self.device)
+
+    def _class_embeddings_path(self) -> Path:
+        from importlib.metadata import version
+
+        from insitu.models.cache import default_cache_dir, weights_fingerprint
+
+        h = hashlib.blake2b(digest_size=12)
+        for part in (
+            weights_fingerprint([self.text.weights_file]),
+            self.config.class_template,
+            f"torchvision {version('torchvision')}",
+        ):
+            h.update(part.encode() + b"\0")
+        return default_cache_dir() / "bridge-classes" / f"{h.hexdigest()}.npy"
 
     @property
     def cache_key(self) -> str:

@@ -18,13 +18,13 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import torch
 
+from insitu.defaults import DEFAULT_TEMPLATE
 from insitu.errors import ConfigError, ShapeError
 from insitu.models.base import Encoder, FeatureMap
 from insitu.models.vocabulary import Vocabulary, coco_panoptic
 
-PROMPT_TEMPLATE = "a photo of {}"
+PROMPT_TEMPLATE = DEFAULT_TEMPLATE
 """The one prompt policy: class names for zero-shot semantics and search texts alike."""
-DEFAULT_TEMPLATE = PROMPT_TEMPLATE
 
 
 @runtime_checkable
