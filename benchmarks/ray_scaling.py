@@ -60,7 +60,6 @@ def main() -> None:
     from insitu.execution import LocalBackend
     from insitu.execution.ray_backend import RayBackend
     from insitu.fusion import FusionConfig
-    from insitu.fusion.io import volume_to_arrays
     from insitu.spaces import ProcessOptions, load_vocabulary
 
     opts = ProcessOptions(
@@ -124,7 +123,7 @@ def main() -> None:
             wall = time.perf_counter() - t0
             t = fused.timings.extra
             print(f"{size:>12} {t['shards']:>7} {t['bytes_per_frame'] / 1e6:9.1f} {wall:8.1f}")
-    volume_mb = sum(a.nbytes for a in volume_to_arrays(local.volume)[1].values()) / 1e6
+    volume_mb = sum(a.nbytes for a in local.volume.to_arrays()[1].values()) / 1e6
     print(
         f"\nthe whole capture's volume: {volume_mb:.0f} MB ({volume_mb / n:.1f} MB per frame if sent once)"
     )

@@ -9,12 +9,11 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
-from tqdm import tqdm
-
 from insitu.capture.base import CaptureOptions
 from insitu.capture.frame import Frame
 from insitu.defaults import DEFAULT_ENCODER
 from insitu.fusion import COLOR, ChannelSpec, FusionConfig, Volume
+from insitu.fusion.pipeline import Timings, fuse_frames
 from insitu.models.base import Encoder
 from insitu.models.segment import PROMPT_TEMPLATE, Segmenter
 from insitu.models.vocabulary import Vocabulary
@@ -49,26 +48,6 @@ class ProcessOptions:
     (:mod:`insitu.scene.appearance`; re-reads a sample of the capture's frames)."""
 
 
-@dataclass
-class Timings:
-    encode_s: float = 0.0
-    fuse_s: float = 0.0
-    scene_s: float = 0.0
-    frames: int = 0
-    extra: dict = field(default_factory=dict)
-    """Backend facts (workers, shards, bytes moved), merged into :meth:`to_dict`."""
-
-    def to_dict(self) -> dict:
-        return {
-            "encode_s": round(self.encode_s, 3),
-            "fuse_s": round(self.fuse_s, 3),
-            "scene_s": round(self.scene_s, 3),
-            "frames": self.frames,
-            "fuse_ms_per_frame": round(1000 * self.fuse_s / max(1, self.frames), 2),
-            "encode_ms_per_frame": round(1000 * self.encode_s / max(1, self.frames), 2),
-        } | self.extra
-
-
 def semantic_volume(
     config: FusionConfig, encoder: Encoder, segmenter: Segmenter, *, device=None
 ) -> Volume:
@@ -93,20 +72,25 @@ def fuse_semantic(
     timings: Timings | None = None,
 ) -> Timings:
     """Encode each frame and integrate geometry, colour, features and class probabilities."""
-    t = timings or Timings()
-    bar = tqdm(frames, total=total, desc="encode+fuse", unit="frame", disable=not progress)
-    for i, frame in enumerate(bar):
-        t0 = time.perf_counter()
+
+    def maps(frame: Frame) -> dict:
         fmap = encoder.encode_image_dense(frame.rgb)
-        probs = segmenter.segment(frame.rgb, fmap)
-        t1 = time.perf_counter()
-        volume.integrate(frame, maps={FEATURE: fmap, SEMANTIC: probs})
-        t.encode_s += t1 - t0
-        t.fuse_s += time.perf_counter() - t1
-        t.frames += 1
+        return {FEATURE: fmap, SEMANTIC: segmenter.segment(frame.rgb, fmap)}
+
+    def on_frame(i: int, _frame: Frame) -> None:
         if on_progress is not None and total:
             on_progress(0.9 * (i + 1) / total, "fuse")
-    bar.close()
+
+    _, t = fuse_frames(
+        frames,
+        volume=volume,
+        maps=maps,
+        total=total,
+        progress=progress,
+        on_frame=on_frame,
+        timings=timings,
+        desc="encode+fuse",
+    )
     return t
 
 

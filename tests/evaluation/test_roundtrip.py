@@ -33,7 +33,7 @@ def fused(tmp_path_factory):
 
 def test_reconstruction_is_within_one_voxel(fused):
     cap, scene, stats = fused
-    assert stats.frames_used == 24
+    assert stats.frames == 24
     rec = evaluate(cap, scene).sections["reconstruction"]
     assert rec["available"]
     assert rec["accuracy_mm"] < VOXEL * 1000

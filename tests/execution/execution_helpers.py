@@ -9,7 +9,6 @@ import numpy as np
 import torch
 
 from insitu.fusion.blockindex import pack_keys_torch
-from insitu.fusion.io import volume_to_arrays
 
 N_FRAMES = 20
 
@@ -24,7 +23,7 @@ def broken_copy(capture: Path, dest: Path, frame: int) -> Path:
 def canonical(vol) -> dict[str, np.ndarray]:
     """A volume's arrays with blocks in key order and pooled rows in voxel order, so that
     volumes built in different orders compare array by array."""
-    header, x = volume_to_arrays(vol)
+    header, x = vol.to_arrays()
     nvox = vol.nvox
     keys = pack_keys_torch(torch.from_numpy(x["block_coords"])).numpy()
     order = np.argsort(keys)

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import pytest
+import torch
 from execution_helpers import N_FRAMES, assert_same_volume, broken_copy
 
 from insitu.capture import open_capture
 from insitu.errors import ConfigError, InsituError
 from insitu.execution import LocalBackend, ShardFuser, plan_shards
 from insitu.fusion import ChannelSpec, FusionConfig, Volume
-from insitu.fusion.io import merge_volume_arrays, volume_from_arrays, volume_to_arrays
+from insitu.models.base import FeatureMap
 from insitu.spaces import load_vocabulary
 from insitu.synth.oracle import OracleEncoder
 
@@ -39,29 +40,30 @@ def test_reduced_shards_equal_the_local_volume(capture, options, oracle):
         assert report.frames == shard.n_frames and report.nbytes > 0
         partials.append(partial)
     # A tree: ((0 + 1) + 2), the order Ray's reduction may take.
-    total = merge_volume_arrays(merge_volume_arrays(partials[0], partials[1]), partials[2])
-    assert_same_volume(volume_from_arrays(*total), whole.volume)
+    total = fuser.merge(fuser.merge(partials[0], partials[1])[1], partials[2])[1]
+    assert_same_volume(Volume.from_arrays(*total), whole.volume)
 
 
-def test_array_merge_equals_volume_merge(capture):
+def test_merged_arrays_equal_the_volume_of_all_frames(capture):
     frames = list(open_capture(capture))
     cfg = FusionConfig(voxel_size_m=0.05)
     channels = (ChannelSpec("color", 3), ChannelSpec("feat", 4, pooled=True))
-    a, b = (
-        Volume(cfg, channels=channels, device="cpu"),
-        Volume(cfg, channels=channels, device="cpu"),
-    )
+    a, b, whole = (Volume(cfg, channels=channels, device="cpu") for _ in range(3))
+    fmap = FeatureMap.regular(torch.arange(12 * 16 * 4.0).reshape(12, 16, 4), frames[0].color_hw)
     for i, f in enumerate(frames[:8]):
-        (a if i < 5 else b).integrate(f, maps={})
-    merged = volume_from_arrays(*merge_volume_arrays(volume_to_arrays(a), volume_to_arrays(b)))
-    assert_same_volume(merged, a.merge_(b))
+        (a if i < 5 else b).integrate(f, maps={"feat": fmap})
+        whole.integrate(f, maps={"feat": fmap})
+    merged = Volume.from_arrays(*a.to_arrays()).merge_arrays_(*b.to_arrays())
+    assert merged.channels["feat"].n_rows > 0
+    assert_same_volume(merged, whole)
+    assert_same_volume(a.merge_(b), whole)
 
 
 def test_merge_refuses_other_voxel_size():
-    a = volume_to_arrays(Volume(FusionConfig(voxel_size_m=0.04), device="cpu"))
-    b = volume_to_arrays(Volume(FusionConfig(voxel_size_m=0.05), device="cpu"))
+    a = Volume(FusionConfig(voxel_size_m=0.04), device="cpu")
+    b = Volume(FusionConfig(voxel_size_m=0.05), device="cpu").to_arrays()
     with pytest.raises(InsituError, match="cannot merge"):
-        merge_volume_arrays(a, b)
+        a.merge_arrays_(*b)
 
 
 def test_failing_frame_is_reported_with_its_index_and_cause(capture, options, oracle, tmp_path):

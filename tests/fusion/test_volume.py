@@ -103,9 +103,7 @@ class TestMerge:
         # The camera sums behind the gravity prior merge by addition too, as arrays also.
         np.testing.assert_allclose(a.view_down_sum, whole.view_down_sum, atol=1e-9)
         np.testing.assert_allclose(a.view_origin_sum, whole.view_origin_sum, atol=1e-9)
-        from insitu.fusion.io import merge_volume_arrays, volume_to_arrays
-
-        header, _ = merge_volume_arrays(volume_to_arrays(b), volume_to_arrays(b))
+        header, _ = Volume.from_arrays(*b.to_arrays()).merge_arrays_(*b.to_arrays()).to_arrays()
         np.testing.assert_allclose(header["view_down_sum"], 2 * b.view_down_sum)
 
     def test_merge_rejects_other_voxel_size(self):

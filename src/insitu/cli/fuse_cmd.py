@@ -58,17 +58,17 @@ def run_fuse(args: argparse.Namespace) -> int:
         total=len(reader),
         progress=not args.no_progress,
     )
-    mesh = extract_mesh(vol, progress=not args.no_progress)
+    mesh = extract_mesh(vol)
     args.out.mkdir(parents=True, exist_ok=True)
     save_volume(vol, args.out)
     mesh.save(args.out / "mesh.ply")
     mesh.save(args.out / "mesh.glb")
     skipped = reader.skipped.count
     print(
-        f"fused {stats.frames_used} frames ({skipped} skipped{': ' + reader.skipped.summary() if skipped else ''}) "
+        f"fused {stats.frames} frames ({skipped} skipped{': ' + reader.skipped.summary() if skipped else ''}) "
         f"at {vol.config.voxel_size_m * 100:g} cm: {vol.n_blocks} blocks, "
         f"{vol.observed_voxels():,} observed voxels, mesh {mesh.n_vertices:,} vertices / "
-        f"{mesh.n_faces:,} faces; {stats.ms_per_frame:.1f} ms/frame, "
+        f"{mesh.n_faces:,} faces; {stats.fuse_ms_per_frame:.1f} ms/frame, "
         f"{time.perf_counter() - t0:.1f} s total -> {args.out}/"
     )
     return 0

@@ -30,8 +30,7 @@ from insitu.defaults import DEFAULT_SHARD_FRAMES
 from insitu.errors import ConfigError, InsituError, describe
 from insitu.execution.base import FusedCapture, ShardError
 from insitu.execution.shards import Partial, Shard, ShardFuser, ShardReport, plan_shards
-from insitu.fusion import FusionConfig
-from insitu.fusion.io import volume_from_arrays
+from insitu.fusion import FusionConfig, Volume
 from insitu.models.vocabulary import Vocabulary
 from insitu.pipeline import ProgressFn, Timings
 
@@ -376,7 +375,7 @@ class RayBackend:
         # Every shard returns a partial (an empty one when all its frames were skipped), and
         # a reader always selects at least one frame: exactly one partial is left.
         (last,) = ready
-        volume = volume_from_arrays(*ray.get(last), device=options.device)
+        volume = Volume.from_arrays(*ray.get(last), device=options.device)
         wall = time.perf_counter() - t0
         timings.extra |= {
             "backend": self.name,

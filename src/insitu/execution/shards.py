@@ -1,9 +1,9 @@
 """Shards: contiguous runs of a capture's frames, fused independently into partial volumes.
 
-A partial volume travels as ``(header, arrays)`` (:func:`insitu.fusion.io.volume_to_arrays`):
+A partial volume travels as ``(header, arrays)`` (:meth:`insitu.fusion.Volume.to_arrays`):
 plain numpy arrays of (weighted sum, weight) pairs and a JSON-able header, which Ray's object
 store holds without copies. Partials reduce by addition
-(:func:`~insitu.fusion.io.merge_volume_arrays`).
+(:meth:`~insitu.fusion.Volume.merge_arrays_`).
 
 Contiguous shards (rather than every N-th frame) keep each partial small: consecutive frames
 see the same part of the room, so a shard's partial covers one region, not the whole space.
@@ -19,8 +19,7 @@ import numpy as np
 from insitu.capture import CaptureOptions, open_capture
 from insitu.capture.base import CaptureReader, SkipLog
 from insitu.errors import ConfigError
-from insitu.fusion import FusionConfig
-from insitu.fusion.io import merge_volume_arrays, volume_to_arrays
+from insitu.fusion import FusionConfig, Volume
 from insitu.models.base import Encoder
 from insitu.models.segment import ZeroShotSegmenter
 from insitu.models.vocabulary import Vocabulary
@@ -133,7 +132,7 @@ class ShardFuser:
             timings = fuse_semantic(
                 frames(), volume, self.encoder, self.segmenter, progress=False, timings=Timings()
             )
-            partial = volume_to_arrays(volume)
+            partial = volume.to_arrays()
         except Exception as exc:  # reported to the driver with the frame that failed
             where = f"frame {current}"
             try:
@@ -150,5 +149,5 @@ class ShardFuser:
 
     def merge(self, a: Partial, b: Partial) -> tuple[ShardReport, Partial]:
         """The partial of both (sums and weights added voxel by voxel), and its size."""
-        out = merge_volume_arrays(a, b)
+        out = Volume.from_arrays(*a).merge_arrays_(*b).to_arrays()
         return ShardReport(None, nbytes=partial_nbytes(out)), out

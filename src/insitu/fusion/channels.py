@@ -48,6 +48,40 @@ class Channel:
         per_row = (self.spec.width + 1) * 4
         return rows * per_row + (n_blocks * self.nvox * 4 if self.spec.pooled else 0)
 
+    # ---------------------------------------------------------------------- as arrays
+    def to_arrays(self, n_blocks: int) -> dict[str, np.ndarray]:
+        """The running sums as numpy arrays: ``sum`` (rows, C) and ``weight`` (rows,), per
+        voxel of the ``n_blocks`` blocks (dense), or per sampled voxel with their flat voxel
+        indices in ``voxels`` (pooled, in voxel order)."""
+        if not self.spec.pooled:
+            n = n_blocks * self.nvox
+            return {"sum": self.sum[:n].cpu().numpy(), "weight": self.w[:n].cpu().numpy()}
+        slots = self.slots[: n_blocks * self.nvox].cpu().numpy()
+        voxels = np.flatnonzero(slots >= 0)
+        rows = slots[voxels]
+        return {
+            "voxels": voxels.astype(np.int64),
+            "sum": self.sum[: self.n_rows].cpu().numpy()[rows],
+            "weight": self.w[: self.n_rows].cpu().numpy()[rows],
+        }
+
+    def load_arrays(self, arrays: dict[str, np.ndarray], n_blocks: int) -> None:
+        """Set the sums of a channel with room for ``n_blocks`` blocks and nothing sampled
+        yet from :meth:`to_arrays` output."""
+        s = torch.as_tensor(arrays["sum"], device=self.device)
+        w = torch.as_tensor(arrays["weight"], device=self.device)
+        if not self.spec.pooled:
+            n = n_blocks * self.nvox
+            self.sum[:n] = s
+            self.w[:n] = w
+            return
+        voxels = torch.as_tensor(arrays["voxels"], device=self.device)
+        self._reserve_rows(len(voxels))
+        self.slots[voxels] = torch.arange(len(voxels), dtype=torch.int32, device=self.device)
+        self.sum[: len(voxels)] = s
+        self.w[: len(voxels)] = w
+        self.n_rows = len(voxels)
+
     # -------------------------------------------------------------------------- access
     def rows_for(self, flat: torch.Tensor) -> torch.Tensor:
         """Storage rows of flat voxel indices (-1 where a pooled channel has none)."""
@@ -161,24 +195,23 @@ class Channel:
             )
             self.n_rows += len(new)
 
-    def merge_(self, other: Channel, rows: torch.Tensor, n_other_blocks: int) -> None:
-        """Add ``other``'s sums; ``rows[i]`` is this volume's block for other's block i."""
+    def add_arrays(self, arrays: dict[str, np.ndarray], rows: torch.Tensor) -> None:
+        """Add another volume's channel sums (its :meth:`to_arrays`); ``rows[i]`` is this
+        volume's block for the other volume's block i."""
         nv = self.nvox
-        local = torch.arange(nv, device=self.device)
-        flat_here = (rows.to(torch.int64)[:, None] * nv + local).reshape(-1)
+        s = torch.as_tensor(arrays["sum"], device=self.device)
+        w = torch.as_tensor(arrays["weight"], device=self.device)
+        rows = rows.to(torch.int64)
         if not self.spec.pooled:
-            n = n_other_blocks * nv
-            self.sum.index_add_(0, flat_here, other.sum[:n].to(self.device))
-            self.w.index_add_(0, flat_here, other.w[:n].to(self.device))
-            return
-        their_slots = other.slots[: n_other_blocks * nv].to(self.device).to(torch.int64)
-        has = their_slots >= 0
-        target = flat_here[has]
-        self._assign_torch(target)
-        dst = self.slots[target].to(torch.int64)
-        src = their_slots[has]
-        self.sum.index_add_(0, dst, other.sum.to(self.device)[src])
-        self.w.index_add_(0, dst, other.w.to(self.device)[src])
+            local = torch.arange(nv, device=self.device)
+            target = (rows[:, None] * nv + local).reshape(-1)
+        else:
+            voxels = torch.as_tensor(arrays["voxels"], device=self.device).to(torch.int64)
+            flat = rows[voxels // nv] * nv + voxels % nv
+            self._assign_torch(flat)
+            target = self.slots[flat].to(torch.int64)
+        self.sum.index_add_(0, target, s.to(self.sum.dtype))
+        self.w.index_add_(0, target, w.to(self.w.dtype))
 
 
 def _np(a) -> np.ndarray:

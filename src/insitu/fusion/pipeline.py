@@ -1,27 +1,50 @@
-"""Fusing a whole capture, with progress and a summary."""
+"""The fusion loop: frames (and, optionally, each frame's feature maps) into a volume, timed.
+
+Every front end fuses through :func:`fuse_frames`: ``insitu fuse`` (geometry and colour), and
+:func:`insitu.pipeline.fuse_semantic` (features and class probabilities from an encoder), locally
+or per Ray shard.
+"""
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from tqdm import tqdm
 
 from insitu.capture.frame import Frame
 from insitu.fusion.config import COLOR, ChannelSpec, FusionConfig
 from insitu.fusion.volume import Volume
+from insitu.models.base import FeatureMap
+
+MapsFn = Callable[[Frame], dict[str, FeatureMap]]
+"""A frame's maps for the volume's channels other than colour (e.g. encoder features)."""
 
 
 @dataclass
-class FuseStats:
-    frames_used: int = 0
-    frames_skipped: int = 0
-    seconds: float = 0.0
+class Timings:
+    encode_s: float = 0.0
+    """Time spent computing the frames' maps (the encoder and segmenter)."""
+    fuse_s: float = 0.0
+    scene_s: float = 0.0
+    frames: int = 0
+    extra: dict = field(default_factory=dict)
+    """Backend facts (workers, shards, bytes moved), merged into :meth:`to_dict`."""
 
     @property
-    def ms_per_frame(self) -> float:
-        return 1000 * self.seconds / max(1, self.frames_used)
+    def fuse_ms_per_frame(self) -> float:
+        return 1000 * self.fuse_s / max(1, self.frames)
+
+    def to_dict(self) -> dict:
+        return {
+            "encode_s": round(self.encode_s, 3),
+            "fuse_s": round(self.fuse_s, 3),
+            "scene_s": round(self.scene_s, 3),
+            "frames": self.frames,
+            "fuse_ms_per_frame": round(self.fuse_ms_per_frame, 2),
+            "encode_ms_per_frame": round(1000 * self.encode_s / max(1, self.frames), 2),
+        } | self.extra
 
 
 def fuse_frames(
@@ -31,25 +54,33 @@ def fuse_frames(
     volume: Volume | None = None,
     channels: tuple[ChannelSpec, ...] = (COLOR,),
     device=None,
+    maps: MapsFn | None = None,
     total: int | None = None,
     progress: bool = True,
     on_frame: Callable[[int, Frame], None] | None = None,
-) -> tuple[Volume, FuseStats]:
-    """Integrate ``frames`` into ``volume`` (a new one from ``config`` when None).
+    timings: Timings | None = None,
+    desc: str = "fuse",
+) -> tuple[Volume, Timings]:
+    """Integrate ``frames`` into ``volume`` (a new one from ``config`` and ``channels`` when
+    None), with ``maps(frame)`` for its other channels when given.
 
-    ``on_frame(i, frame)`` is called after each frame (for job progress reporting).
+    ``on_frame(i, frame)`` is called after each frame (for job progress reporting). Returns
+    the volume and ``timings`` (a new one when None) with this run's times added.
     """
-    vol = volume or Volume(config, channels=channels, device=device)
-    stats = FuseStats()
-    t0 = time.perf_counter()
-    bar = tqdm(frames, total=total, desc="fuse", unit="frame", disable=not progress)
+    vol = volume if volume is not None else Volume(config, channels=channels, device=device)
+    t = timings or Timings()
+    bar = tqdm(frames, total=total, desc=desc, unit="frame", disable=not progress)
     for i, frame in enumerate(bar):
-        vol.integrate(frame)
-        stats.frames_used += 1
+        t0 = time.perf_counter()
+        frame_maps = maps(frame) if maps is not None else None
+        t1 = time.perf_counter()
+        vol.integrate(frame, maps=frame_maps)
+        t.encode_s += t1 - t0
+        t.fuse_s += time.perf_counter() - t1
+        t.frames += 1
         if on_frame is not None:
             on_frame(i, frame)
-        if stats.frames_used % 10 == 0:
+        if t.frames % 10 == 0:
             bar.set_postfix(blocks=vol.n_blocks, refresh=False)
     bar.close()
-    stats.seconds = time.perf_counter() - t0
-    return vol, stats
+    return vol, t

@@ -11,12 +11,14 @@ torch ops that compute the same thing.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 
 from insitu.capture.frame import Frame
 from insitu.device import resolve_device
-from insitu.errors import ConfigError, ShapeError
+from insitu.errors import ConfigError, InsituError, ShapeError
 from insitu.fusion import kernels_numba as kn
 from insitu.fusion import kernels_torch as kt
 from insitu.fusion.blockindex import (
@@ -29,6 +31,13 @@ from insitu.fusion.channels import Channel
 from insitu.fusion.config import COLOR, ChannelSpec, FusionConfig
 from insitu.fusion.weights import cell_depths, view_weights
 from insitu.models.base import FeatureMap
+
+ARRAYS_FORMAT = "insitu-volume"
+ARRAYS_FORMAT_VERSION = 2
+"""Of :meth:`Volume.to_arrays` and the files of :mod:`insitu.fusion.io`: 1, exact sums; 2
+adds the compact file layout (``pooled: "mean_fp16"``)."""
+VIEW_SUMS = ("view_down_sum", "view_origin_sum")
+"""Per-frame camera sums a volume keeps beside its voxels (added when volumes merge)."""
 
 
 class Volume:
@@ -347,28 +356,106 @@ class Volume:
 
         Both volumes must share voxel size, truncation, block size and channels.
         """
-        mine = (self.config.voxel_size_m, self.config.trunc_voxels, self.config.block_voxels)
-        theirs = (other.config.voxel_size_m, other.config.trunc_voxels, other.config.block_voxels)
+        return self.merge_arrays_(*other.to_arrays())
+
+    def merge_arrays_(self, header: dict, arrays: dict[str, np.ndarray]) -> Volume:
+        """Add a volume given as :meth:`to_arrays` output (a Ray partial, say) into this one,
+        without building it; returns self. The sums add exactly: each voxel of the other
+        volume lands on one voxel here."""
+        geometry = ("voxel_size_m", "trunc_voxels", "block_voxels")
+        mine = tuple(getattr(self.config, k) for k in geometry)
+        theirs = tuple(header["config"][k] for k in geometry)
         if mine != theirs:
             raise ConfigError(
                 f"cannot merge volumes with (voxel, trunc, block) {mine} and {theirs}"
             )
-        if [c.spec for c in self.channels.values()] != [c.spec for c in other.channels.values()]:
+        specs = [ChannelSpec(**c) for c in header["channels"]]
+        if [c.spec for c in self.channels.values()] != specs:
             raise ConfigError("cannot merge volumes with different channels")
-        rows = self.rows_of(other.block_coords, allocate=True)
-        self._tsdf_sum[rows] += other.tsdf_sum.to(self.device)
-        self._weight[rows] += other.weight.to(self.device)
-        for name, ch in self.channels.items():
-            ch.merge_(other.channels[name], rows, other.n_blocks)
-        self.frames_integrated += other.frames_integrated
-        self.view_down_sum += other.view_down_sum
-        self.view_origin_sum += other.view_origin_sum
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+            coords = torch.as_tensor(arrays["block_coords"], device=self.device)
+            rows = self.rows_of(coords, allocate=True)
+            self._tsdf_sum.index_add_(
+                0, rows, torch.as_tensor(arrays["tsdf_sum"], device=self.device)
+            )
+            self._weight.index_add_(0, rows, torch.as_tensor(arrays["weight"], device=self.device))
+            for name, ch in self.channels.items():
+                prefix = f"{name}."
+                ch.add_arrays(
+                    {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}, rows
+                )
+        self.frames_integrated += int(header.get("frames_integrated", 0))
+        for key in VIEW_SUMS:
+            getattr(self, key)[:] += np.asarray(header.get(key, (0.0, 0.0, 0.0)), np.float64)
         return self
+
+    # -------------------------------------------------------------------------- as arrays
+    def to_arrays(self) -> tuple[dict, dict[str, np.ndarray]]:
+        """The volume as a JSON-able header and numpy arrays of its exact running sums
+        (``block_coords``, ``tsdf_sum``, ``weight``, and ``NAME.sum`` / ``NAME.weight`` /
+        ``NAME.voxels`` per channel, see :meth:`Channel.to_arrays`): what files and Ray's
+        object store hold. :meth:`from_arrays` reads it back."""
+        from insitu import __version__
+
+        arrays = {
+            "block_coords": self.block_coords.cpu().numpy(),
+            "tsdf_sum": self.tsdf_sum.cpu().numpy(),
+            "weight": self.weight.cpu().numpy(),
+        }
+        for name, ch in self.channels.items():
+            arrays |= {f"{name}.{k}": v for k, v in ch.to_arrays(self.n_blocks).items()}
+        header = {
+            "format": ARRAYS_FORMAT,
+            "format_version": ARRAYS_FORMAT_VERSION,
+            "software": f"insitu {__version__}",
+            "config": self.config.to_dict(),
+            "channels": [
+                {"name": c.spec.name, "width": c.spec.width, "pooled": c.spec.pooled}
+                for c in self.channels.values()
+            ],
+            "n_blocks": self.n_blocks,
+            "frames_integrated": self.frames_integrated,
+        } | {key: [float(v) for v in getattr(self, key)] for key in VIEW_SUMS}
+        return header, arrays
+
+    @classmethod
+    def from_arrays(
+        cls,
+        header: dict,
+        arrays: dict[str, np.ndarray],
+        *,
+        device: str | torch.device | None = None,
+    ) -> Volume:
+        """The volume :meth:`to_arrays` gave ``(header, arrays)`` for (arrays may be read-only:
+        they are copied). Raises KeyError for a missing array, InsituError for duplicate
+        blocks."""
+        specs = tuple(ChannelSpec(**c) for c in header["channels"])
+        vol = cls(FusionConfig(**header["config"]), channels=specs, device=device)
+        with warnings.catch_warnings():
+            # Arrays from np.load or Ray's object store are read-only; they are only read
+            # here (copied into the volume's own tensors), never written.
+            warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+            coords = torch.as_tensor(arrays["block_coords"], dtype=torch.int32, device=vol.device)
+            keys = pack_keys_torch(coords)
+            if len(torch.unique(keys)) != len(keys):
+                raise InsituError("volume has duplicate block coordinates")
+            rows = vol._append_keys(keys)
+            vol._tsdf_sum[rows] = torch.as_tensor(arrays["tsdf_sum"], device=vol.device)
+            vol._weight[rows] = torch.as_tensor(arrays["weight"], device=vol.device)
+            for name, ch in vol.channels.items():
+                prefix = f"{name}."
+                ch.load_arrays(
+                    {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)},
+                    vol.n_blocks,
+                )
+        vol.frames_integrated = int(header.get("frames_integrated", 0))
+        # Volumes written before the view priors existed have none (zeros: no prior).
+        for key in VIEW_SUMS:
+            setattr(vol, key, np.asarray(header.get(key, (0.0, 0.0, 0.0)), np.float64))
+        return vol
 
     # ----------------------------------------------------------------------------- device
     def to(self, device: str | torch.device) -> Volume:
         """A copy of this volume on ``device``."""
-        from insitu.fusion.io import volume_from_arrays, volume_to_arrays
-
-        header, arrays = volume_to_arrays(self)
-        return volume_from_arrays(header, arrays, device=device)
+        return Volume.from_arrays(*self.to_arrays(), device=device)
