@@ -6,9 +6,11 @@ Only integration is timed (frame decoding is shared and excluded). Prints, per v
 
     2 cm: ours 14.1 ms/frame (median), open3d 15.0 ms/frame ... ratio ours/open3d = 0.94
 
-then the symmetric Chamfer distance between the two meshes (mean of the two directed mean
-nearest-neighbour distances between points sampled on each mesh) and peak RSS; a second run
-of our engine alone gives its own peak RSS.
+then mesh extraction from the fused volumes (median of 5 interleaved runs each, and our first
+call, which also loads numba's compiled kernels from its cache), the symmetric Chamfer distance
+between the two meshes (mean of the two directed mean nearest-neighbour distances between
+points sampled on each mesh) and peak RSS; a second run of our engine alone gives its own peak
+RSS. The 1-minute load average is printed beside each figure (the machine is shared).
 
 Needs the ``bench`` extra (``pip install -e .[bench]``; Open3D needs the system library
 libusb-1.0-0). Usage: ``python benchmarks/fusion_vs_open3d.py [--frames 1000] [--voxel 0.02 0.04]``
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -28,6 +31,7 @@ import numpy as np
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "7scenes-redkitchen"
 DEPTH_MAX_M = 4.0
+MESH_REPEATS = 5
 
 
 def peak_rss_mb() -> float:
@@ -63,25 +67,34 @@ def run_one(voxel: float, frames: int, stride: int, ours_only: bool) -> dict:
             _open3d_integrate(o3d_state, frame, depth_mm)
             if i > 0:
                 t_o3d.append(time.perf_counter() - t2)
-    t0 = time.perf_counter()
-    mesh = extract_mesh(vol, min_weight=2.0)  # Open3D's weight_threshold=3 on integer weights
+    load = os.getloadavg()[0]
+    t_mesh, t_o3d_mesh = [], []
+    for _ in range(MESH_REPEATS):
+        t0 = time.perf_counter()
+        mesh = extract_mesh(vol, min_weight=2.0)  # Open3D's weight_threshold=3 on integer weights
+        t_mesh.append(time.perf_counter() - t0)
+        if o3d_state is not None:
+            t0 = time.perf_counter()
+            o3d_mesh = o3d_state["vbg"].extract_triangle_mesh(weight_threshold=3.0).to_legacy()
+            t_o3d_mesh.append(time.perf_counter() - t0)
     out = {
         "voxel": voxel,
         "frames": len(t_ours) + 1,
+        "load_fuse": load,
+        "load_mesh": os.getloadavg()[0],
         "ours_ms_median": 1000 * float(np.median(t_ours)),
         "ours_ms_mean": 1000 * float(np.mean(t_ours)),
-        "ours_mesh_s": time.perf_counter() - t0,
+        "ours_mesh_ms": 1000 * float(np.median(t_mesh)),
+        "ours_mesh_first_ms": 1000 * t_mesh[0],
         "ours_vertices": mesh.n_vertices,
         "ours_blocks": vol.n_blocks,
         "ours_volume_mb": vol.nbytes() / 2**20,
     }
     if o3d_state is not None:
-        t0 = time.perf_counter()
-        o3d_mesh = o3d_state["vbg"].extract_triangle_mesh(weight_threshold=3.0).to_legacy()
         out |= {
             "o3d_ms_median": 1000 * float(np.median(t_o3d)),
             "o3d_ms_mean": 1000 * float(np.mean(t_o3d)),
-            "o3d_mesh_s": time.perf_counter() - t0,
+            "o3d_mesh_ms": 1000 * float(np.median(t_o3d_mesh)),
             "o3d_vertices": len(o3d_mesh.vertices),
             "chamfer_mm": 1000 * _chamfer(mesh, o3d_mesh),
         }
@@ -173,12 +186,17 @@ def main() -> None:
         print(
             f"{cm}: ours {r['ours_ms_median']:.1f} ms/frame (median; mean {r['ours_ms_mean']:.1f}), "
             f"open3d {r['o3d_ms_median']:.1f} ms/frame (median; mean {r['o3d_ms_mean']:.1f}), "
-            f"ratio ours/open3d = {r['ours_ms_median'] / r['o3d_ms_median']:.2f}"
+            f"ratio ours/open3d = {r['ours_ms_median'] / r['o3d_ms_median']:.2f} "
+            f"(load {r['load_fuse']:.2f})"
         )
         print(
-            f"    chamfer(ours, open3d) = {r['chamfer_mm']:.2f} mm ({r['chamfer_mm'] / (voxel * 1000):.2f} voxel); "
-            f"mesh extraction ours {r['ours_mesh_s']:.1f} s, open3d {r['o3d_mesh_s']:.1f} s; "
+            f"    mesh extraction ours {r['ours_mesh_ms']:.0f} ms (median of {MESH_REPEATS}; first "
+            f"call {r['ours_mesh_first_ms']:.0f} ms), open3d {r['o3d_mesh_ms']:.0f} ms, ratio "
+            f"ours/open3d = {r['ours_mesh_ms'] / r['o3d_mesh_ms']:.2f} (load {r['load_mesh']:.2f}); "
             f"vertices ours {r['ours_vertices']:,}, open3d {r['o3d_vertices']:,}"
+        )
+        print(
+            f"    chamfer(ours, open3d) = {r['chamfer_mm']:.2f} mm ({r['chamfer_mm'] / (voxel * 1000):.2f} voxel)"
         )
         print(
             f"    peak RSS both engines {r['peak_rss_mb']:.0f} MB; ours alone {alone['peak_rss_mb']:.0f} MB "
