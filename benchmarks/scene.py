@@ -8,7 +8,8 @@ For each voxel size, in a fresh process (so peak RSS is that run's):
   (D + C) x 4 bytes), as a ratio;
 - query latency p50 / p95 over 50 different queries, with the text embedding (a new text)
   and without (a text seen before: scoring every vertex and ranking objects only);
-- peak RSS.
+- peak RSS, and the peak reached by the end of each stage (models loaded, fusion, scene
+  building, object-centred views, saving, search), with the load average.
 
 The first run fills the feature cache (reported as the encoder's ms/frame); later runs read it.
 Usage: ``python benchmarks/scene.py [--frames 1000] [--voxel 0.04 0.02] [--encoder bridge:lite0]``
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import shutil
 import subprocess
@@ -96,11 +98,23 @@ def child(voxel: float, frames: int, encoder_spec: str, cache: str) -> dict:
     from insitu.threads import apply_thread_budget
 
     apply_thread_budget(2)
+    stages: dict[str, float] = {}
+
+    def stage_done(name: str) -> None:
+        stages[name] = peak_rss_mb()
+
+    def on_progress(_fraction: float, stage: str) -> None:
+        if stage == "scene":  # fusion is over, post-processing starts
+            stage_done("fusion")
+        elif stage == "done":  # mesh, surface voxels, objects; object views come next
+            stage_done("scene")
+
     reader = open_capture(
         DATA, CaptureOptions(max_frames=frames, color_intrinsics=(525, 525, 314, 238))
     )
     encoder = load_encoder(encoder_spec, cache_dir=cache)
     segmenter = ZeroShotSegmenter(encoder, coco_panoptic())
+    stage_done("models")
     t0 = time.perf_counter()
     scene, _, tm = process_frames(
         reader,
@@ -109,12 +123,16 @@ def child(voxel: float, frames: int, encoder_spec: str, cache: str) -> dict:
         fusion=FusionConfig(voxel_size_m=voxel, weight_mode="quality"),
         total=len(reader),
         progress=False,
+        on_progress=on_progress,
     )
     wall = time.perf_counter() - t0
+    stage_done("object views")
+    load = os.getloadavg()[0]
     out = Path(tempfile.mkdtemp())
     t1 = time.perf_counter()
     save_scene(scene, out)
     save_s = time.perf_counter() - t1
+    stage_done("save")
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     c = np.asarray(scene.voxel_coords)
     bbox_voxels = int(np.prod(c.max(0) - c.min(0) + 1))
@@ -130,6 +148,7 @@ def child(voxel: float, frames: int, encoder_spec: str, cache: str) -> dict:
         t = time.perf_counter()
         search(q)
         lat_warm.append(time.perf_counter() - t)
+    stage_done("search")
     shutil.rmtree(out)
     return {
         "voxel": voxel,
@@ -150,8 +169,14 @@ def child(voxel: float, frames: int, encoder_spec: str, cache: str) -> dict:
         "query_p95_ms": 1000 * float(np.percentile(lat, 95)),
         "query_warm_p50_ms": 1000 * float(np.percentile(lat_warm, 50)),
         "query_warm_p95_ms": 1000 * float(np.percentile(lat_warm, 95)),
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_rss_mb": peak_rss_mb(),
+        "stage_peak_rss_mb": stages,
+        "load": load,
     }
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def warm_cache(frames: int, encoder_spec: str, cache: str) -> tuple[int, float]:
@@ -229,6 +254,8 @@ def main() -> None:
             f"embedding included); text cached: p50 {r['query_warm_p50_ms']:.1f} ms, p95 "
             f"{r['query_warm_p95_ms']:.1f} ms"
         )
+        by_stage = ", ".join(f"{k} {v:.0f} MB" for k, v in r["stage_peak_rss_mb"].items())
+        print(f"    peak RSS by the end of each stage: {by_stage} (load {r['load']:.2f})")
 
 
 if __name__ == "__main__":

@@ -90,16 +90,25 @@ class Channel:
         return self.slots[flat.to(torch.int64)].to(torch.int64)
 
     def mean(self, flat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Running means (M, C) and weights (M,) at flat voxel indices (0 where unsampled)."""
+        """Running means (M, C) and weights (M,) at flat voxel indices (0 where unsampled).
+
+        Computed a slice of rows at a time into the one output, so a wide channel's means
+        cost their own size and no temporaries of it.
+        """
         rows = self.rows_for(flat)
+        out = torch.zeros((len(flat), self.spec.width), device=self.device)
         if self.w.numel() == 0:  # nothing sampled yet
-            zeros = torch.zeros(len(flat), device=self.device)
-            return torch.zeros((len(flat), self.spec.width), device=self.device), zeros
+            return out, torch.zeros(len(flat), device=self.device)
         ok = rows >= 0
         r = rows.clamp(min=0)
         w = torch.where(ok, self.w[r], torch.zeros_like(self.w[r]))
-        mean = self.sum[r] / w.clamp(min=1e-12)[:, None]
-        return torch.where(w[:, None] > 0, mean, torch.zeros_like(mean)), w
+        step = max(1, _MEAN_SLICE_BYTES // (4 * self.spec.width))
+        for i in range(0, len(flat), step):
+            sl = slice(i, i + step)
+            torch.index_select(self.sum, 0, r[sl], out=out[sl])
+            out[sl] /= w[sl].clamp(min=1e-12)[:, None]
+            out[sl][w[sl] <= 0] = 0
+        return out, w
 
     # ------------------------------------------------------------------------- updates
     def accumulate(
@@ -114,23 +123,25 @@ class Channel:
         cell_depth: np.ndarray | None = None,
         depth_tol_m: float = 0.0,
         depth_tol_per_m: float = 0.0,
+        max_sdf_m: float = np.inf,
     ) -> None:
         """Add bilinear samples of one frame's map at the frame's band voxels.
 
         Args:
             band: what the backend's TSDF kernel returned: numba (flat, uv, w, count per
-                touched block), torch (flat, uv, w).
+                touched block, sdf), torch (flat, uv, w, sdf).
             values: (h, w, C) map, numpy or torch, any numeric dtype.
             x, y: (w,) and (h,) cell centres in colour-image pixels.
             image_hw: (H, W) of the colour image.
             cell_depth: (h, w) depth seen at each cell, for depth-consistent sampling (None:
                 no check); see ``kernels_numba.accumulate_channel``.
+            max_sdf_m: only band voxels nearer than this to the frame's surface are sampled.
         """
         if cell_depth is None:
             cell_depth = np.zeros((0, 0), dtype=np.float32)
         H, W = image_hw
         if backend == "numba":
-            flat, uv, wv, count = band
+            flat, uv, wv, count, sdf = band
             values = _np(values)
             if values.dtype != np.uint8:
                 values = values.astype(np.float32, copy=False)
@@ -138,12 +149,15 @@ class Channel:
             gy = _np(y).astype(np.float64)
             slots = np.zeros(0, np.int32)
             if self.spec.pooled:
-                # Room for every band voxel first: a kernel that ran out of rows half-way
+                # Room for every new band voxel first: a kernel that ran out of rows half-way
                 # would leave slots pointing at rows a retry hands out again (two voxels
                 # sharing one row).
-                self._reserve_rows(self.n_rows + int(count.sum()))
                 slots = self.slots.numpy()
-                n = kn.assign_slots(flat, count, self.nvox, slots, self.n_rows, self.sum.shape[0])
+                new = kn.count_new_slots(flat, count, sdf, max_sdf_m, self.nvox, slots)
+                self._reserve_rows(self.n_rows + new)
+                n = kn.assign_slots(
+                    flat, count, sdf, max_sdf_m, self.nvox, slots, self.n_rows, self.sum.shape[0]
+                )
                 assert n >= 0, "pooled channel rows were reserved for the whole band"
                 self.n_rows = n
             kn.accumulate_channel(
@@ -151,6 +165,8 @@ class Channel:
                 uv,
                 wv,
                 count,
+                sdf,
+                max_sdf_m,
                 self.nvox,
                 gx,
                 gy,
@@ -165,7 +181,10 @@ class Channel:
                 self.w.numpy(),
             )
             return
-        flat, uv, wv = band
+        flat, uv, wv, sdf = band
+        if max_sdf_m < np.inf:
+            near = sdf.abs() < max_sdf_m
+            flat, uv, wv = flat[near], uv[near], wv[near]
         if self.spec.pooled:
             self._assign_torch(flat)
         kt.accumulate_channel(
@@ -214,6 +233,9 @@ class Channel:
         self.w.index_add_(0, target, w.to(self.w.dtype))
 
 
+_MEAN_SLICE_BYTES = 16 << 20
+
+
 def _np(a) -> np.ndarray:
     return a.detach().cpu().numpy() if isinstance(a, torch.Tensor) else np.asarray(a)
 
@@ -225,6 +247,15 @@ def _t(a, device: torch.device) -> torch.Tensor:
 
 
 def _grow(t: torch.Tensor, cap: int, keep: int) -> torch.Tensor:
-    out = torch.zeros((cap, *t.shape[1:]), dtype=t.dtype, device=t.device)
+    """``t`` with room for ``cap`` rows, the first ``keep`` copied, the rest zero."""
+    if t.device.type == "cpu":
+        # numpy's zeros come from calloc: pages the volume never writes cost no memory, so
+        # spare capacity is free and only rows in use count towards RSS.
+        out = torch.from_numpy(np.zeros((cap, *t.shape[1:]), dtype=_NP_DTYPE[t.dtype]))
+    else:
+        out = torch.zeros((cap, *t.shape[1:]), dtype=t.dtype, device=t.device)
     out[:keep] = t[:keep]
     return out
+
+
+_NP_DTYPE = {torch.float32: np.float32, torch.int32: np.int32}

@@ -25,6 +25,12 @@ class FusionConfig:
     weight_mode: str = "uniform"
     """Per-view weights: ``uniform`` (1 per view, as the paper) or ``quality`` (down-weights
     grazing angles, far depth and low device confidence; see ``insitu.fusion.weights``)."""
+    channel_band_voxels: float = 2.0
+    """Channels fed from maps (features, class probabilities) sample only voxels within this
+    many voxels of each frame's surface (the scene reads them within 1 voxel of the fused
+    one), not the whole truncation band: the rows of pooled channels, most of a semantic
+    volume's memory, follow this band's thickness. Colour samples the whole band (the mesh
+    interpolates it across the surface)."""
     alloc_pixel_stride: int | None = None
     """Depth pixels sampled for block allocation (every N-th per axis). None: about 160
     samples across the image width; the claimed region grows to cover the gaps."""
@@ -42,6 +48,11 @@ class FusionConfig:
             raise ConfigError(
                 f"weight_mode must be 'uniform' or 'quality', got {self.weight_mode!r}"
             )
+        if not 0 < self.channel_band_voxels <= self.trunc_voxels:
+            raise ConfigError(
+                f"channel_band_voxels must be in (0, trunc_voxels = {self.trunc_voxels}], "
+                f"got {self.channel_band_voxels}"
+            )
         if self.alloc_pixel_stride is not None and not 1 <= self.alloc_pixel_stride <= 16:
             raise ConfigError(
                 f"alloc_pixel_stride must be in [1, 16], got {self.alloc_pixel_stride}"
@@ -50,6 +61,10 @@ class FusionConfig:
     @property
     def trunc_m(self) -> float:
         return self.voxel_size_m * self.trunc_voxels
+
+    @property
+    def channel_band_m(self) -> float:
+        return self.voxel_size_m * self.channel_band_voxels
 
     @property
     def block_m(self) -> float:

@@ -133,6 +133,7 @@ def integrate_tsdf(
     band_uv,
     band_w,
     band_count,
+    band_sdf,
 ):
     """Running-average TSDF update of every voxel of the touched blocks.
 
@@ -140,8 +141,8 @@ def integrate_tsdf(
 
     Voxels whose signed distance lies within the truncation band are also listed, per touched
     block ``t``, in ``band_*[t * B^3 : t * B^3 + band_count[t]]`` (flat voxel index,
-    colour-camera pixel position and depth (u, v, z), view weight), which the channel kernels
-    then consume.
+    colour-camera pixel position and depth (u, v, z), view weight, signed distance in metres),
+    which the channel kernels then consume.
     """
     h, w = depth.shape
     nvox = bdim * bdim * bdim
@@ -199,6 +200,7 @@ def integrate_tsdf(
                     band_uv[e, 1] = fyc * yc / zc + cyc
                     band_uv[e, 2] = zc
                     band_w[e] = wv
+                    band_sdf[e] = sdf
                     cnt += 1
         band_count[t] = cnt
 
@@ -223,14 +225,31 @@ def _grid_pos(g, g0, step, p):
 
 
 @nb.njit(cache=True)
-def assign_slots(band_flat, band_count, nvox, slots, n_rows, row_cap):
-    """Give every band voxel without a row of a pooled channel the next free row.
+def count_new_slots(band_flat, band_count, band_sdf, max_sdf, nvox, slots):
+    """How many band voxels within ``max_sdf`` of the surface have no row yet (an upper
+    bound: a voxel listed twice counts twice)."""
+    n = 0
+    for t in range(band_count.shape[0]):
+        for k in range(band_count[t]):
+            e = t * nvox + k
+            if abs(band_sdf[e]) < max_sdf and slots[band_flat[e]] < 0:
+                n += 1
+    return n
+
+
+@nb.njit(cache=True)
+def assign_slots(band_flat, band_count, band_sdf, max_sdf, nvox, slots, n_rows, row_cap):
+    """Give every band voxel within ``max_sdf`` of the surface without a row of a pooled
+    channel the next free row.
 
     Returns the new row count, or -1 when more than ``row_cap`` rows would be needed.
     """
     for t in range(band_count.shape[0]):
         for k in range(band_count[t]):
-            f = band_flat[t * nvox + k]
+            e = t * nvox + k
+            if abs(band_sdf[e]) >= max_sdf:
+                continue
+            f = band_flat[e]
             if slots[f] < 0:
                 if n_rows >= row_cap:
                     return -1
@@ -245,6 +264,8 @@ def accumulate_channel(
     band_uv,
     band_w,
     band_count,
+    band_sdf,
+    max_sdf,
     nvox,
     gx,
     gy,
@@ -266,7 +287,8 @@ def accumulate_channel(
     which case the row is the flat voxel index (dense channel).
 
     Depth-consistent sampling: ``cell_depth`` (h, w) is the depth seen at each cell (empty:
-    no check). A cell whose depth differs from the voxel's by more than
+    no check). Only band voxels within ``max_sdf`` metres of this frame's surface are sampled.
+    A cell whose depth differs from the voxel's by more than
     ``depth_tol_m + depth_tol_per_m * z`` saw another surface (the voxel is occluded there or
     lies across a depth edge): it is left out and the other corners are renormalised, so
     features of a chair do not bleed onto the wall behind it.
@@ -279,6 +301,8 @@ def accumulate_channel(
     for t in nb.prange(band_count.shape[0]):
         for k in range(band_count[t]):
             e = t * nvox + k
+            if abs(band_sdf[e]) >= max_sdf:
+                continue
             u = band_uv[e, 0]
             v = band_uv[e, 1]
             if u < -0.5 or v < -0.5 or u > width - 0.5 or v > height - 0.5:

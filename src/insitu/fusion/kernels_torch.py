@@ -65,13 +65,14 @@ def integrate_tsdf(
     tsdf_sum: torch.Tensor,
     weight: torch.Tensor,
     view_w: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Update the TSDF of every voxel of blocks ``rows`` in place.
 
     ``view_w``: optional (h, w) per-pixel weights (None: weight 1).
 
     Returns the band: flat voxel indices (M,), colour-camera pixel positions and depths
-    (M, 3: u, v, z) and view weights (M,) of the voxels within the truncation band.
+    (M, 3: u, v, z), view weights (M,) and signed distances in metres (M,) of the voxels
+    within the truncation band.
     """
     h, w = depth.shape
     nvox = bdim**3
@@ -111,7 +112,7 @@ def integrate_tsdf(
         ],
         dim=1,
     )
-    return flat, uv, wv[t_idx, i_idx]
+    return flat, uv, wv[t_idx, i_idx], sdf[t_idx, i_idx]
 
 
 def _grid_pos(g: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -243,6 +243,7 @@ class Volume:
                     cell_depth=cell_depth,
                     depth_tol_m=self.config.trunc_m,
                     depth_tol_per_m=2.0 * spacing_px / float(frame.K_color[0, 0]),
+                    max_sdf_m=self.config.channel_band_m,
                 )
         self.frames_integrated += 1
         self.view_down_sum += T_world_cam[:3, 1]
@@ -295,6 +296,7 @@ class Volume:
         band_uv = np.empty((m, 3), dtype=np.float32)
         band_w = np.empty(m, dtype=np.float32)
         band_count = np.empty(n_touched, dtype=np.int64)
+        band_sdf = np.empty(m, dtype=np.float32)
         kn.integrate_tsdf(
             touched,
             n_touched,
@@ -314,8 +316,9 @@ class Volume:
             band_uv,
             band_w,
             band_count,
+            band_sdf,
         )
-        return touched[:n_touched], (band_flat, band_uv, band_w, band_count)
+        return touched[:n_touched], (band_flat, band_uv, band_w, band_count, band_sdf)
 
     def _integrate_torch(self, frame, depth, T_world_cam, T_cam_world, view_w):
         cfg, dev = self.config, self.device

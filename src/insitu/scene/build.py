@@ -80,19 +80,19 @@ def build_scene(
     flat = torch.nonzero(observed & (tsdf.abs() < band), as_tuple=True)[0]
     coords = volume.voxel_coords().reshape(-1, 3)[flat].cpu().numpy().astype(np.int32)
     feats, _ = volume.channels[FEATURE].mean(flat)
-    feats = torch.nn.functional.normalize(feats, dim=1)
+    feats /= feats.norm(dim=1, keepdim=True).clamp(min=1e-12)  # in place: the widest array
     probs, pw = volume.channels[SEMANTIC].mean(flat)
-    probs = probs / probs.sum(1, keepdim=True).clamp(min=1e-12)
+    probs /= probs.sum(1, keepdim=True).clamp(min=1e-12)
     if "color" in volume.channels:
         col, _ = volume.channels["color"].mean(flat)
         voxel_color = col.clamp(0, 255).round().to(torch.uint8).cpu().numpy()
     else:
         voxel_color = np.full((len(flat), 3), 200, np.uint8)
-    probs_np = probs.cpu().numpy().astype(np.float32)
+    probs_np = probs.cpu().numpy()
     probs_np[(pw <= 0).cpu().numpy()] = 0
     if cfg.calibrate:
         probs_np = cal.calibrate(probs_np, cal.class_prior(probs_np))
-    feats_np = feats.cpu().numpy().astype(np.float32)
+    feats_np = feats.cpu().numpy()
     points = coords.astype(np.float64) * vs
     normals = surface_normals(volume, coords)
     has_views = bool(volume.view_down_sum.any())  # volumes written before the sums: none
