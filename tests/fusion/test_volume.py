@@ -70,6 +70,14 @@ class TestPlane:
         assert zs.max() <= 1.0 + cfg.trunc_m + 1e-6  # nothing integrated behind the band
         assert np.all(tsdf[on_axis][zs < 1.0 - cfg.trunc_m] == 1.0)  # free space in front
 
+    def test_voxel_coords_of_flat_indices(self):
+        vol = Volume(FusionConfig(voxel_size_m=0.01), device="cpu")
+        vol.integrate(plane_frame(1.0))
+        flat = torch.tensor([0, 7, vol.nvox + 3, vol.n_voxels - 1])
+        want = vol.voxel_coords().reshape(-1, 3)[flat]
+        torch.testing.assert_close(vol.voxel_coords_of(flat), want)
+        torch.testing.assert_close(vol.flat_index(want), flat)
+
     def test_mesh_stays_inside_what_was_seen(self):
         vol = Volume(FusionConfig(voxel_size_m=0.01), device="cpu")
         vol.integrate(plane_frame(1.0))

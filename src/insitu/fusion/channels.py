@@ -7,6 +7,8 @@ channel keeps rows only for voxels that received a sample, through a per-voxel s
 
 from __future__ import annotations
 
+import mmap
+
 import numpy as np
 import torch
 
@@ -22,6 +24,8 @@ class Channel:
         self.device = device
         self.sum = torch.zeros((0, spec.width), dtype=torch.float32, device=device)
         self.w = torch.zeros(0, dtype=torch.float32, device=device)
+        # Pooled rows on CPU live in anonymous memory maps that grow in place (see _rows).
+        self._maps: tuple[mmap.mmap, mmap.mmap] | None = None
         # Pooled only: flat voxel -> row (-1 = none), and the rows in use.
         self.slots = torch.zeros(0, dtype=torch.int32, device=device)
         self.n_rows = 0
@@ -38,10 +42,34 @@ class Channel:
             self.w = _grow(self.w, n_new, n_old)
 
     def _reserve_rows(self, rows: int) -> None:
-        if rows > self.sum.shape[0]:
-            cap = max(rows, 2 * self.sum.shape[0], 4096)
+        if rows <= self.sum.shape[0]:
+            return
+        cap = max(rows, 2 * self.sum.shape[0], 4096)
+        if self.device.type != "cpu":
             self.sum = _grow(self.sum, cap, self.n_rows)
             self.w = _grow(self.w, cap, self.n_rows)
+            return
+        # On CPU the rows are anonymous memory maps: the kernel hands out zero pages only
+        # when they are first written (spare capacity costs no RSS), and growing remaps the
+        # pages in place (mremap) instead of copying them, so the largest array of a semantic
+        # volume never exists twice. Where the maps cannot grow in place (the platform has
+        # no mremap, or someone still holds a view of the rows), new maps are filled by copy.
+        width = self.spec.width
+        old = self._maps
+        if old is not None:
+            self.sum = self.w = None  # release our views, or the maps refuse to resize
+            try:
+                for m, per_row in zip(old, (4 * width, 4), strict=True):
+                    m.resize(cap * per_row)
+                self.sum, self.w = _map_rows(old, width)
+                return
+            except (BufferError, OSError, SystemError, ValueError):
+                self.sum, self.w = _map_rows(old, width)
+        maps = (_anonymous_map(cap * 4 * width), _anonymous_map(cap * 4))
+        new_sum, new_w = _map_rows(maps, width)
+        new_sum[: self.n_rows] = self.sum[: self.n_rows]
+        new_w[: self.n_rows] = self.w[: self.n_rows]
+        self._maps, self.sum, self.w = maps, new_sum, new_w
 
     def nbytes(self, n_blocks: int) -> int:
         rows = self.n_rows if self.spec.pooled else n_blocks * self.nvox
@@ -234,6 +262,18 @@ class Channel:
 
 
 _MEAN_SLICE_BYTES = 16 << 20
+
+
+def _anonymous_map(nbytes: int) -> mmap.mmap:
+    # Private: a shared anonymous map is a fixed-size shmem object, and its pages past the
+    # original size fault (SIGBUS) after mremap grows it.
+    return mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+
+
+def _map_rows(maps: tuple[mmap.mmap, mmap.mmap], width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """float32 (rows, width) sums and (rows,) weights over the two maps' memory."""
+    s = np.frombuffer(maps[0], dtype=np.float32).reshape(-1, width)
+    return torch.from_numpy(s), torch.from_numpy(np.frombuffer(maps[1], dtype=np.float32))
 
 
 def _np(a) -> np.ndarray:

@@ -117,6 +117,14 @@ class Volume:
         local = kt.local_voxel_offsets(self.config.block_voxels, self.device)
         return self.block_coords.to(torch.int64)[:, None, :] * self.config.block_voxels + local
 
+    def voxel_coords_of(self, flat: torch.Tensor) -> torch.Tensor:
+        """(M, 3) int64 voxel coordinates of flat voxel indices (row * B^3 + local)."""
+        B = self.config.block_voxels
+        flat = flat.to(self.device, torch.int64)
+        block = self.block_coords[torch.div(flat, self.nvox, rounding_mode="floor")]
+        local = kt.local_voxel_offsets(B, self.device)[flat % self.nvox]
+        return block.to(torch.int64) * B + local
+
     def flat_index(self, voxel_coords: torch.Tensor) -> torch.Tensor:
         """Flat indices (row * B^3 + local) of integer voxel coordinates (M, 3); -1 if absent."""
         B = self.config.block_voxels

@@ -78,7 +78,7 @@ def build_scene(
     tsdf = volume.tsdf().reshape(-1)
     observed = volume.weight.reshape(-1) > 0
     flat = torch.nonzero(observed & (tsdf.abs() < band), as_tuple=True)[0]
-    coords = volume.voxel_coords().reshape(-1, 3)[flat].cpu().numpy().astype(np.int32)
+    coords = volume.voxel_coords_of(flat).cpu().numpy().astype(np.int32)
     feats, _ = volume.channels[FEATURE].mean(flat)
     feats /= feats.norm(dim=1, keepdim=True).clamp(min=1e-12)  # in place: the widest array
     probs, pw = volume.channels[SEMANTIC].mean(flat)
@@ -124,8 +124,14 @@ def build_scene(
     has = vertex_index >= 0
     vertex_class = np.where(has, voxel_class[np.maximum(vertex_index, 0)], -1).astype(np.int16)
     vertex_object = np.where(has, voxel_object[np.maximum(vertex_index, 0)], 0).astype(np.int32)
-    vertex_features = np.empty((mesh.n_vertices, feats_np.shape[1]), dtype=np.float32)
-    _blend_rows(corner_idx, corner_w, feats_np, vertex_features)
+    # Blended a slice at a time into the fp16 the scene keeps (no full fp32 copy).
+    vertex_features = np.empty((mesh.n_vertices, feats_np.shape[1]), dtype=np.float16)
+    for i in range(0, mesh.n_vertices, _BLEND_SLICE):
+        part = np.empty((min(_BLEND_SLICE, mesh.n_vertices - i), feats_np.shape[1]), np.float32)
+        _blend_rows(
+            corner_idx[i : i + _BLEND_SLICE], corner_w[i : i + _BLEND_SLICE], feats_np, part
+        )
+        vertex_features[i : i + len(part)] = part
     face_object = _face_objects(mesh.faces, vertex_object)
     voxel_object, vertex_object, face_object, objects = _drop_small_meshes(
         voxel_object, vertex_object, face_object, objects, cfg.min_object_faces
@@ -141,7 +147,7 @@ def build_scene(
         voxel_class=voxel_class,
         voxel_object=voxel_object,
         voxel_color=voxel_color,
-        vertex_features=vertex_features.astype(np.float16),
+        vertex_features=vertex_features,
         vertex_class=vertex_class,
         vertex_object=vertex_object,
         face_object=face_object,
@@ -183,6 +189,8 @@ def _vertex_sources(p: np.ndarray, coords: np.ndarray, feats: np.ndarray):
     return idx, w, dist
 
 
+_BLEND_SLICE = 32768
+"""Vertices whose features are blended at a time."""
 _REACH_VOXELS = 2.0
 """A vertex farther than this (in voxels) from every surface voxel with a feature gets none."""
 
