@@ -24,7 +24,7 @@ class Channel:
         self.device = device
         self.sum = torch.zeros((0, spec.width), dtype=torch.float32, device=device)
         self.w = torch.zeros(0, dtype=torch.float32, device=device)
-        # Pooled rows on CPU live in anonymous memory maps that grow in place (see _rows).
+        # Pooled rows on CPU live in anonymous memory maps that grow in place (see _reserve_rows).
         self._maps: tuple[mmap.mmap, mmap.mmap] | None = None
         # Pooled only: flat voxel -> row (-1 = none), and the rows in use.
         self.slots = torch.zeros(0, dtype=torch.int32, device=device)
