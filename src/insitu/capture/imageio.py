@@ -6,12 +6,14 @@ here only (:data:`DEPTH_MODES`).
 :func:`image_limits` sets, for the reads of the current thread (or task) inside it, the most
 pixels one image and all images together may have; the server wraps every upload's check in
 it, so a 99 KB PNG claiming 12000 x 12000 pixels costs a header read, not gigabytes.
+Images received as bytes (live frames) are read by the same functions, as :class:`ImageBytes`.
 """
 
 from __future__ import annotations
 
 import contextlib
 import contextvars
+import io
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,7 +44,7 @@ class ImageBudget:
     used: int = 0
     """Pixels of the images read so far."""
 
-    def admit(self, img: Image.Image, path: Path) -> None:
+    def admit(self, img: Image.Image, path: Path | ImageBytes) -> None:
         """Count an opened (not yet decoded) image; raise CaptureError over a limit."""
         pixels = int(img.width) * int(img.height)
         if self.max_image_pixels is not None and pixels > self.max_image_pixels:
@@ -56,6 +58,19 @@ class ImageBudget:
                 f"{path}: the capture's images have more than {self.max_total_pixels:,} pixels "
                 "in all (the limit per capture)"
             )
+
+
+@dataclass(frozen=True)
+class ImageBytes:
+    """An image file's bytes received rather than read from disk (a live frame's colour or
+    depth), read by the functions of this module like a file; ``name`` is how messages
+    call it (e.g. ``frame 12: color``)."""
+
+    data: bytes
+    name: str
+
+    def __str__(self) -> str:
+        return self.name
 
 
 _budget: contextvars.ContextVar[ImageBudget | None] = contextvars.ContextVar(
@@ -76,15 +91,22 @@ def image_limits(
         _budget.reset(token)
 
 
-def open_header(path: Path) -> Image.Image:
+def open_header(path: Path | ImageBytes) -> Image.Image:
     """The image opened lazily (its header read, nothing decoded), within the pixel limit
     of one image (the running total is counted by full reads only)."""
-    if not path.is_file():
+    if isinstance(path, ImageBytes):
+        source: object = io.BytesIO(path.data)
+    elif not path.is_file():
         raise CaptureError(f"{path}: file is missing")
+    else:
+        source = path
     try:
-        img = Image.open(path)
+        img = Image.open(source)
     except Image.DecompressionBombError as exc:  # its header claims a huge size
         raise CaptureError(f"{path}: refused before decoding: {exc}") from None
+    except UnidentifiedImageError as exc:
+        reason = "not a PNG, JPEG or other known image format" if source is not path else exc
+        raise CaptureError(f"{path}: unreadable image ({reason})") from None
     except _UNREADABLE as exc:
         raise CaptureError(f"{path}: unreadable image ({exc})") from None
     budget = _budget.get()
@@ -95,7 +117,7 @@ def open_header(path: Path) -> Image.Image:
     return img
 
 
-def _open(path: Path) -> Image.Image:
+def _open(path: Path | ImageBytes) -> Image.Image:
     img = open_header(path)
     budget = _budget.get()
     try:
@@ -116,7 +138,7 @@ DEPTH_MODES = frozenset({"I;16", "I;16B", "I;16L", "I;16N", "I"})
 the only depth images accepted, since an 8-bit or colour rendering of depth lost its units."""
 
 
-def _depth_mode_error(path: Path, img: Image.Image, shape: str = "") -> CaptureError:
+def _depth_mode_error(path: Path | ImageBytes, img: Image.Image, shape: str = "") -> CaptureError:
     return CaptureError(
         f"{path}: depth must be a single-channel 16-bit image, got mode {img.mode}{shape} "
         "(an 8-bit or colour rendering of depth has lost its units)"
@@ -141,7 +163,7 @@ def check_depth_header(path: Path) -> None:
             raise _depth_mode_error(path, img)
 
 
-def read_color(path: Path, scale: float = 1.0) -> np.ndarray:
+def read_color(path: Path | ImageBytes, scale: float = 1.0) -> np.ndarray:
     """(H, W, 3) uint8 RGB, optionally resized by ``scale`` (area filter when shrinking)."""
     img = _open(path)
     if img.mode != "RGB":
@@ -154,7 +176,7 @@ def read_color(path: Path, scale: float = 1.0) -> np.ndarray:
     return np.asarray(img, dtype=np.uint8)
 
 
-def read_depth_u16(path: Path) -> np.ndarray:
+def read_depth_u16(path: Path | ImageBytes) -> np.ndarray:
     """(h, w) uint16 depth image, as stored (no unit conversion).
 
     Raises:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from functools import lru_cache
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from insitu import __version__
 from insitu.capture import open_capture
 from insitu.errors import CaptureError, NotFound
 from insitu.execution import FuseBackend, LocalBackend
+from insitu.execution.base import FusedCapture
 from insitu.fusion import Volume, load_volume, save_volume
 from insitu.models.cache import CachedEncoder, TextMemo, default_cache_dir
 from insitu.models.registry import check_weights, full_spec, load_encoder, weights_sha256
@@ -84,6 +86,47 @@ def process_capture(
     fused = backend.fuse(
         capture, opts, vocab, encoder=fuse_encoder, progress=progress, on_progress=on_progress
     )
+    return store_fused(
+        store,
+        space,
+        fused,
+        opts,
+        vocab,
+        encoder=encoder,
+        view_frames=lambda: _view_frames(capture, opts),
+        capture_name=Path(capture).name,
+        capture_path=str(capture),
+        spec=spec,
+        weights=weights,
+        started=t0,
+        on_progress=on_progress,
+        job=job,
+    )
+
+
+def store_fused(
+    store: Store,
+    space: str,
+    fused: FusedCapture,
+    opts: ProcessOptions,
+    vocab: Vocabulary,
+    *,
+    encoder,
+    view_frames: Callable[[], list],
+    capture_name: str,
+    capture_path: str,
+    spec: str | None,
+    weights: str | None,
+    started: float,
+    on_progress: ProgressFn | None = None,
+    job: str | None = None,
+) -> Version:
+    """The second half of :func:`process_capture`, for any fused volume (an upload's, a live
+    session's): scene and objects, object views from ``view_frames()``, the version stored.
+
+    Raises:
+        CaptureError: no surface was reconstructed (nothing is stored).
+    """
     volume, timings = fused.volume, fused.timings
     scene = scene_from_volume(
         volume,
@@ -95,7 +138,7 @@ def process_capture(
     )
     if scene.mesh.n_faces == 0:
         raise CaptureError(
-            f"capture {Path(capture).name!r}: no surface was reconstructed (is the depth valid, "
+            f"capture {capture_name!r}: no surface was reconstructed (is the depth valid, "
             "and the camera's intrinsics right?); no version is stored"
         )
     if opts.object_views:
@@ -103,13 +146,13 @@ def process_capture(
             on_progress(0.95, "views")
         t1 = time.perf_counter()
         enc = encoder or _process_encoder(opts)
-        describe_objects(scene, _view_frames(capture, opts), enc)
+        describe_objects(scene, view_frames(), enc)
         timings.extra["views_s"] = round(time.perf_counter() - t1, 3)
     if not any(s.name == space for s in store.list_spaces()):
         store.create_space(space)
     if on_progress is not None:
         on_progress(0.98, "save")
-    with store.new_version(space, capture_name=Path(capture).name) as draft:
+    with store.new_version(space, capture_name=capture_name) as draft:
         t1 = time.perf_counter()
         save_scene(scene, draft.path)
         if opts.keep_volume:
@@ -123,7 +166,7 @@ def process_capture(
             "voxel_size_m": opts.fusion.voxel_size_m,
             "fusion": opts.fusion.to_dict(),
             "capture": {
-                "path": str(capture),
+                "path": capture_path,
                 "format": fused.format_name,
                 "frames_used": timings.frames,
                 "frames_skipped": fused.frames_skipped,
@@ -132,7 +175,7 @@ def process_capture(
             "timings": timings.to_dict()
             | {
                 "save_s": round(time.perf_counter() - t1, 3),
-                "total_s": round(time.perf_counter() - t0, 3),
+                "total_s": round(time.perf_counter() - started, 3),
             },
             "counts": {
                 "surface_voxels": len(scene.voxel_coords),
@@ -151,10 +194,13 @@ def process_capture(
 def _view_frames(capture: str | Path, opts: ProcessOptions) -> list:
     """The frames object views are chosen from: an even sample of the selected frames."""
     reader = open_capture(capture, opts.capture)
-    n = len(reader)
+    return [f for f in (reader.frame(k) for k in view_sample(len(reader))) if f is not None]
+
+
+def view_sample(n: int) -> list[int]:
+    """Which of ``n`` frames (positions, in capture order) object views are chosen from."""
     keep = AppearanceConfig().candidate_frames
-    picks = sorted({int(round(i)) for i in np.linspace(0, n - 1, min(n, keep))}) if n else []
-    return [f for f in (reader.frame(k) for k in picks) if f is not None]
+    return sorted({int(round(i)) for i in np.linspace(0, n - 1, min(n, keep))}) if n else []
 
 
 def open_scene(store: Store, space: str, version: str | int = "latest") -> tuple[Version, Scene]:
