@@ -18,7 +18,8 @@ from insitu.server.context import ServerContext
 from insitu.server.docs import DOCS_HTML
 from insitu.server.errors import install_error_handlers
 from insitu.server.jobs import JobRunner
-from insitu.server.routers import PUBLIC, ROUTERS
+from insitu.server.routers import PUBLIC, ROUTERS, SOCKETS
+from insitu.server.routers.live import shutdown_live
 from insitu.server.routers.viewer import router as viewer_router
 from insitu.server.scenes import EncoderFactory, SceneCache
 from insitu.server.settings import API_PREFIX, ServerSettings
@@ -103,6 +104,7 @@ def create_app(
             try:
                 yield
             finally:
+                shutdown_live(ctx)
                 jobs.shutdown()
                 scenes.evict_all()
                 if ctx.fuse_backend is not None:
@@ -137,6 +139,8 @@ def create_app(
     secured = [Depends(require_token)]
     for router in ROUTERS:
         app.include_router(router, prefix=API_PREFIX, dependencies=secured)
+    for router in SOCKETS:
+        app.include_router(router, prefix=API_PREFIX)
     app.include_router(viewer_router)  # before the meta router: "/" is the viewer
     app.include_router(_meta_router(app), prefix=API_PREFIX)
     return app

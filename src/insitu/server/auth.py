@@ -1,5 +1,5 @@
-"""Bearer-token auth: the token, where it is kept, and the dependency every route but health
-depends on."""
+"""Bearer-token auth: the token, where it is kept, and the dependencies every route but health
+depends on (HTTP requests and WebSocket handshakes alike)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import stat
 from pathlib import Path
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, Request, WebSocket, WebSocketException, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from insitu.errors import ConfigError
@@ -73,3 +73,16 @@ def require_token(
     expected: str = request.app.state.ctx.token
     if not secrets.compare_digest(credentials.credentials.encode(), expected.encode()):
         raise Unauthorized("invalid bearer token")
+
+
+def require_socket_token(websocket: WebSocket) -> None:
+    """Dependency of WebSocket routes: the handshake carries ``Authorization: Bearer <the
+    token>``, as every HTTP request does; else the handshake is refused (HTTP 403)."""
+    scheme, _, value = websocket.headers.get("authorization", "").partition(" ")
+    expected: str = websocket.app.state.ctx.token
+    if scheme.lower() != "bearer" or not secrets.compare_digest(
+        value.strip().encode(), expected.encode()
+    ):
+        raise WebSocketException(
+            status.WS_1008_POLICY_VIOLATION, "missing or invalid bearer token"
+        )

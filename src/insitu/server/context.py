@@ -55,6 +55,8 @@ class ServerContext:
     """Recent diffs (the missing-objects mesh after a diff is then cheap)."""
     fuse_backend: Any = None
     """The Ray backend processing jobs fuse on (``settings.backend == "ray"``); None: local."""
+    live: Any = None
+    """The live-capture sessions (:class:`insitu.live.registry.LiveSessions`), made on first use."""
 
     @property
     def uploads(self) -> Path:

@@ -5,6 +5,7 @@ from insitu.server.routers import (
     health,
     jobs,
     learn,
+    live,
     meshes,
     objects,
     search,
@@ -24,5 +25,8 @@ ROUTERS = [
     search.router,
     learn.router,
     diff.router,
+    live.router,
 ]
 """Routers behind the bearer token."""
+SOCKETS = [live.socket_router]
+"""WebSocket routers; each checks the bearer token of the handshake itself."""

@@ -1,0 +1,321 @@
+"""Live capture: ``/spaces/{space}/live/stream`` (WebSocket) takes a device's frames; the
+HTTP routes under ``/spaces/{space}/live`` show the session while it runs (status, mesh
+deltas, objects, search) and close or discard it. The wire protocol: docs/live-protocol.md.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import dataclasses
+import json
+import logging
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import APIRouter, Depends, Query, Response, WebSocket, WebSocketDisconnect, status
+from starlette.concurrency import run_in_threadpool
+
+from insitu.errors import CaptureError, ConfigError, Conflict, InsituError, NotFound
+from insitu.live.protocol import PROTOCOL, LiveSetup
+from insitu.live.registry import LiveSessions
+from insitu.live.session import LiveConfig, LiveSession
+from insitu.models.registry import full_spec, weights_sha256
+from insitu.query import QueryConfig, SceneSearch
+from insitu.server.auth import require_socket_token
+from insitu.server.context import Ctx, ServerContext
+from insitu.server.errors import without_server_paths
+from insitu.spaces import load_vocabulary
+
+log = logging.getLogger("insitu.server")
+
+router = APIRouter(prefix="/spaces/{space}/live", tags=["live"])
+socket_router = APIRouter(tags=["live"], dependencies=[Depends(require_socket_token)])
+
+OPEN_TIMEOUT_S = 30.0
+CLOSE_CODES = {CaptureError: 4422, ConfigError: 4422, NotFound: 4404, Conflict: 4409}
+"""WebSocket close codes of a refused ``open`` (4000 + the HTTP status of the same error)."""
+
+
+def live_sessions(ctx: ServerContext) -> LiveSessions:
+    """The server's live sessions (made on first use; closed with the server)."""
+    if ctx.live is None:
+        ctx.live = LiveSessions(lambda s: _finish(ctx, s))
+    return ctx.live
+
+
+def _finish(ctx: ServerContext, session: LiveSession):
+    with ctx.locks.write(session.space):
+        v = session.finish(ctx.store)
+    log.info("live %s closed into %s/%s", session.id, v.space, v.name)
+    return v
+
+
+def shutdown_live(ctx: ServerContext) -> None:
+    """Server shutdown: every open session is closed into a version (nothing fused is lost)."""
+    if ctx.live is None:
+        return
+    for session in ctx.live.close_all():
+        try:
+            _finish(ctx, session)
+        except Conflict:
+            pass  # nothing fused
+        except Exception:
+            log.exception("live %s: closing at shutdown failed", session.id)
+
+
+def _new_session(ctx: ServerContext, space: str, setup: LiveSetup) -> LiveSession:
+    s = ctx.settings
+    spec = s.encoder
+    versions = ctx.store.list_versions(space) if _exists(ctx, space) else []
+    if versions:  # the space's own encoder, so that search, learning and diff compare alike
+        spec = versions[-1].manifest.get("encoder_spec") or spec
+    opts = ctx.process_options()
+    opts = dataclasses.replace(opts, encoder=spec)
+    encoder = ctx.encoder_for(spec)
+    full = full_spec(spec)
+    if full.partition(":")[0] != encoder.name.partition(":")[0]:
+        full = None  # a test's encoder: only its embedding space's name is kept
+    session = LiveSession(
+        space,
+        setup,
+        opts,
+        encoder,
+        load_vocabulary(opts.vocabulary_file),
+        s.server_dir / "live",
+        config=LiveConfig(max_image_pixels=s.max_image_pixels),
+        spec=full,
+        weights=weights_sha256(full) if full else None,
+    )
+    try:
+        live_sessions(ctx).add(session)
+    except Conflict:
+        session.discard()
+        raise
+    return session
+
+
+def _exists(ctx: ServerContext, space: str) -> bool:
+    return any(sp.name.lower() == space.lower() for sp in ctx.store.list_spaces())
+
+
+async def _open(ctx: ServerContext, space: str, msg: Any) -> tuple[LiveSession, bool]:
+    if not isinstance(msg, dict) or msg.get("type") != "open":
+        raise CaptureError("the first message must be {\"type\": \"open\", ...}")
+    if msg.get("protocol", PROTOCOL) != PROTOCOL:
+        raise CaptureError(f"open.protocol: this server speaks {PROTOCOL!r}")
+    if msg.get("session"):
+        return live_sessions(ctx).resume(space, str(msg["session"])), True
+    setup = LiveSetup.from_message(msg)
+    if not _exists(ctx, space):
+        ctx.store.create_space(space)  # as an upload does; checks the name
+    return await run_in_threadpool(_new_session, ctx, space, setup), False
+
+
+@socket_router.websocket("/spaces/{space}/live/stream")
+async def live_stream(websocket: WebSocket, space: str) -> None:
+    """A device's session: an ``open`` message, then binary frames; see docs/live-protocol.md."""
+    ctx: ServerContext = websocket.app.state.ctx
+    await websocket.accept()
+    try:
+        first = json.loads(await asyncio.wait_for(websocket.receive_text(), OPEN_TIMEOUT_S))
+        session, resumed = await _open(ctx, space, first)
+    except (TimeoutError, json.JSONDecodeError, KeyError, InsituError) as exc:
+        code = next((c for t, c in CLOSE_CODES.items() if isinstance(exc, t)), 4400)
+        detail = without_server_paths(str(exc), ctx.settings.data_dir) or "no open message"
+        kind = type(exc).__name__ if isinstance(exc, InsituError) else "CaptureError"
+        await _send_quietly(websocket, {"type": "error", "index": None, "error": kind, "detail": detail})
+        await websocket.close(code=code, reason=detail[:120])
+        return
+    except WebSocketDisconnect:
+        return
+    loop = asyncio.get_running_loop()
+    outbox: asyncio.Queue[dict] = asyncio.Queue()
+
+    def send(msg: dict) -> None:  # from the session's threads
+        loop.call_soon_threadsafe(outbox.put_nowait, msg)
+
+    session.attach(send)
+    await websocket.send_json(
+        {
+            "type": "session",
+            "session": session.id,
+            "space": session.space,
+            "resumed": resumed,
+            "protocol": PROTOCOL,
+            "encoder": session.encoder.name,
+            "voxel_size_m": session.opts.fusion.voxel_size_m,
+            "fused": session.counts.fused,
+            "last_index": session.last_index,
+            "queue_frames": session.config.queue_frames,
+        }
+    )
+    sender = asyncio.create_task(_pump(websocket, outbox))
+    try:
+        await _receive(websocket, ctx, session, outbox)
+    except WebSocketDisconnect:
+        pass
+    finally:
+        session.detach(send)
+        sender.cancel()
+
+
+async def _pump(websocket: WebSocket, outbox: asyncio.Queue) -> None:
+    while True:
+        msg = await outbox.get()
+        await _send_quietly(websocket, msg)
+
+
+async def _send_quietly(websocket: WebSocket, msg: dict) -> None:
+    try:
+        await websocket.send_json(msg)
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+
+
+async def _receive(
+    websocket: WebSocket, ctx: ServerContext, session: LiveSession, outbox: asyncio.Queue
+) -> None:
+    while True:
+        message = await websocket.receive()
+        if message["type"] == "websocket.disconnect":
+            raise WebSocketDisconnect(message.get("code", 1000))
+        if message.get("bytes") is not None:
+            reply = session.submit(message["bytes"])
+            if reply is not None:
+                outbox.put_nowait(reply)
+            continue
+        try:
+            msg = json.loads(message.get("text") or "")
+            kind = msg.get("type") if isinstance(msg, dict) else None
+        except json.JSONDecodeError:
+            kind = None
+        if kind == "close":
+            await _close(websocket, ctx, session, outbox)
+            return
+        if kind == "stats":
+            outbox.put_nowait(session.stats())
+        elif kind == "ping":
+            outbox.put_nowait({"type": "pong"})
+        else:
+            outbox.put_nowait(
+                {
+                    "type": "error",
+                    "index": None,
+                    "error": "CaptureError",
+                    "detail": "text messages are JSON objects of type close, stats or ping; "
+                    "frames are binary messages",
+                }
+            )
+
+
+async def _close(
+    websocket: WebSocket, ctx: ServerContext, session: LiveSession, outbox: asyncio.Queue
+) -> None:
+    live_sessions(ctx).remove(session)
+    try:
+        v = await run_in_threadpool(_finish, ctx, session)
+        reply = {"type": "closed", "space": v.space, "version": v.name, "n_objects": v.n_objects}
+    except InsituError as exc:
+        detail = without_server_paths(str(exc), ctx.settings.data_dir)
+        reply = {"type": "error", "index": None, "error": type(exc).__name__, "detail": detail}
+    await asyncio.sleep(0)  # let the worker's last messages reach the outbox first
+    while not outbox.empty():
+        await _send_quietly(websocket, outbox.get_nowait())
+    stats = session.stats()
+    await _send_quietly(websocket, stats)
+    await _send_quietly(websocket, reply)
+    await websocket.close(code=1000)
+
+
+# --------------------------------------------------------------------------- HTTP routes
+Text = Annotated[str, Query(min_length=1, max_length=500, description="What to look for.")]
+
+
+@router.get("", summary="Live session: status")
+def live_status(space: str, ctx: Ctx) -> dict:
+    """Counts, the feature stride, the mesh sequence number, and the device's newest pose
+    (camera-to-world, OpenCV axes) with its depth intrinsics: where to draw its frustum."""
+    return live_sessions(ctx).get(space).status()
+
+
+def _b64(a: np.ndarray, dtype: str) -> str:
+    return base64.b64encode(np.ascontiguousarray(a, dtype=dtype).tobytes()).decode()
+
+
+@router.get("/mesh", summary="Live session: mesh deltas")
+def live_mesh(
+    space: str, ctx: Ctx, since: Annotated[int, Query(ge=0, description="The `seq` of the last answer (0: everything).")] = 0
+) -> dict:
+    """The chunks meshed again since `since`: each replaces the chunk of the same key.
+    Per chunk: `vertices` (little-endian float32 x, y, z, metres, world), `faces`
+    (little-endian uint32 vertex indices, 3 per face), `colors` (uint8 r, g, b per vertex),
+    base64. An empty chunk (no faces) clears what was drawn there."""
+    session = live_sessions(ctx).get(space)
+    seq = session.mesh.seq
+    chunks = [
+        {
+            "key": list(c.key),
+            "revision": c.revision,
+            "n_vertices": c.mesh.n_vertices,
+            "n_faces": c.mesh.n_faces,
+            "vertices": _b64(c.mesh.vertices, "<f4"),
+            "faces": _b64(c.mesh.faces, "<u4"),
+            "colors": _b64(c.mesh.colors, "u1"),
+        }
+        for c in session.mesh.since(since)
+        if c.revision <= seq
+    ]
+    return {"seq": seq, "chunks": chunks, "pose": session.status()["pose"]}
+
+
+@router.get("/objects", summary="Live session: objects so far")
+def live_objects(space: str, ctx: Ctx) -> dict:
+    """The objects of the scene fused so far (built on request; again only after new frames)."""
+    scene = live_sessions(ctx).get(space).scene()
+    data = [
+        {
+            "key": o.key,
+            "class_name": o.class_name,
+            "stuff": o.stuff,
+            "n_voxels": o.n_voxels,
+            "centroid": np.round(o.centroid, 4).tolist(),
+            "bbox_min": np.round(o.bbox_min, 4).tolist(),
+            "bbox_max": np.round(o.bbox_max, 4).tolist(),
+            "score": round(float(o.score), 5),
+        }
+        for o in scene.objects
+    ]
+    return {"data": data, "count": len(data), "vertex_count": scene.mesh.n_vertices}
+
+
+@router.get("/search", summary="Live session: search what is fused so far")
+def live_search(space: str, text: Text, ctx: Ctx, top_k: Annotated[int, Query(ge=1, le=1000)] = 10) -> dict:
+    session = live_sessions(ctx).get(space)
+    result = SceneSearch(session.scene(), session.encoder, QueryConfig(top_k=1000))(text)
+    objects = [
+        {"key": r.key, "class_name": r.class_name, "score": round(r.score, 5), "relevance": round(r.relevance, 5)}
+        for r in result.objects[:top_k]
+    ]
+    return {"text": result.text, "objects": objects, "vertex_count": len(result.relevance)}
+
+
+@router.post("/close", summary="Live session: close into a version")
+def live_close(space: str, ctx: Ctx) -> dict:
+    """Fuses what is queued, then stores the live scene as the space's next version (as
+    the device's `close` message does)."""
+    registry = live_sessions(ctx)
+    session = registry.get(space)
+    registry.remove(session)
+    v = _finish(ctx, session)
+    return {"space": v.space, "version": v.name, "n_objects": v.n_objects}
+
+
+@router.delete("", status_code=status.HTTP_204_NO_CONTENT, summary="Live session: discard")
+def live_discard(space: str, ctx: Ctx) -> Response:
+    """Ends the session without a version; its frames are deleted."""
+    registry = live_sessions(ctx)
+    session = registry.get(space)
+    registry.remove(session)
+    session.discard()
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
