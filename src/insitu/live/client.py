@@ -18,7 +18,9 @@ from insitu.capture.frame import Frame
 from insitu.live.protocol import LiveSetup, pack_frame
 
 
-def setup_for(frame: Frame, *, feature_stride: int | None = None, keep_volume: bool = False) -> LiveSetup:
+def setup_for(
+    frame: Frame, *, feature_stride: int | None = None, keep_volume: bool = False
+) -> LiveSetup:
     """The ``open`` declaration of a camera like ``frame``'s (OpenCV axes, millimetre depth)."""
     K, Kc = frame.K_depth, frame.K_color
     return LiveSetup(
@@ -83,7 +85,11 @@ class StreamReport:
 
     def summary(self) -> str:
         lat = sorted(self.latency_ms)
-        p = (lambda q: f"{lat[min(len(lat) - 1, int(q * len(lat)))]:.0f}") if lat else (lambda q: "-")
+        p = (
+            (lambda q: f"{lat[min(len(lat) - 1, int(q * len(lat)))]:.0f}")
+            if lat
+            else (lambda q: "-")
+        )
         lines = [
             f"sent {self.sent} frames in {self.seconds:.1f} s ({self.sent / max(self.seconds, 1e-9):.1f}/s): "
             f"fused {self.fused} ({self.with_features} with features), dropped {self.dropped}, "
@@ -91,7 +97,9 @@ class StreamReport:
             f"latency send -> fused: p50 {p(0.5)} ms, p90 {p(0.9)} ms",
         ]
         if self.last_stats and self.last_stats.get("mesh_latency_p50_ms") is not None:
-            lines.append(f"arrival -> mesh delta (server): p50 {self.last_stats['mesh_latency_p50_ms']:.0f} ms")
+            lines.append(
+                f"arrival -> mesh delta (server): p50 {self.last_stats['mesh_latency_p50_ms']:.0f} ms"
+            )
         if self.version:
             lines.append(f"closed into version {self.version}")
         lines += [f"  refused: {e}" for e in self.errors[:5]]
@@ -159,7 +167,11 @@ def stream_frames(
                     break
         closed.set()
 
-    ws.send(json.dumps(setup_for(first, feature_stride=feature_stride, keep_volume=keep_volume).to_message()))
+    ws.send(
+        json.dumps(
+            setup_for(first, feature_stride=feature_stride, keep_volume=keep_volume).to_message()
+        )
+    )
     hello = json.loads(ws.recv())
     if hello.get("type") != "session":
         ws.close()

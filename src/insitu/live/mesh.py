@@ -47,11 +47,12 @@ class _ChunkView:
         self.block_coords = volume.block_coords[rows].cpu()
         self.weight = volume.weight[rows].cpu()
         self._tsdf = (volume.tsdf_sum[rows].cpu() / self.weight.clamp(min=1e-12)).where(
-            self.weight > 0, torch.ones(()),
+            self.weight > 0,
+            torch.ones(()),
         )
         self.channels = {}
         if "color" in volume.channels:
-            flat = (rows[:, None] * volume.nvox + torch.arange(volume.nvox, device=rows.device))
+            flat = rows[:, None] * volume.nvox + torch.arange(volume.nvox, device=rows.device)
             mean, w = volume.channels["color"].mean(flat.reshape(-1))
             self.channels["color"] = self._Color(mean.cpu(), w.cpu())
 
@@ -79,9 +80,13 @@ class LiveMesh:
         depth = torch.as_tensor(frame.depth)
         K = torch.as_tensor(frame.K_depth, dtype=torch.float32)
         T = torch.as_tensor(frame.T_world_cam, dtype=torch.float32)
-        blocks = kt.candidate_block_coords(
-            depth, K, T, pixel_stride=8, trunc_m=cfg.trunc_m, block_m=cfg.block_m
-        ).numpy().astype(np.int64)
+        blocks = (
+            kt.candidate_block_coords(
+                depth, K, T, pixel_stride=8, trunc_m=cfg.trunc_m, block_m=cfg.block_m
+            )
+            .numpy()
+            .astype(np.int64)
+        )
         if len(blocks) == 0:
             return
         cb = self.chunk_blocks

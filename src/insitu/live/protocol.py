@@ -81,7 +81,9 @@ class LiveSetup:
         if stride != "auto" and (
             not isinstance(stride, int) or isinstance(stride, bool) or not 1 <= stride <= 64
         ):
-            raise CaptureError(f"open.feature_stride: 'auto' or an integer in [1, 64], got {stride!r}")
+            raise CaptureError(
+                f"open.feature_stride: 'auto' or an integer in [1, 64], got {stride!r}"
+            )
         min_conf = msg.get("min_confidence", 1)
         if not isinstance(min_conf, int) or not 0 <= min_conf <= 255:
             raise CaptureError(f"open.min_confidence: an integer in [0, 255], got {min_conf!r}")
@@ -244,14 +246,18 @@ def decode_frame(
 def _color(data: bytes, entry: dict, where: str) -> np.ndarray:
     fmt = entry.get("format", "jpeg")
     if fmt not in COLOR_FORMATS:
-        raise CaptureError(f"{where}: color.format {fmt!r} is not one of {', '.join(COLOR_FORMATS)}")
+        raise CaptureError(
+            f"{where}: color.format {fmt!r} is not one of {', '.join(COLOR_FORMATS)}"
+        )
     return read_color(ImageBytes(data, f"{where}: color"))
 
 
 def _depth(data: bytes, entry: dict, setup: LiveSetup, where: str, max_pixels) -> np.ndarray:
     fmt = entry.get("format", "png")
     if fmt not in DEPTH_FORMATS:
-        raise CaptureError(f"{where}: depth.format {fmt!r} is not one of {', '.join(DEPTH_FORMATS)}")
+        raise CaptureError(
+            f"{where}: depth.format {fmt!r} is not one of {', '.join(DEPTH_FORMATS)}"
+        )
     scale = _number(entry.get("scale", setup.depth_scale), f"{where}: depth.scale")
     if not scale > 0:
         raise CaptureError(f"{where}: depth.scale must be > 0, got {scale}")

@@ -130,7 +130,9 @@ class LiveSession:
         self._scene: tuple[int, Scene] | None = None
         self._scene_lock = threading.Lock()
         self._worker = threading.Thread(target=self._work, name=f"live-{self.id[:8]}", daemon=True)
-        self._ticker = threading.Thread(target=self._tick, name=f"live-mesh-{self.id[:8]}", daemon=True)
+        self._ticker = threading.Thread(
+            target=self._tick, name=f"live-mesh-{self.id[:8]}", daemon=True
+        )
         self._worker.start()
         self._ticker.start()
 
@@ -169,7 +171,12 @@ class LiveSession:
         with self._cv:
             self.counts.received += 1
             if not self._accepting:
-                return {"type": "error", "index": i, "error": "Conflict", "detail": "the session is closing"}
+                return {
+                    "type": "error",
+                    "index": i,
+                    "error": "Conflict",
+                    "detail": "the session is closing",
+                }
             if i in self._seen:
                 self.counts.duplicates += 1
                 return {"type": "duplicate", "index": i}
@@ -178,7 +185,12 @@ class LiveSession:
             self._last_arrival = arrival
             if len(self._queue) >= self.config.queue_frames:
                 self.counts.dropped += 1
-                return {"type": "dropped", "index": i, "reason": "behind", "queue": len(self._queue)}
+                return {
+                    "type": "dropped",
+                    "index": i,
+                    "reason": "behind",
+                    "queue": len(self._queue),
+                }
             self._seen.add(i)
             self._queue.append((msg, arrival))
             self._cv.notify_all()
@@ -225,7 +237,14 @@ class LiveSession:
                 with self._cv:
                     self._seen.discard(msg.index)
                     self.counts.errors += 1
-                self._send({"type": "error", "index": msg.index, "error": "InternalError", "detail": f"frame {msg.index} could not be fused ({type(exc).__name__})"})
+                self._send(
+                    {
+                        "type": "error",
+                        "index": msg.index,
+                        "error": "InternalError",
+                        "detail": f"frame {msg.index} could not be fused ({type(exc).__name__})",
+                    }
+                )
             finally:
                 with self._cv:
                     self._busy = False
@@ -320,12 +339,17 @@ class LiveSession:
         """What a viewer shows: counts, and where the device is (its newest frame's pose)."""
         with self._cv:
             pose = None if self.last_pose is None else np.round(self.last_pose, 6).tolist()
-            K = None if self.last_K is None else [float(self.last_K[i]) for i in ((0, 0), (1, 1), (0, 2), (1, 2))]
+            K = (
+                None
+                if self.last_K is None
+                else [float(self.last_K[i]) for i in ((0, 0), (1, 1), (0, 2), (1, 2))]
+            )
             hw = self.last_hw
         return {
             "session": self.id,
             "space": self.space,
             "connected": self._client is not None,
+            "last_index": self.last_index,
             "pose": pose,
             "K_depth": K,
             "depth_size": None if hw is None else [hw[1], hw[0]],

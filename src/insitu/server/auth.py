@@ -83,6 +83,4 @@ def require_socket_token(websocket: WebSocket) -> None:
     if scheme.lower() != "bearer" or not secrets.compare_digest(
         value.strip().encode(), expected.encode()
     ):
-        raise WebSocketException(
-            status.WS_1008_POLICY_VIOLATION, "missing or invalid bearer token"
-        )
+        raise WebSocketException(status.WS_1008_POLICY_VIOLATION, "missing or invalid bearer token")

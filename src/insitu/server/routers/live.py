@@ -83,7 +83,11 @@ def _new_session(ctx: ServerContext, space: str, setup: LiveSetup) -> LiveSessio
         encoder,
         load_vocabulary(opts.vocabulary_file),
         s.server_dir / "live",
-        config=LiveConfig(max_image_pixels=s.max_image_pixels),
+        config=LiveConfig(
+            queue_frames=s.live_queue_frames,
+            resume_s=s.live_resume_s,
+            max_image_pixels=s.max_image_pixels,
+        ),
         spec=full,
         weights=weights_sha256(full) if full else None,
     )
@@ -101,7 +105,7 @@ def _exists(ctx: ServerContext, space: str) -> bool:
 
 async def _open(ctx: ServerContext, space: str, msg: Any) -> tuple[LiveSession, bool]:
     if not isinstance(msg, dict) or msg.get("type") != "open":
-        raise CaptureError("the first message must be {\"type\": \"open\", ...}")
+        raise CaptureError('the first message must be {"type": "open", ...}')
     if msg.get("protocol", PROTOCOL) != PROTOCOL:
         raise CaptureError(f"open.protocol: this server speaks {PROTOCOL!r}")
     if msg.get("session"):
@@ -124,7 +128,9 @@ async def live_stream(websocket: WebSocket, space: str) -> None:
         code = next((c for t, c in CLOSE_CODES.items() if isinstance(exc, t)), 4400)
         detail = without_server_paths(str(exc), ctx.settings.data_dir) or "no open message"
         kind = type(exc).__name__ if isinstance(exc, InsituError) else "CaptureError"
-        await _send_quietly(websocket, {"type": "error", "index": None, "error": kind, "detail": detail})
+        await _send_quietly(
+            websocket, {"type": "error", "index": None, "error": kind, "detail": detail}
+        )
         await websocket.close(code=code, reason=detail[:120])
         return
     except WebSocketDisconnect:
@@ -245,7 +251,11 @@ def _b64(a: np.ndarray, dtype: str) -> str:
 
 @router.get("/mesh", summary="Live session: mesh deltas")
 def live_mesh(
-    space: str, ctx: Ctx, since: Annotated[int, Query(ge=0, description="The `seq` of the last answer (0: everything).")] = 0
+    space: str,
+    ctx: Ctx,
+    since: Annotated[
+        int, Query(ge=0, description="The `seq` of the last answer (0: everything).")
+    ] = 0,
 ) -> dict:
     """The chunks meshed again since `since`: each replaces the chunk of the same key.
     Per chunk: `vertices` (little-endian float32 x, y, z, metres, world), `faces`
@@ -290,11 +300,18 @@ def live_objects(space: str, ctx: Ctx) -> dict:
 
 
 @router.get("/search", summary="Live session: search what is fused so far")
-def live_search(space: str, text: Text, ctx: Ctx, top_k: Annotated[int, Query(ge=1, le=1000)] = 10) -> dict:
+def live_search(
+    space: str, text: Text, ctx: Ctx, top_k: Annotated[int, Query(ge=1, le=1000)] = 10
+) -> dict:
     session = live_sessions(ctx).get(space)
     result = SceneSearch(session.scene(), session.encoder, QueryConfig(top_k=1000))(text)
     objects = [
-        {"key": r.key, "class_name": r.class_name, "score": round(r.score, 5), "relevance": round(r.relevance, 5)}
+        {
+            "key": r.key,
+            "class_name": r.class_name,
+            "score": round(r.score, 5),
+            "relevance": round(r.relevance, 5),
+        }
         for r in result.objects[:top_k]
     ]
     return {"text": result.text, "objects": objects, "vertex_count": len(result.relevance)}

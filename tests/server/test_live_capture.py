@@ -1,0 +1,296 @@
+"""Live capture over the WebSocket: the protocol round trip, a live session's final version
+against the upload of the same frames, back-pressure, reconnects, bad frames, auth, and the
+viewer routes (mesh deltas, objects, search) while the session runs."""
+
+from __future__ import annotations
+
+import base64
+import json
+import time
+
+import numpy as np
+import pytest
+from server_helpers import API, AUTH, SlowEncoder, client_for, wait_job, zip_folder
+from starlette.websockets import WebSocketDisconnect
+
+from insitu.capture import open_capture
+from insitu.fusion import FusionConfig, load_volume
+from insitu.live.client import encode_frame, setup_for
+from insitu.live.protocol import pack_frame
+from insitu.scene.io import load_scene
+from insitu.spaces import VOLUME_DIR, ProcessOptions, process_capture
+from insitu.store import Store
+
+pytestmark = pytest.mark.xdist_group("live")
+
+
+@pytest.fixture(scope="module")
+def frames(synth):
+    return list(open_capture(synth.day1))
+
+
+def stream_url(space: str) -> str:
+    return f"{API}/spaces/{space}/live/stream"
+
+
+def open_session(ws, frame, **setup) -> dict:
+    ws.send_text(json.dumps(setup_for(frame, **setup).to_message()))
+    return ws.receive_json()
+
+
+def until(ws, kinds: set[str], *, index: int | None = None) -> dict:
+    """The next message of one of ``kinds`` (for ``index``, if given); others are skipped."""
+    for _ in range(1000):
+        msg = ws.receive_json()
+        if msg["type"] in kinds and (index is None or msg.get("index") == index):
+            return msg
+    raise AssertionError(f"no {kinds} message")
+
+
+def send_lockstep(ws, frames, color_format: str = "png") -> list[dict]:
+    """Send each frame and wait for its answer (fused or error): no frame is dropped."""
+    out = []
+    for f in frames:
+        ws.send_bytes(encode_frame(f, color_format=color_format))
+        out.append(until(ws, {"fused", "error", "dropped", "duplicate"}, index=f.index))
+    return out
+
+
+def close_session(ws) -> dict:
+    ws.send_text(json.dumps({"type": "close"}))
+    return until(ws, {"closed", "error"})
+
+
+def test_live_session_equals_the_upload_of_the_same_frames(synth, frames, tmp_path):
+    """Round trip: open, frames, close; the version equals the uploaded capture's (same
+    objects and mesh) and its kept volume the library's (TSDF within 1e-5)."""
+    with client_for(synth, tmp_path / "data") as c:
+        with c.websocket_connect(stream_url("room"), headers=AUTH) as ws:
+            hello = open_session(ws, frames[0], feature_stride=1, keep_volume=True)
+            assert hello["type"] == "session" and not hello["resumed"] and hello["fused"] == 0
+            answers = send_lockstep(ws, frames)
+            assert [a["type"] for a in answers] == ["fused"] * len(frames)
+            assert all(a["features"] for a in answers)
+            closed = close_session(ws)
+        assert closed["type"] == "closed" and closed["version"] == "v000"
+        r = c.post(
+            f"{API}/spaces/room/versions",
+            content=zip_folder(synth.day1),
+            headers={"Content-Type": "application/zip"},
+        )
+        assert r.status_code == 202, r.text
+        assert wait_job(c, r.json()["id"])["state"] == "done"
+        live_objects = c.get(f"{API}/spaces/room/versions/v000/objects").json()["data"]
+        upload_objects = c.get(f"{API}/spaces/room/versions/v001/objects").json()["data"]
+        assert live_objects, "the live version has objects"
+        assert live_objects == upload_objects
+        manifest = c.get(f"{API}/spaces/room/versions/v000").json()
+        assert manifest["capture_name"].startswith("live-")
+    with Store(tmp_path / "data") as store:
+        live_v, upload_v = store.get_version("room", "v000"), store.get_version("room", "v001")
+        a, b = load_scene(live_v.path), load_scene(upload_v.path)
+        assert np.array_equal(a.voxel_coords, b.voxel_coords)
+        np.testing.assert_allclose(a.mesh.vertices, b.mesh.vertices, atol=1e-5)
+        assert live_v.manifest["capture"]["frames_used"] == len(frames)
+        live_vol = load_volume(live_v.path / VOLUME_DIR)
+    opts = ProcessOptions(
+        fusion=FusionConfig(voxel_size_m=0.08), vocabulary_file=str(synth.vocab), keep_volume=True
+    )
+    with Store(tmp_path / "ref") as store:
+        v = process_capture(store, "room", synth.day1, opts, encoder=synth.encoder, progress=False)
+        ref = load_volume(v.path / VOLUME_DIR)
+    assert live_vol.n_blocks == ref.n_blocks and live_vol.frames_integrated == len(frames)
+    rows = ref.rows_of(live_vol.block_coords)
+    assert bool((rows >= 0).all())
+    np.testing.assert_allclose(live_vol.tsdf().numpy(), ref.tsdf()[rows].numpy(), atol=1e-5)
+    np.testing.assert_allclose(live_vol.weight.numpy(), ref.weight[rows].numpy(), atol=1e-5)
+
+
+def test_backpressure_drops_and_strides_and_says_so(synth, frames, tmp_path):
+    """An encoder far slower than the frame rate: frames beyond the queue are dropped with a
+    message each, the automatic stride computes features on every k-th frame only, and
+    every frame sent gets exactly one answer."""
+    slow = SlowEncoder(synth.encoder, 0.15)
+    with client_for(synth, tmp_path / "data", with_encoder=slow, live_queue_frames=2) as c:
+        with c.websocket_connect(stream_url("room"), headers=AUTH) as ws:
+            assert open_session(ws, frames[0])["queue_frames"] == 2
+            for f in frames:
+                ws.send_bytes(encode_frame(f, color_format="png"))
+            answers: dict[int, str] = {}
+            features = 0
+            while len(answers) < len(frames):
+                msg = until(ws, {"fused", "dropped", "error"})
+                assert msg["index"] not in answers, "one answer per frame"
+                answers[msg["index"]] = msg["type"]
+                features += msg.get("features", False)
+            ws.send_text(json.dumps({"type": "stats"}))
+            stats = until(ws, {"stats"})
+            closed = close_session(ws)
+    kinds = list(answers.values())
+    assert "dropped" in kinds and "error" not in kinds
+    assert stats["dropped"] == kinds.count("dropped") and stats["fused"] == kinds.count("fused")
+    assert stats["feature_stride"] > 1 and features < kinds.count("fused")
+    assert closed["type"] == "closed"
+
+
+def test_reconnect_resumes_the_session_and_refuses_duplicates(synth, frames, tmp_path):
+    with client_for(synth, tmp_path / "data") as c:
+        with c.websocket_connect(stream_url("room"), headers=AUTH) as ws:
+            session = open_session(ws, frames[0], feature_stride=1)["session"]
+            send_lockstep(ws, frames[:4])
+        # The client dropped without closing: the session and its volume wait for it.
+        status = c.get(f"{API}/spaces/room/live").json()
+        assert status["fused"] == 4 and status["session"] == session
+        with c.websocket_connect(stream_url("room"), headers=AUTH) as ws:
+            ws.send_text(json.dumps({"type": "open", "session": session}))
+            hello = ws.receive_json()
+            assert (
+                hello["resumed"] and hello["fused"] == 4 and hello["last_index"] == frames[3].index
+            )
+            answers = send_lockstep(ws, frames[2:])  # re-sends two it already has
+            assert [a["type"] for a in answers[:2]] == ["duplicate", "duplicate"]
+            assert all(a["type"] == "fused" for a in answers[2:])
+            closed = close_session(ws)
+        v = c.get(f"{API}/spaces/room/versions/{closed['version']}?manifest=true").json()
+        assert v["manifest"]["capture"]["frames_used"] == len(frames)
+        assert c.get(f"{API}/spaces/room/live").status_code == 404
+
+
+def test_out_of_order_frames_are_fused_and_the_newest_pose_is_kept(synth, frames, tmp_path):
+    order = [frames[i] for i in (3, 0, 2, 1)]
+    with client_for(synth, tmp_path / "data") as c:
+        with c.websocket_connect(stream_url("room"), headers=AUTH) as ws:
+            open_session(ws, frames[0])
+            assert [a["type"] for a in send_lockstep(ws, order)] == ["fused"] * 4
+            status = c.get(f"{API}/spaces/room/live").json()
+            assert status["last_index"] == frames[3].index
+            np.testing.assert_allclose(status["pose"], frames[3].T_world_cam, atol=1e-6)
+            assert c.delete(f"{API}/spaces/room/live").status_code == 204
+
+
+def _frame_with(frame, **changes) -> bytes:
+    """A frame message with header fields changed (``color`` / ``depth`` bytes replaced)."""
+    good = encode_frame(frame, color_format="png")
+    n = int.from_bytes(good[:4], "little")
+    header = json.loads(good[4 : 4 + n])
+    color = good[4 + n : 4 + n + header["color"]["size"]]
+    depth = good[4 + n + header["color"]["size"] :]
+    color, depth = changes.pop("color_bytes", color), changes.pop("depth_bytes", depth)
+    header.update(changes)
+    return pack_frame(header, color, depth)
+
+
+def test_bad_frames_get_an_error_and_nothing_is_fused(synth, frames, tmp_path):
+    f = frames[0]
+    rot = np.eye(4)
+    rot[0, 0] = 2.0  # not a rotation
+    bad = {
+        "not a frame": b"\x05\x00",
+        "corrupt colour": _frame_with(f, color_bytes=b"\xff\xd8garbage"),
+        "pose": _frame_with(f, pose=rot.ravel().tolist()),
+        "raw depth size": _frame_with(
+            f, depth={"format": "u16", "width": 10, "height": 10}, depth_bytes=b"\x00" * 7
+        ),
+        "principal point": _frame_with(f, K_depth=[100.0, 100.0, 5.0, 5.0]),
+    }
+    with client_for(synth, tmp_path / "data") as c:
+        with c.websocket_connect(stream_url("room"), headers=AUTH) as ws:
+            open_session(ws, f)
+            details = {}
+            for what, data in bad.items():
+                ws.send_bytes(data)
+                msg = until(ws, {"error", "fused"})
+                assert msg["type"] == "error", what
+                details[what] = msg["detail"]
+            ws.send_text("hello")
+            assert "binary" in until(ws, {"error"})["detail"]
+            assert c.get(f"{API}/spaces/room/live").json()["fused"] == 0
+            # The frame whose colour was corrupt may be sent again, corrected.
+            assert send_lockstep(ws, [f])[0]["type"] == "fused"
+            status = c.get(f"{API}/spaces/room/live").json()
+            assert status["fused"] == 1 and status["errors"] == len(bad)
+            c.delete(f"{API}/spaces/room/live")
+    assert "4-byte header" in details["not a frame"]
+    assert "frame 0: color" in details["corrupt colour"]
+    assert "pose" in details["pose"] and "rotation" in details["pose"]
+    assert "7 bytes" in details["raw depth size"]
+    assert "principal point" in details["principal point"]
+
+
+def test_the_socket_and_the_live_routes_need_the_token(synth, frames, tmp_path):
+    with client_for(synth, tmp_path / "data") as c:
+        c.headers.pop("Authorization")
+        for headers in ({}, {"Authorization": "Bearer wrong-token-0123456789"}):
+            with pytest.raises(WebSocketDisconnect) as err:
+                with c.websocket_connect(stream_url("room"), headers=headers) as ws:
+                    ws.receive_json()
+            assert err.value.code == 1008
+        for path in ("", "/mesh", "/objects", "/search?text=chair"):
+            assert c.get(f"{API}/spaces/room/live{path}").status_code == 401
+        assert c.post(f"{API}/spaces/room/live/close").status_code == 401
+
+
+def test_refused_opens_close_with_a_reason(synth, frames, tmp_path):
+    with client_for(synth, tmp_path / "data") as c:
+        cases = [
+            ({"type": "open", "pose_convention": "left-handed"}, 4422, "pose_convention"),
+            ({"type": "open", "session": "nope"}, 4404, "no live session"),
+            ({"type": "frames"}, 4422, "first message"),
+        ]
+        for msg, code, words in cases:
+            with c.websocket_connect(stream_url("room"), headers=AUTH) as ws:
+                ws.send_text(json.dumps(msg))
+                err = ws.receive_json()
+                assert err["type"] == "error" and words in err["detail"]
+                with pytest.raises(WebSocketDisconnect) as closed:
+                    ws.receive_json()
+                assert closed.value.code == code
+        with c.websocket_connect(stream_url("room"), headers=AUTH) as first:
+            open_session(first, frames[0])
+            with c.websocket_connect(stream_url("room"), headers=AUTH) as second:
+                err = open_session(second, frames[0])
+                assert err["type"] == "error" and "already has a live session" in err["detail"]
+            c.delete(f"{API}/spaces/room/live")
+
+
+def _decode(chunk: dict) -> tuple[np.ndarray, np.ndarray]:
+    v = np.frombuffer(base64.b64decode(chunk["vertices"]), "<f4").reshape(-1, 3)
+    f = np.frombuffer(base64.b64decode(chunk["faces"]), "<u4").reshape(-1, 3)
+    return v, f
+
+
+def test_viewers_get_mesh_deltas_objects_and_search_while_scanning(synth, frames, tmp_path):
+    with client_for(synth, tmp_path / "data") as c:
+        with c.websocket_connect(stream_url("room"), headers=AUTH) as ws:
+            open_session(ws, frames[0], feature_stride=1)
+            send_lockstep(ws, frames[:3])
+            first = _wait_mesh(c, since=0)
+            assert first["chunks"] and first["pose"] is not None
+            faces = 0
+            for chunk in first["chunks"]:
+                v, f = _decode(chunk)
+                assert len(v) == chunk["n_vertices"] and (f < len(v)).all()
+                faces += len(f)
+            assert faces > 100
+            assert c.get(f"{API}/spaces/room/live/mesh?since={first['seq']}").json()["chunks"] == []
+            send_lockstep(ws, frames[3:6])
+            later = _wait_mesh(c, since=first["seq"])
+            assert later["chunks"] and {len(later["chunks"])} <= set(range(1, 10**6))
+            assert all(ch["revision"] > first["seq"] for ch in later["chunks"])
+            objects = c.get(f"{API}/spaces/room/live/objects").json()
+            assert objects["count"] > 0
+            names = {o["class_name"] for o in objects["data"] if not o["stuff"]}
+            target = sorted(names)[0]
+            hits = c.get(f"{API}/spaces/room/live/search", params={"text": target}).json()
+            assert hits["objects"][0]["class_name"] == target
+            c.delete(f"{API}/spaces/room/live")
+
+
+def _wait_mesh(c, since: int, timeout_s: float = 10.0) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        out = c.get(f"{API}/spaces/room/live/mesh?since={since}").json()
+        if out["seq"] > since:
+            return out
+        time.sleep(0.05)
+    raise AssertionError("no mesh delta")
