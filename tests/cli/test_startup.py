@@ -43,6 +43,7 @@ def _heavy_imports(argv: list[str]) -> tuple[int, list[str], str]:
         ["serve", "--help"],
         ["learn", "--help"],
         ["export", "--help"],
+        ["stream", "--help"],
     ],
 )
 def test_help_loads_no_heavy_module(argv):

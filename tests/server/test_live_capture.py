@@ -6,11 +6,23 @@ from __future__ import annotations
 
 import base64
 import json
+import os
+import subprocess
+import sys
 import time
 
 import numpy as np
 import pytest
-from server_helpers import API, AUTH, SlowEncoder, client_for, wait_job, zip_folder
+from server_helpers import (
+    API,
+    AUTH,
+    TOKEN,
+    SlowEncoder,
+    client_for,
+    copy_data,
+    wait_job,
+    zip_folder,
+)
 from starlette.websockets import WebSocketDisconnect
 
 from insitu.capture import open_capture
@@ -294,3 +306,33 @@ def _wait_mesh(c, since: int, timeout_s: float = 10.0) -> dict:
             return out
         time.sleep(0.05)
     raise AssertionError("no mesh delta")
+
+
+def test_insitu_stream_replays_a_capture_to_a_real_server(synth, seeded, tmp_path):
+    """`insitu stream` against uvicorn on 127.0.0.1 (real sockets, the websockets client)."""
+    from test_live import REPO, launch
+
+    server = launch(synth, copy_data(seeded, tmp_path / "data"), tmp_path / "server.log")
+    try:
+        env = os.environ | {"PYTHONPATH": str(REPO / "src")}
+        to = f"{server.url}/spaces/walk"
+        cli = "import sys; from insitu.cli import main; sys.exit(main(sys.argv[1:]))"
+        cmd = [sys.executable, "-c", cli, "stream", str(synth.day1), "--to", to]
+        refused = subprocess.run(
+            [*cmd, "--token", "wrong-token-0123456789"], capture_output=True, text=True, env=env
+        )
+        assert refused.returncode == 1 and "403" in refused.stderr
+        out = subprocess.run(
+            [*cmd, "--token", TOKEN, "--fps", "30", "--color", "png"],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=120,
+        )
+        assert out.returncode == 0, out.stdout + out.stderr
+        assert f"sent {len(open_capture(synth.day1))} frames" in out.stdout
+        assert "closed into version v000" in out.stdout and "latency" in out.stdout
+        with server.client() as c:
+            assert c.get("/spaces/walk/versions/v000").json()["n_objects"] > 0
+    finally:
+        server.stop()

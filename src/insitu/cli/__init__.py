@@ -26,6 +26,7 @@ COMMAND_MODULES = [
     "insitu.cli.serve_cmd",
     "insitu.cli.learn_cmds",
     "insitu.cli.export_cmd",
+    "insitu.cli.stream_cmd",
 ]
 
 
