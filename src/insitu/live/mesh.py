@@ -15,10 +15,10 @@ import numpy as np
 import torch
 
 from insitu.capture.frame import Frame
-from insitu.fusion import kernels_torch as kt
 from insitu.scene.mesh import Mesh, extract_mesh
 
 _CORNERS = [np.array(d) for d in np.ndindex(2, 2, 2)]
+_BIAS, _MASK = 1 << 20, (1 << 21) - 1
 
 
 @dataclass
@@ -75,28 +75,38 @@ class LiveMesh:
         self._dirty: set[tuple[int, int, int]] = set()
         self._guard = threading.Lock()
 
-    def mark(self, frame: Frame) -> None:
+    def mark(self, frame: Frame, *, pixel_stride: int = 8) -> None:
+        """Record the chunks ``frame`` changed: those its truncation band reaches, and the
+        chunk before each where the band reaches a block on its near face (that block is
+        the chunk before's shared layer)."""
         cfg = self.volume.config
-        depth = torch.as_tensor(frame.depth)
-        K = torch.as_tensor(frame.K_depth, dtype=torch.float32)
-        T = torch.as_tensor(frame.T_world_cam, dtype=torch.float32)
-        blocks = (
-            kt.candidate_block_coords(
-                depth, K, T, pixel_stride=8, trunc_m=cfg.trunc_m, block_m=cfg.block_m
-            )
-            .numpy()
-            .astype(np.int64)
-        )
-        if len(blocks) == 0:
+        d = frame.depth[::pixel_stride, ::pixel_stride]
+        v, u = np.nonzero(d > 0)
+        if len(v) == 0:
             return
-        cb = self.chunk_blocks
-        chunk = np.floor_divide(blocks, cb)
-        keys = [chunk]
-        # A block on a chunk's near face also feeds the chunk before it (the shared layer).
-        for d in _CORNERS[1:]:
-            at_face = np.all((d == 0) | (blocks - chunk * cb == 0), axis=1)
-            keys.append(chunk[at_face] - d)
-        touched = {tuple(int(x) for x in k) for k in np.unique(np.concatenate(keys), axis=0)}
+        z = d[v, u].astype(np.float64)
+        K = frame.K_depth
+        cam = np.stack(
+            [
+                (u * pixel_stride - K[0, 2]) / K[0, 0] * z,
+                (v * pixel_stride - K[1, 2]) / K[1, 1] * z,
+                z,
+            ],
+            axis=1,
+        )
+        T = frame.T_world_cam
+        world = cam @ T[:3, :3].T + T[:3, 3]
+        # A chunk is several blocks wide, so the corners of each point's reach suffice.
+        reach = cfg.trunc_m * 1.25 + float(z.max()) * pixel_stride / min(K[0, 0], K[1, 1])
+        chunk_m = self.chunk_blocks * cfg.block_m
+        packed = []
+        for corner in np.ndindex(2, 2, 2):
+            offset = np.where(np.array(corner) == 1, reach, -(reach + cfg.block_m))
+            c = np.floor((world + offset) / chunk_m).astype(np.int64) + _BIAS
+            packed.append((c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2])  # sorts fast as one int
+        keys = np.unique(np.concatenate(packed))
+        xyz = np.stack([keys >> 42, (keys >> 21) & _MASK, keys & _MASK], axis=1) - _BIAS
+        touched = {(int(x), int(y), int(z)) for x, y, z in xyz}
         with self._guard:
             self._dirty |= touched
 

@@ -42,9 +42,9 @@ Send = Callable[[dict], None]
 class LiveConfig:
     """How a server runs live sessions."""
 
-    queue_frames: int = 8
+    queue_frames: int = 4
     """Frames waiting to be fused; a frame arriving at a full queue is dropped."""
-    max_feature_stride: int = 8
+    max_feature_stride: int = 16
     """The largest k of "features on every k-th frame" the automatic choice goes to."""
     mesh_interval_s: float = 0.5
     """How often changed chunks are meshed again (viewers get deltas at this rate)."""

@@ -88,7 +88,7 @@ class ServerSettings(BaseSettings):
     """Frames of each synthetic demo capture (``insitu demo``'s default)."""
     sse_interval_s: float = Field(0.25, gt=0, le=10)
     """How often the job event stream looks for progress."""
-    live_queue_frames: int = Field(8, ge=1, le=1024)
+    live_queue_frames: int = Field(4, ge=1, le=1024)
     """Frames a live session holds waiting to be fused; one arriving at a full queue is
     dropped (and the device told)."""
     live_resume_s: float = Field(300.0, gt=0)

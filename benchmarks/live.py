@@ -1,0 +1,160 @@
+"""Live capture: how fast a live session fuses RedKitchen frames arriving at sensor rate, and
+how long a frame takes from arrival to a mesh delta a viewer can fetch.
+
+The frames are encoded as a device sends them (JPEG colour, 16-bit PNG depth) and handed to
+a :class:`insitu.live.session.LiveSession` (no network: the socket's cost is not what is
+measured). Three runs, the load average beside each figure (the machine is shared):
+
+1. live, ``bridge:lite0``, 4 cm, frames offered at ``--fps`` (30: the Kinect's rate), the
+   feature stride k chosen by the session: fused frames/s, dropped, k, and arrival ->
+   mesh-delta latency p50 / p90 (meshing every 0.5 s, in the same process);
+2. geometry only (features on the first frame only), frames sent one after another as soon
+   as the previous one is fused: frames/s;
+3. the peer, measured in the same run: the batch pipeline (encode every frame, then fuse,
+   as an upload's processing does) on the same frames: frames/s, and the ratio.
+
+Usage: ``python benchmarks/live.py [--frames 150] [--fps 30] [--voxel 0.04]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "7scenes-redkitchen"
+COLOR_K = (525.0, 525.0, 314.0, 238.0)  # the README's fitted colour camera
+
+
+def load() -> str:
+    return f"load {os.getloadavg()[0]:.2f}"
+
+
+def make_session(encoder, vocab, voxel: float, folder: Path, *, stride: int | None):
+    from insitu.fusion import FusionConfig
+    from insitu.live.protocol import LiveSetup
+    from insitu.live.session import LiveConfig, LiveSession
+    from insitu.spaces import ProcessOptions
+
+    opts = ProcessOptions(
+        encoder=encoder.name, fusion=FusionConfig(voxel_size_m=voxel, depth_max_m=4.0)
+    )
+    setup = LiveSetup(K_depth=(585.0, 585.0, 320.0, 240.0), K_color=COLOR_K, feature_stride=stride)
+    return LiveSession("bench", setup, opts, encoder, vocab, folder, config=LiveConfig())
+
+
+def run_live(messages, encoder, vocab, voxel, fps, folder) -> dict:
+    session = make_session(encoder, vocab, voxel, folder, stride=None)
+    strides = []
+    session.attach(
+        lambda m: strides.append(session.feature_stride) if m["type"] == "fused" else None
+    )
+    t0 = time.perf_counter()
+    dropped = 0
+    for k, data in enumerate(messages):
+        wait = t0 + k / fps - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        reply = session.submit(data)
+        dropped += reply is not None and reply["type"] == "dropped"
+    session.drain()
+    elapsed = time.perf_counter() - t0
+    time.sleep(session.config.mesh_interval_s * 1.5)  # the last frames' mesh delta
+    lat = sorted(session.mesh_latency_s)
+    out = {
+        "fused": session.counts.fused,
+        "features": session.counts.with_features,
+        "dropped": dropped,
+        "fps": session.counts.fused / elapsed,
+        "k_median": statistics.median(strides) if strides else None,
+        "k_max": max(strides) if strides else None,
+        "lat_p50": lat[len(lat) // 2] if lat else float("nan"),
+        "lat_p90": lat[int(0.9 * len(lat))] if lat else float("nan"),
+        "load": load(),
+    }
+    session.discard()
+    return out
+
+
+def run_geometry(messages, encoder, vocab, voxel, folder) -> dict:
+    session = make_session(encoder, vocab, voxel, folder, stride=10**9)
+    session.submit(messages[0])  # the one frame with features, not timed
+    session.drain()
+    t0 = time.perf_counter()
+    for data in messages[1:]:
+        session.submit(data)
+        session.drain()
+    elapsed = time.perf_counter() - t0
+    out = {"fps": (len(messages) - 1) / elapsed, "load": load()}
+    session.discard()
+    return out
+
+
+def run_batch(frames, encoder, vocab, voxel) -> dict:
+    from insitu.fusion import FusionConfig
+    from insitu.models.segment import ZeroShotSegmenter
+    from insitu.pipeline import fuse_semantic, semantic_volume
+
+    seg = ZeroShotSegmenter(encoder, vocab)
+    vol = semantic_volume(FusionConfig(voxel_size_m=voxel, depth_max_m=4.0), encoder, seg)
+    t0 = time.perf_counter()
+    fuse_semantic(frames, vol, encoder, seg, progress=False)
+    return {"fps": len(frames) / (time.perf_counter() - t0), "load": load()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=150)
+    ap.add_argument("--fps", type=float, default=30.0)
+    ap.add_argument("--voxel", type=float, default=0.04)
+    ap.add_argument("--encoder", default="bridge:lite0")
+    ap.add_argument("--batch-frames", type=int, default=30, help="frames of the batch peer")
+    args = ap.parse_args()
+
+    from insitu.threads import apply_thread_budget
+
+    apply_thread_budget(None)
+    from insitu.capture import CaptureOptions, open_capture
+    from insitu.live.client import encode_frame
+    from insitu.models.vocabulary import coco_panoptic
+    from insitu.spaces import loaded_encoder
+
+    reader = open_capture(DATA, CaptureOptions(max_frames=args.frames, color_intrinsics=COLOR_K))
+    frames = list(reader)
+    messages = [encode_frame(f) for f in frames]
+    encoder, vocab = loaded_encoder(args.encoder), coco_panoptic()
+    encoder.encode_image_dense(frames[0].rgb)  # warm up (first call allocates)
+    mb = sum(map(len, messages)) / len(messages) / 1e3
+    print(
+        f"RedKitchen, {len(frames)} frames (640x480, {mb:.0f} kB per frame message), "
+        f"{args.encoder}, {args.voxel * 100:g} cm, {os.cpu_count()} CPUs"
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        live = run_live(messages, encoder, vocab, args.voxel, args.fps, Path(tmp))
+        print(
+            f"live, offered {args.fps:g} fps: fused {live['fps']:.1f} frames/s "
+            f"({live['fused']} fused, {live['dropped']} dropped, {live['features']} with "
+            f"features; feature stride k median {live['k_median']}, max {live['k_max']}) "
+            f"({live['load']})"
+        )
+        print(
+            f"arrival -> mesh delta: p50 {1000 * live['lat_p50']:.0f} ms, "
+            f"p90 {1000 * live['lat_p90']:.0f} ms ({live['load']})"
+        )
+        geo = run_geometry(messages, encoder, vocab, args.voxel, Path(tmp))
+        print(
+            f"geometry only (decode + fuse + chunk marking): {geo['fps']:.1f} frames/s ({geo['load']})"
+        )
+    batch = run_batch(frames[: args.batch_frames], encoder, vocab, args.voxel)
+    print(
+        f"peer: batch pipeline, features on every frame: {batch['fps']:.1f} frames/s "
+        f"({batch['load']}); live/batch = {live['fps'] / batch['fps']:.1f}x, "
+        f"geometry/batch = {geo['fps'] / batch['fps']:.1f}x"
+    )
+
+
+if __name__ == "__main__":
+    main()
