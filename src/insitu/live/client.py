@@ -121,7 +121,8 @@ def stream_frames(
     """Stream ``frames`` to the live endpoint ``url`` (``ws://host:port/api/v1/spaces/S/live/stream``)
     at ``fps`` (0: as fast as the socket takes them), then close the session into a version
     (``close``). ``connect(url, headers)``: the WebSocket opener (default: the ``websockets``
-    package's synchronous client); it returns an object with ``send``, ``recv`` and ``close``."""
+    package's synchronous client); it returns a context manager with ``send`` and ``recv``.
+    Every frame's answer is awaited before the session is closed or left open."""
     if connect is None:
         from websockets.sync.client import connect as ws_connect
 
@@ -134,20 +135,24 @@ def stream_frames(
     first = next(it, None)
     if first is None:
         return report
-    ws = connect(url, headers)
+    with connect(url, headers) as ws:
+        _stream(ws, first, it, report, fps, color_format, feature_stride, keep_volume, close)
+    return report
+
+
+def _stream(ws, first, rest, report, fps, color_format, feature_stride, keep_volume, close):
     sent_at: dict[int, float] = {}
-    closed = threading.Event()
-    lock = threading.Lock()
+    answered = threading.Condition()
+    done = threading.Event()
 
     def receive() -> None:
         while True:
             try:
-                raw = ws.recv()
-            except Exception:
+                msg = json.loads(ws.recv())
+            except Exception:  # the socket closed
                 break
-            msg = json.loads(raw)
             kind = msg.get("type")
-            with lock:
+            with answered:
                 if kind == "fused":
                     report.fused += 1
                     report.with_features += bool(msg.get("features"))
@@ -164,40 +169,41 @@ def stream_frames(
                     report.last_stats = msg
                 elif kind == "closed":
                     report.version = msg.get("version")
-                    break
-        closed.set()
+                answered.notify_all()
+            if kind == "closed":
+                break
+        done.set()
 
-    ws.send(
-        json.dumps(
-            setup_for(first, feature_stride=feature_stride, keep_volume=keep_volume).to_message()
-        )
-    )
+    setup = setup_for(first, feature_stride=feature_stride, keep_volume=keep_volume)
+    ws.send(json.dumps(setup.to_message()))
     hello = json.loads(ws.recv())
     if hello.get("type") != "session":
-        ws.close()
         raise ConnectionError(f"the server refused the session: {hello.get('detail', hello)}")
     report.session = hello["session"]
     reader = threading.Thread(target=receive, daemon=True)
     reader.start()
     t0 = time.perf_counter()
     period = 1.0 / fps if fps > 0 else 0.0
-    for k, frame in enumerate(_chain(first, it)):
-        due = t0 + k * period
-        wait = due - time.perf_counter()
+    for k, frame in enumerate(_chain(first, rest)):
+        wait = t0 + k * period - time.perf_counter()
         if wait > 0:
             time.sleep(wait)
         data = encode_frame(frame, color_format=color_format)
-        with lock:
+        with answered:
             sent_at[frame.index] = time.perf_counter()
         ws.send(data)
         report.sent += 1
     report.seconds = time.perf_counter() - t0
+
+    def all_answered() -> bool:
+        n = report.fused + report.dropped + report.duplicates + len(report.errors)
+        return n >= report.sent or done.is_set()
+
+    with answered:
+        answered.wait_for(all_answered, 600)
     if close:
         ws.send(json.dumps({"type": "close"}))
-        closed.wait(600)
-    ws.close()
-    reader.join(5)
-    return report
+        done.wait(600)
 
 
 def _chain(first, rest):

@@ -50,6 +50,10 @@ class LiveSessions:
             raise NotFound(f"space {space!r} has no live session")
         return session
 
+    def list(self) -> list[LiveSession]:
+        with self._lock:
+            return [s for s in self._sessions.values() if not s.closed]
+
     def resume(self, space: str, session_id: str) -> LiveSession:
         session = self.get(space)
         if session.id != session_id:

@@ -122,6 +122,7 @@ class LiveSession:
         self._cv = threading.Condition()
         self._busy = False
         self._accepting = True
+        self._finishing = False
         self._stop = threading.Event()
         self._since_features = math.inf
         self._stride = setup.feature_stride or 1
@@ -402,6 +403,10 @@ class LiveSession:
         """
         from insitu.spaces import store_fused, view_sample
 
+        with self._cv:
+            if self._finishing:
+                raise Conflict(f"the live session of {self.space!r} is already closing")
+            self._finishing = True
         self.stop()
         if self.counts.fused == 0:
             self.discard()

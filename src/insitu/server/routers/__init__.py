@@ -26,6 +26,7 @@ ROUTERS = [
     learn.router,
     diff.router,
     live.router,
+    live.sessions_router,
 ]
 """Routers behind the bearer token."""
 SOCKETS = [live.socket_router]

@@ -30,6 +30,7 @@ from insitu.spaces import load_vocabulary
 log = logging.getLogger("insitu.server")
 
 router = APIRouter(prefix="/spaces/{space}/live", tags=["live"])
+sessions_router = APIRouter(prefix="/live", tags=["live"])
 socket_router = APIRouter(tags=["live"], dependencies=[Depends(require_socket_token)])
 
 OPEN_TIMEOUT_S = 30.0
@@ -45,8 +46,14 @@ def live_sessions(ctx: ServerContext) -> LiveSessions:
 
 
 def _finish(ctx: ServerContext, session: LiveSession):
-    with ctx.locks.write(session.space):
-        v = session.finish(ctx.store)
+    """Close ``session`` into a version; it stays listed until the version is stored (a
+    viewer that sees it go finds the version)."""
+    try:
+        with ctx.locks.write(session.space):
+            v = session.finish(ctx.store)
+    finally:
+        if session.closed:
+            live_sessions(ctx).remove(session)
     log.info("live %s closed into %s/%s", session.id, v.space, v.name)
     return v
 
@@ -218,7 +225,6 @@ async def _receive(
 async def _close(
     websocket: WebSocket, ctx: ServerContext, session: LiveSession, outbox: asyncio.Queue
 ) -> None:
-    live_sessions(ctx).remove(session)
     try:
         v = await run_in_threadpool(_finish, ctx, session)
         reply = {"type": "closed", "space": v.space, "version": v.name, "n_objects": v.n_objects}
@@ -236,6 +242,14 @@ async def _close(
 
 # --------------------------------------------------------------------------- HTTP routes
 Text = Annotated[str, Query(min_length=1, max_length=500, description="What to look for.")]
+
+
+@sessions_router.get("", summary="Live sessions now running")
+def list_live_sessions(ctx: Ctx) -> dict:
+    """The status of every live session (one per space at most): what a viewer polls to
+    notice that a space is being scanned."""
+    data = [s.status() for s in live_sessions(ctx).list()]
+    return {"data": data, "count": len(data)}
 
 
 @router.get("", summary="Live session: status")
@@ -321,10 +335,7 @@ def live_search(
 def live_close(space: str, ctx: Ctx) -> dict:
     """Fuses what is queued, then stores the live scene as the space's next version (as
     the device's `close` message does)."""
-    registry = live_sessions(ctx)
-    session = registry.get(space)
-    registry.remove(session)
-    v = _finish(ctx, session)
+    v = _finish(ctx, live_sessions(ctx).get(space))
     return {"space": v.space, "version": v.name, "n_objects": v.n_objects}
 
 

@@ -2,6 +2,7 @@
 // learning, version diffs and jobs, all through the public /api/v1.
 import { api, bytes, events, path, token, whenUnauthorized, ApiError } from './api.js';
 import { View, COLORS, withBox as box3 } from './view3d.js';
+import { LiveView } from './live.js';
 
 const $ = (id) => document.getElementById(id);
 const view = new View($('canvas'));
@@ -12,7 +13,13 @@ const state = {
   mine: JSON.parse(sessionStorage.getItem('insitu-mine') || '[]'),
 };
 const saveMine = () => sessionStorage.setItem('insitu-mine', JSON.stringify(state.mine.slice(-200)));
-window.insitu = { state, view };  // for tests and the curious
+// A device streaming into the shown space: its mesh grows, its frustum moves; when the
+// session closes, its new version is listed.
+const live = new LiveView(view, (s) => {
+  if (s) status(`live: ${s.fused} frames fused, ${s.dropped} dropped, features every ${s.feature_stride}`);
+  else task('Loading the new version', () => loadVersions());
+});
+window.insitu = { state, view, live };  // for tests and the curious
 
 // Messages ---------------------------------------------------------------------------------
 function say(text, kind = 'ok', ms = 6000) {
@@ -87,6 +94,7 @@ async function loadSpaces() {
 
 async function selectSpace(name) {
   state.space = name;
+  live.watch(name);
   await loadVersions();
   pollJobs();
 }
