@@ -74,6 +74,8 @@ def run_live(messages, encoder, vocab, voxel, fps, folder) -> dict:
         "lat_p50": lat[len(lat) // 2] if lat else float("nan"),
         "lat_p90": lat[int(0.9 * len(lat))] if lat else float("nan"),
         "load": load(),
+        "mesh_chunks": statistics.median(n for n, _ in session.mesh.updates),
+        "mesh_s": statistics.median(t for _, t in session.mesh.updates),
     }
     session.discard()
     return out
@@ -142,12 +144,11 @@ def main() -> None:
         )
         print(
             f"arrival -> mesh delta: p50 {1000 * live['lat_p50']:.0f} ms, "
-            f"p90 {1000 * live['lat_p90']:.0f} ms ({live['load']})"
+            f"p90 {1000 * live['lat_p90']:.0f} ms; a mesh update: {live['mesh_chunks']} chunks "
+            f"in {1000 * live['mesh_s']:.0f} ms (medians) ({live['load']})"
         )
         geo = run_geometry(messages, encoder, vocab, args.voxel, Path(tmp))
-        print(
-            f"geometry only (decode + fuse + chunk marking): {geo['fps']:.1f} frames/s ({geo['load']})"
-        )
+        print(f"geometry only (decode + fuse + record): {geo['fps']:.1f} frames/s ({geo['load']})")
     batch = run_batch(frames[: args.batch_frames], encoder, vocab, args.voxel)
     print(
         f"peer: batch pipeline, features on every frame: {batch['fps']:.1f} frames/s "

@@ -9,12 +9,12 @@ the welding of vertices on chunk borders).
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from insitu.capture.frame import Frame
 from insitu.scene.mesh import Mesh, extract_mesh
 
 _CORNERS = [np.array(d) for d in np.ndindex(2, 2, 2)]
@@ -63,83 +63,74 @@ class _ChunkView:
 class LiveMesh:
     """Chunk meshes of a live volume, remeshed where frames changed it.
 
-    ``mark(frame)`` (after the frame is integrated) records the chunks its truncation band
-    reaches; ``update()`` meshes those chunks again and returns the new sequence number. Both
-    take ``lock``, the lock the volume is integrated under, only while they read it.
+    ``update()`` finds the chunks whose weights changed since its last call, meshes them
+    again and returns the new sequence number. It takes ``lock``, the lock the volume is
+    integrated under, only while it reads the volume.
     """
 
     def __init__(self, volume, lock: threading.RLock, *, chunk_blocks: int = 4) -> None:
         self.volume, self.lock, self.chunk_blocks = volume, lock, chunk_blocks
         self.seq = 0
         self.chunks: dict[tuple[int, int, int], ChunkMesh] = {}
-        self._dirty: set[tuple[int, int, int]] = set()
-        self._guard = threading.Lock()
+        self._weight_sums = np.zeros(0, dtype=np.float64)
+        self.updates: list[tuple[int, float]] = []
+        """(chunks meshed, seconds) of every update that meshed something."""
 
-    def mark(self, frame: Frame, *, pixel_stride: int = 8) -> None:
-        """Record the chunks ``frame`` changed: those its truncation band reaches, and the
-        chunk before each where the band reaches a block on its near face (that block is
-        the chunk before's shared layer)."""
-        cfg = self.volume.config
-        d = frame.depth[::pixel_stride, ::pixel_stride]
-        v, u = np.nonzero(d > 0)
-        if len(v) == 0:
-            return
-        z = d[v, u].astype(np.float64)
-        K = frame.K_depth
-        cam = np.stack(
-            [
-                (u * pixel_stride - K[0, 2]) / K[0, 0] * z,
-                (v * pixel_stride - K[1, 2]) / K[1, 1] * z,
-                z,
-            ],
-            axis=1,
-        )
-        T = frame.T_world_cam
-        world = cam @ T[:3, :3].T + T[:3, 3]
-        # A chunk is several blocks wide, so the corners of each point's reach suffice.
-        reach = cfg.trunc_m * 1.25 + float(z.max()) * pixel_stride / min(K[0, 0], K[1, 1])
-        chunk_m = self.chunk_blocks * cfg.block_m
-        packed = []
-        for corner in np.ndindex(2, 2, 2):
-            offset = np.where(np.array(corner) == 1, reach, -(reach + cfg.block_m))
-            c = np.floor((world + offset) / chunk_m).astype(np.int64) + _BIAS
-            packed.append((c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2])  # sorts fast as one int
-        keys = np.unique(np.concatenate(packed))
-        xyz = np.stack([keys >> 42, (keys >> 21) & _MASK, keys & _MASK], axis=1) - _BIAS
-        touched = {(int(x), int(y), int(z)) for x, y, z in xyz}
-        with self._guard:
-            self._dirty |= touched
-
-    @property
-    def pending(self) -> bool:
-        return bool(self._dirty)
+    def _changed_chunks(self) -> tuple[set[tuple[int, int, int]], np.ndarray]:
+        """Chunks with a block whose weights changed since the last call (new blocks too),
+        and the chunk before each where such a block sits on its chunk's near face (that
+        block is the shared layer of the chunk before): exact, whatever allocated them.
+        Also returns every block's coordinates."""
+        with self.lock:
+            sums = self.volume.weight.sum(dim=1).cpu().numpy().astype(np.float64)
+            coords = self.volume.block_coords.cpu().numpy().astype(np.int64)
+        old = self._weight_sums
+        changed = np.ones(len(sums), dtype=bool)
+        changed[: len(old)] = sums[: len(old)] != old
+        self._weight_sums = sums
+        blocks = coords[changed]
+        if len(blocks) == 0:
+            return set(), coords
+        cb = self.chunk_blocks
+        chunk = np.floor_divide(blocks, cb)
+        keys = [chunk]
+        for d in _CORNERS[1:]:
+            at_face = np.all((d == 0) | (blocks - chunk * cb == 0), axis=1)
+            keys.append(chunk[at_face] - d)
+        packed = np.unique(_pack(np.concatenate(keys)))  # one int64 per key: a fast sort
+        xyz = np.stack([packed >> 42, (packed >> 21) & _MASK, packed & _MASK], axis=1) - _BIAS
+        return {(int(x), int(y), int(z)) for x, y, z in xyz}, coords
 
     def update(self) -> int:
-        """Mesh the chunks changed since the last call; returns the sequence number."""
-        with self._guard:
-            dirty, self._dirty = self._dirty, set()
+        """Mesh the chunks changed since the last call; returns the sequence number.
+
+        One marching-cubes pass over the changed chunks' blocks (and the next chunks' near
+        faces, their shared layers), its faces then split by the chunk their centre is in."""
+        t0 = time.perf_counter()
+        dirty, coords = self._changed_chunks()
         if not dirty:
             return self.seq
         cb = self.chunk_blocks
-        with self.lock:
-            coords = self.volume.block_coords.cpu().numpy().astype(np.int64)
         chunk_of = np.floor_divide(coords, cb)
+        wanted = np.array(sorted(dirty), dtype=np.int64)
+        member = _rows_in(chunk_of, wanted)
+        for d in _CORNERS[1:]:  # the next chunks' near-face blocks: the shared layers
+            near = np.all((d == 0) | (coords - chunk_of * cb == 0), axis=1)
+            member |= near & _rows_in(chunk_of - d, wanted)
+        rows = torch.as_tensor(np.flatnonzero(member), device=self.volume.device)
         seq = self.seq + 1
-        for key in sorted(dirty):
-            c = np.array(key)
-            member = np.all(chunk_of == c, axis=1)
-            for d in _CORNERS[1:]:  # the next chunks' near-face blocks: the shared layer
-                member |= np.all(chunk_of == c + d, axis=1) & np.all(
-                    (d == 0) | (coords - (c + d) * cb == 0), axis=1
-                )
-            rows = torch.as_tensor(np.flatnonzero(member), device=self.volume.device)
-            if len(rows) == 0:
-                continue
+        if len(rows):
             with self.lock:
                 view = _ChunkView(self.volume, rows)
-            mesh = _inside(extract_mesh(view, chunk_blocks=cb), c, cb, self.volume.config)
-            self.chunks[key] = ChunkMesh(key, seq, mesh)
+            for key, mesh in _split(extract_mesh(view, chunk_blocks=cb), cb, self.volume.config):
+                if key in dirty:
+                    self.chunks[key] = ChunkMesh(key, seq, mesh)
+                    dirty.discard(key)
+        for key in dirty:  # changed, and no surface left in it
+            if key in self.chunks:
+                self.chunks[key] = ChunkMesh(key, seq, _empty_mesh())
         self.seq = seq
+        self.updates.append((len(wanted), time.perf_counter() - t0))
         return seq
 
     def since(self, seq: int) -> list[ChunkMesh]:
@@ -147,17 +138,37 @@ class LiveMesh:
         return [c for c in self.chunks.values() if c.revision > seq]
 
 
-def _inside(mesh: Mesh, chunk: np.ndarray, cb: int, config) -> Mesh:
-    """The faces of ``mesh`` that belong to ``chunk`` (their centre strictly inside it):
-    meshing a chunk's blocks also yields slivers in the chunks around it."""
+def _rows_in(keys: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """(N,) True where the (N, 3) ``keys`` row is one of the (M, 3) sorted ``wanted`` rows."""
+    pk, pw = _pack(keys), _pack(wanted)
+    return np.isin(pk, pw)
+
+
+def _pack(c: np.ndarray) -> np.ndarray:
+    c = c.astype(np.int64) + _BIAS
+    return (c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2]
+
+
+def _empty_mesh() -> Mesh:
+    return Mesh(
+        np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.uint8)
+    )
+
+
+def _split(mesh: Mesh, cb: int, config):
+    """``(chunk key, the faces of mesh whose centre lies in that chunk)`` for every chunk."""
     if mesh.n_faces == 0:
-        return mesh
+        return
     S = cb * config.block_voxels
-    v = mesh.vertices.astype(np.float64) / config.voxel_size_m - chunk * S
-    centre = v[mesh.faces].mean(axis=1)
-    keep = np.all((centre > 1e-4) & (centre < S - 1e-4), axis=1)
-    faces = mesh.faces[keep]
-    used = np.unique(faces)
-    remap = np.full(mesh.n_vertices, -1, dtype=np.int64)
-    remap[used] = np.arange(len(used))
-    return Mesh(vertices=mesh.vertices[used], faces=remap[faces], colors=mesh.colors[used])
+    v = mesh.vertices.astype(np.float64) / config.voxel_size_m
+    keys = np.floor(v[mesh.faces].mean(axis=1) / S).astype(np.int64)
+    packed = _pack(keys)
+    order = np.argsort(packed, kind="stable")
+    bounds = np.flatnonzero(np.diff(packed[order])) + 1
+    for group in np.split(order, bounds):
+        faces = mesh.faces[group]
+        used = np.unique(faces)
+        remap = np.full(mesh.n_vertices, -1, dtype=np.int64)
+        remap[used] = np.arange(len(used))
+        key = tuple(int(x) for x in keys[group[0]])
+        yield key, Mesh(mesh.vertices[used], remap[faces], mesh.colors[used])

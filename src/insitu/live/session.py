@@ -184,7 +184,7 @@ class LiveSession:
             if self._last_arrival is not None:
                 self._smooth("interval", arrival - self._last_arrival)
             self._last_arrival = arrival
-            if len(self._queue) >= self.config.queue_frames:
+            if len(self._queue) >= self._queue_limit():
                 self.counts.dropped += 1
                 return {
                     "type": "dropped",
@@ -200,6 +200,16 @@ class LiveSession:
     def _smooth(self, name: str, value: float, alpha: float = 0.2) -> None:
         old = self._ema.get(name)
         self._ema[name] = value if old is None else (1 - alpha) * old + alpha * value
+
+    def _queue_limit(self) -> int:
+        """The whole queue absorbs bursts; while fusing is slower than the device's frame
+        rate, frames are let in only when at most one waits: a full queue would only add
+        its length in latency to every frame (called under the condition's lock)."""
+        interval, geom, enc = (self._ema.get(k) for k in ("interval", "geometry", "encode"))
+        if interval is None or geom is None:
+            return self.config.queue_frames
+        service = geom + (enc or 0.0) / max(1, self._stride)
+        return min(2, self.config.queue_frames) if service > interval else self.config.queue_frames
 
     @property
     def feature_stride(self) -> int:
@@ -276,7 +286,6 @@ class LiveSession:
             blocks = self.volume.integrate(frame, maps)
         t3 = time.perf_counter()
         (self.folder / "frames" / f"{i:012d}.bin").write_bytes(msg.to_bytes())
-        self.mesh.mark(frame)
         with self._cv:
             self.counts.fused += 1
             self.counts.with_features += maps is not None
