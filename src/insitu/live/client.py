@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import io
 import json
+import queue
 import threading
 import time
 from collections.abc import Iterable
@@ -182,17 +183,31 @@ def _stream(ws, first, rest, report, fps, color_format, feature_stride, keep_vol
     report.session = hello["session"]
     reader = threading.Thread(target=receive, daemon=True)
     reader.start()
+    # Frames are read and encoded a few ahead on another thread, so that sending keeps the
+    # sensor's pace while the next ones are prepared.
+    ahead: queue.Queue = queue.Queue(maxsize=8)
+
+    def prepare() -> None:
+        try:
+            for frame in _chain(first, rest):
+                ahead.put((frame.index, encode_frame(frame, color_format=color_format)))
+        finally:
+            ahead.put(None)
+
+    threading.Thread(target=prepare, daemon=True).start()
     t0 = time.perf_counter()
     period = 1.0 / fps if fps > 0 else 0.0
-    for k, frame in enumerate(_chain(first, rest)):
+    k = 0
+    while (item := ahead.get()) is not None:
+        index, data = item
         wait = t0 + k * period - time.perf_counter()
         if wait > 0:
             time.sleep(wait)
-        data = encode_frame(frame, color_format=color_format)
         with answered:
-            sent_at[frame.index] = time.perf_counter()
+            sent_at[index] = time.perf_counter()
         ws.send(data)
         report.sent += 1
+        k += 1
     report.seconds = time.perf_counter() - t0
 
     def all_answered() -> bool:

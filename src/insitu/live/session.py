@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from insitu.errors import CaptureError, Conflict
+from insitu.errors import CaptureError, Conflict, InsituError
 from insitu.execution.base import FusedCapture
 from insitu.live.mesh import LiveMesh
 from insitu.live.protocol import FrameMessage, LiveSetup, decode_frame, unpack_frame
@@ -136,6 +136,16 @@ class LiveSession:
         )
         self._worker.start()
         self._ticker.start()
+
+    def warm_up(self) -> None:
+        """Encode and segment a small blank image once, so that what a model loads on first
+        use (weights, the class names' text embeddings) is loaded before frames arrive
+        rather than while they are dropped."""
+        blank = np.full((64, 64, 3), 128, dtype=np.uint8)
+        try:
+            self.segmenter.segment(blank, self.encoder.encode_image_dense(blank))
+        except InsituError:  # an encoder that knows only its own images (the test oracle)
+            log.debug("live %s: no warm-up for encoder %s", self.id, self.encoder.name)
 
     # ------------------------------------------------------------------------- clients
     def attach(self, send: Send) -> None:

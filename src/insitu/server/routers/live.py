@@ -100,7 +100,9 @@ def _new_session(ctx: ServerContext, space: str, setup: LiveSetup) -> LiveSessio
     )
     try:
         live_sessions(ctx).add(session)
-    except Conflict:
+        session.warm_up()
+    except BaseException:
+        live_sessions(ctx).remove(session)
         session.discard()
         raise
     return session
