@@ -420,7 +420,7 @@ class LiveSession:
         Raises:
             Conflict: no frame was fused.
         """
-        from insitu.spaces import store_fused, view_sample
+        from insitu.spaces.process import store_fused, view_sample
 
         with self._cv:
             if self._finishing:
