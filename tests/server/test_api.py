@@ -21,6 +21,8 @@ from server_helpers import (
     zip_folder,
 )
 
+from insitu.capture import open_capture
+from insitu.live.client import encode_frame, setup_for
 from insitu.spaces import search as library_search
 from insitu.store import Store
 
@@ -94,6 +96,28 @@ def test_tour_of_every_route(synth, client):
     ):
         post = path.endswith("learn") or "carry-over" in path
         call("POST" if post else "GET", path, code)
+    # Live capture: a device's session (the WebSocket), what viewers see, close and discard.
+    frames = list(open_capture(synth.day1))[:3]
+    with client.websocket_connect(f"{API}/spaces/office/live/stream") as ws:
+        ws.send_text(json.dumps(setup_for(frames[0], feature_stride=1).to_message()))
+        assert ws.receive_json()["type"] == "session"
+        for f in frames:
+            ws.send_bytes(encode_frame(f, color_format="png"))
+            answer = ws.receive_json()
+            while answer["type"] == "stats":
+                answer = ws.receive_json()
+            assert answer["type"] == "fused", answer
+        assert call("GET", "/live", 200).json()["count"] == 1
+        assert call("GET", "/spaces/office/live", 200).json()["fused"] == 3
+        call("GET", "/spaces/office/live/mesh?since=0", 200)
+        call("GET", "/spaces/office/live/objects", 200)
+        call("GET", "/spaces/office/live/search?text=tv", 200)
+        assert call("POST", "/spaces/office/live/close", 200).json()["version"] == "v001"
+    with client.websocket_connect(f"{API}/spaces/office/live/stream") as ws:
+        ws.send_text(json.dumps(setup_for(frames[0]).to_message()))
+        assert ws.receive_json()["type"] == "session"
+        call("DELETE", "/spaces/office/live", 204)
+    call("GET", "/spaces/office/live", 404)
     call("DELETE", "/spaces/office/versions/v000", 204)
     call("DELETE", "/spaces/office", 204)
     call("GET", "/spaces/office", 404)

@@ -158,6 +158,10 @@ class LiveSession:
             if self._client is send:
                 self._client, self.detached_at = None, time.monotonic()
 
+    def notify(self, msg: dict) -> None:
+        """Send ``msg`` to the device, if one is connected."""
+        self._send(msg)
+
     def _send(self, msg: dict) -> None:
         client = self._client
         if client is not None:

@@ -336,9 +336,12 @@ def live_search(
 @router.post("/close", summary="Live session: close into a version")
 def live_close(space: str, ctx: Ctx) -> dict:
     """Fuses what is queued, then stores the live scene as the space's next version (as
-    the device's `close` message does)."""
-    v = _finish(ctx, live_sessions(ctx).get(space))
-    return {"space": v.space, "version": v.name, "n_objects": v.n_objects}
+    the device's `close` message does); a device still connected gets the `closed` message."""
+    session = live_sessions(ctx).get(space)
+    v = _finish(ctx, session)
+    out = {"space": v.space, "version": v.name, "n_objects": v.n_objects}
+    session.notify({"type": "closed", **out})  # a device still connected is told too
+    return out
 
 
 @router.delete("", status_code=status.HTTP_204_NO_CONTENT, summary="Live session: discard")
