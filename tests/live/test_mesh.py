@@ -42,7 +42,7 @@ def test_chunks_together_are_the_full_mesh(frames):
     for f in frames:
         vol.integrate(f)
     assert live.update() == 1
-    full = extract_mesh(vol, chunk_blocks=2)
+    full = extract_mesh(vol)
     parts = [c.mesh for c in live.since(0)]
     assert len(parts) > 4 and sum(m.n_faces for m in parts) == full.n_faces
     from insitu.scene.mesh import Mesh

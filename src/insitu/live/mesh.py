@@ -1,9 +1,10 @@
 """The live mesh, in chunks: only the chunks a frame touched are meshed again, so a viewer
 receives what changed (deltas), not the whole mesh every time.
 
-A chunk is ``chunk_blocks``^3 blocks, aligned as :func:`insitu.scene.mesh.extract_mesh`
-aligns its own chunks, so a chunk's mesh is the part of the full mesh inside it (without
-the welding of vertices on chunk borders).
+A chunk is ``chunk_blocks``^3 blocks; the changed chunks' blocks, with the near faces of the
+chunks next to them, are meshed in one :func:`insitu.scene.mesh.extract_mesh` pass and its
+faces split by the chunk their centre lies in, so a chunk's mesh is the part of the full
+mesh inside it (vertices on chunk borders repeated in each chunk).
 """
 
 from __future__ import annotations
@@ -31,33 +32,26 @@ class ChunkMesh:
 
 class _ChunkView:
     """The few blocks one chunk's meshing reads, copied out of the live volume (the duck
-    type :func:`extract_mesh` reads: config, block coordinates, TSDF, weight, colour)."""
+    type :func:`extract_mesh` reads: config, block coordinates, TSDF sums and weights, the
+    colour channel's sums and weights)."""
 
+    @dataclass
     class _Color:
-        def __init__(self, mean: torch.Tensor, weight: torch.Tensor) -> None:
-            self._mean, self._weight = mean, weight
-
-        def mean(self, flat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            return self._mean[flat], self._weight[flat]
+        sum: torch.Tensor
+        w: torch.Tensor
 
     def __init__(self, volume, rows: torch.Tensor) -> None:
-        self.config, self.device = volume.config, torch.device("cpu")
+        self.config, self.nvox = volume.config, volume.nvox
         self.n_blocks = len(rows)
-        self.n_voxels = self.n_blocks * volume.nvox
         self.block_coords = volume.block_coords[rows].cpu()
+        self.tsdf_sum = volume.tsdf_sum[rows].cpu()
         self.weight = volume.weight[rows].cpu()
-        self._tsdf = (volume.tsdf_sum[rows].cpu() / self.weight.clamp(min=1e-12)).where(
-            self.weight > 0,
-            torch.ones(()),
-        )
         self.channels = {}
         if "color" in volume.channels:
+            ch = volume.channels["color"]
             flat = rows[:, None] * volume.nvox + torch.arange(volume.nvox, device=rows.device)
-            mean, w = volume.channels["color"].mean(flat.reshape(-1))
-            self.channels["color"] = self._Color(mean.cpu(), w.cpu())
-
-    def tsdf(self) -> torch.Tensor:
-        return self._tsdf
+            flat = flat.reshape(-1)
+            self.channels["color"] = self._Color(ch.sum[flat].cpu(), ch.w[flat].cpu())
 
 
 class LiveMesh:
@@ -122,7 +116,7 @@ class LiveMesh:
         if len(rows):
             with self.lock:
                 view = _ChunkView(self.volume, rows)
-            for key, mesh in _split(extract_mesh(view, chunk_blocks=cb), cb, self.volume.config):
+            for key, mesh in _split(extract_mesh(view), cb, self.volume.config):
                 if key in dirty:
                     self.chunks[key] = ChunkMesh(key, seq, mesh)
                     dirty.discard(key)
