@@ -132,8 +132,8 @@ def build_days(
 def teach(days: dict, *, n_max: int | None = None, fill: bool = False):
     """Play the user: merge and remember every ground-truth object (up to ``n_max``);
     with ``fill``, also remember further predicted objects (largest first) up to ``n_max``."""
+    from insitu.evaluation.reidentification import teach_from_truth
     from insitu.learn.actions import replay
-    from insitu.learn.evaluate import teach_from_truth
 
     actions, tracked = teach_from_truth(days["scene1"], days["room1"])
     if n_max is not None:
@@ -189,8 +189,8 @@ def reid_section(
     all_days: dict, device: str, label: str, mc: dict | None = None, tc: dict | None = None
 ) -> dict:
     """Re-identification per room and pooled; returns the pooled per-state scores."""
+    from insitu.evaluation.reidentification import pooled_prf, score_diff
     from insitu.learn.diff import diff_versions
-    from insitu.learn.evaluate import pooled_prf, score_diff
     from insitu.learn.reid import identify
     from insitu.learn.train import TrainConfig, TrainingSource, train_model
 

@@ -6,9 +6,9 @@ from __future__ import annotations
 import pytest
 
 from insitu.capture import open_capture
+from insitu.evaluation.reidentification import teach_from_truth
 from insitu.fusion import FusionConfig
 from insitu.learn.actions import replay
-from insitu.learn.evaluate import teach_from_truth
 from insitu.learn.train import TrainConfig, TrainingSource, train_model
 from insitu.models.segment import ZeroShotSegmenter
 from insitu.models.vocabulary import Vocabulary

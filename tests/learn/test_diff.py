@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 
+from insitu.evaluation.reidentification import score_diff
 from insitu.learn.diff import COLORS, diff_colors, diff_versions
-from insitu.learn.evaluate import score_diff
 from insitu.scene.mesh import Mesh
 
 
@@ -147,7 +147,7 @@ def test_unknown_object_on_old_surfaces_is_not_new(days, trained):
 
 
 def test_a_state_with_nothing_to_count_has_no_f1():
-    from insitu.learn.evaluate import pooled_prf, prf
+    from insitu.evaluation.reidentification import pooled_prf, prf
 
     assert prf(0, 0, 0)["f1"] is None  # absent from truth and prediction: not a perfect score
     assert prf(0, 0, 2)["f1"] == 0.0 and prf(0, 0, 2)["precision"] is None
