@@ -13,10 +13,13 @@ The flow for one space (``replay`` -> ``train_model`` -> ``save_model``; later
 Modules: :mod:`~insitu.learn.actions` (merge, rename, remember, forget; replay of the
 log), :mod:`~insitu.learn.model` (EdgeConv / DGCNN-style network),
 :mod:`~insitu.learn.train` (graph sampling, training, fine-tuning),
-:mod:`~insitu.learn.persist` (save / load; a space's model folder), :mod:`~insitu.learn.reid` (classification with
-the open-set rule), :mod:`~insitu.learn.register` (version-to-version registration),
-:mod:`~insitu.learn.diff` (unchanged / moved / missing / new, viewer colours),
-:mod:`~insitu.learn.evaluate` (scoring against synthetic ground truth).
+:mod:`~insitu.learn.persist` (save / load; a space's model folder),
+:mod:`~insitu.learn.reid` (classification with the open-set rule),
+:mod:`~insitu.learn.register` (version-to-version registration, per-object motion),
+:mod:`~insitu.learn.evidence` and :mod:`~insitu.learn.matching` (finding remembered
+objects again), :mod:`~insitu.learn.diff` (unchanged / moved / missing / new, viewer
+colours). Scoring against synthetic ground truth is
+:mod:`insitu.evaluation.reidentification`.
 """
 
 from insitu.learn.actions import (

@@ -28,8 +28,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
-from insitu.errors import ShapeError
+from insitu.errors import ConfigError, ShapeError
 from insitu.scene.scene import Scene
 
 
@@ -60,8 +61,7 @@ class Registration:
         return transform_points(invert(self.T_old_new), points)
 
     def to_dict(self) -> dict:
-        R = self.T_old_new[:3, :3]
-        angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+        angle = float(np.degrees(rotation_angle(self.T_old_new[:3, :3])))
         return {
             "T_old_new": np.round(self.T_old_new, 6).tolist(),
             "residual_m": round(self.residual_m, 5),
@@ -74,10 +74,12 @@ class Registration:
 
 
 def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(N, 3) points ``p`` moved by the (4, 4) rigid transform ``T``."""
     return np.asarray(p, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
 
 
 def invert(T: np.ndarray) -> np.ndarray:
+    """The inverse of the (4, 4) rigid transform ``T``."""
     out = np.eye(4)
     out[:3, :3] = T[:3, :3].T
     out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
@@ -111,18 +113,14 @@ def _point_to_plane_step(src: np.ndarray, dst: np.ndarray, nrm: np.ndarray) -> n
     A = np.hstack([np.cross(src, nrm), nrm])  # (n, 6): rotation (omega), translation
     b = np.einsum("ij,ij->i", dst - src, nrm)
     x, *_ = np.linalg.lstsq(A, b, rcond=None)
-    w, t = x[:3], x[3:]
-    theta = np.linalg.norm(w)
-    K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
-    R = np.eye(3) + K if theta < 1e-12 else _rodrigues(w / theta, theta)
     T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
+    T[:3, :3], T[:3, 3] = Rotation.from_rotvec(x[:3]).as_matrix(), x[3:]
     return T
 
 
-def _rodrigues(axis: np.ndarray, theta: float) -> np.ndarray:
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * K @ K
+def rotation_angle(R: np.ndarray) -> float:
+    """The angle, in radians, of the (3, 3) rotation ``R``."""
+    return float(Rotation.from_matrix(R).magnitude())
 
 
 def trimmed_icp(
@@ -158,8 +156,7 @@ def trimmed_icp(
         else:
             step = _point_to_plane_step(moved[keep], dst[j[keep]], normals[j[keep]])
         T = step @ T
-        angle = np.arccos(np.clip((np.trace(step[:3, :3]) - 1) / 2, -1, 1))
-        if np.linalg.norm(step[:3, 3]) < tol_m and angle < tol_m / 10.0:
+        if np.linalg.norm(step[:3, 3]) < tol_m and rotation_angle(step[:3, :3]) < tol_m / 10.0:
             break
     d, _ = tree.query(transform_points(T, src), k=1, distance_upper_bound=max_dist_m)
     d = np.minimum(d, max_dist_m)
@@ -292,3 +289,54 @@ def register_scenes(old: Scene, new: Scene, **kwargs) -> Registration:
     things = np.array([0] + [o.object_id for o in new.objects if not o.stuff])
     kwargs.setdefault("salient_new", np.isin(np.asarray(new.voxel_object), things[1:]))
     return register_points(scene_points(new), scene_points(old), **kwargs)
+
+
+def up_axis(scene: Scene) -> np.ndarray:
+    """(3,) unit "up": the floor's normal (pointing to the rest of the scene), else +z."""
+    floor = [o for o in scene.objects if o.stuff and "floor" in o.class_name]
+    if not floor:
+        return np.array([0.0, 0.0, 1.0])
+    f = max(floor, key=lambda o: o.n_voxels)
+    p = (
+        np.asarray(scene.voxel_coords)[np.asarray(scene.voxel_object) == f.object_id]
+        * scene.voxel_size_m
+    )
+    if len(p) < 10:
+        return np.array([0.0, 0.0, 1.0])
+    c = p.mean(0)
+    _, V = np.linalg.eigh(np.cov((p - c).T))
+    n = V[:, 0]
+    allc = (np.asarray(scene.voxel_coords) * scene.voxel_size_m).mean(0)
+    return n if np.dot(allc - c, n) >= 0 else -n
+
+
+def object_motion(
+    old_pts: np.ndarray,
+    new_pts: np.ndarray,
+    *,
+    up: np.ndarray,
+    voxel_size_m: float,
+    turns: int = 12,
+) -> np.ndarray:
+    """(4, 4) rigid motion taking an object's old voxels onto its new ones (one frame).
+
+    Tries ``turns`` rotations about ``up`` through the centroids, refines each by trimmed ICP
+    (70 % of the pairs: the two scans see different parts) and keeps the best.
+    """
+    if len(old_pts) < 3 or len(new_pts) < 3:
+        raise ConfigError("object_motion: need at least 3 points on each side")
+    tree = cKDTree(new_pts)
+    co, cn = old_pts.mean(0), new_pts.mean(0)
+    axis = up / np.linalg.norm(up)
+    best = None
+    for k in range(turns):
+        R = Rotation.from_rotvec(axis * (2 * np.pi * k / turns)).as_matrix()
+        T0 = np.eye(4)
+        T0[:3, :3], T0[:3, 3] = R, cn - R @ co
+        T, rms, _ = trimmed_icp(
+            old_pts, tree, new_pts, T0, trim=0.7, iters=30, tol_m=0.01 * voxel_size_m,
+            max_dist_m=np.inf,
+        )  # fmt: skip
+        if best is None or rms < best[1]:
+            best = (T, rms)
+    return best[0]

@@ -1,4 +1,5 @@
-"""Per-vertex colourings of a scene's mesh: by class, by object (shared by the CLI and server).
+"""Per-vertex colourings of a scene's mesh: by class, by object, and chosen objects painted
+over a faded mesh (shared by the CLI, the server and the diff view).
 
 Colours come from a fixed palette indexed by class index or object id (golden-ratio hues, so
 neighbouring ids look different and the same id always gets the same colour in every version
@@ -97,3 +98,21 @@ def vertex_colors(
     if coloring == "object":
         return object_colors(scene, merged=merged)
     raise ConfigError(f"unknown colouring {coloring!r}; use one of {', '.join(COLORINGS)}")
+
+
+FADE_RGB = 160.0
+"""Grey that :func:`paint_objects` fades the rest of the mesh towards."""
+
+
+def paint_objects(
+    scene: Scene, colors: Mapping[int, tuple[int, int, int]], *, fade: float = 0.5
+) -> np.ndarray:
+    """(V, 3) uint8: the vertices of the objects ``colors`` names (object id -> RGB) in their
+    colour, every other vertex its fused colour faded by ``fade`` (0..1) towards grey, so the
+    painted objects stand out."""
+    base = np.asarray(scene.mesh.colors, dtype=np.float32)
+    out = base * (1 - fade) + FADE_RGB * fade
+    vo = np.asarray(scene.vertex_object)
+    for object_id, rgb in colors.items():
+        out[vo == object_id] = rgb
+    return np.clip(out, 0, 255).astype(np.uint8)

@@ -1,0 +1,392 @@
+"""Finding remembered objects in a new version of a space: the steps of
+:func:`insitu.learn.diff.diff_versions` between the evidence and the result.
+
+:class:`Matcher` pairs remembered objects with the new version's thing objects (one to one,
+then grown by adjacent pieces, then unions of pieces); :func:`settle` tells unchanged from
+moved and collects the fragments on the object's surface; :func:`occupied_fractions` and
+:func:`new_groups` are the space checks of missing and new objects. Everything works in the
+old version's frame. The algorithm and the reasons for its thresholds are in docs/diff.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Collection, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from insitu.learn.evidence import (
+    Evidence,
+    ObjectShape,
+    evidence_scales,
+    gather_evidence,
+    merged_shape,
+)
+from insitu.learn.register import object_motion, rotation_angle, transform_points
+from insitu.scene.geometry import voxel_edges
+from insitu.scene.scene import Scene
+
+
+@dataclass
+class Match:
+    """A remembered object found in the new version.
+
+    Attributes:
+        matched: the new-version key it was matched to; parts: further keys, its fragments.
+        in_place: the match was found where the object was.
+        evidence: the scaled cue distances of the match (:meth:`Evidence.explain`).
+    """
+
+    matched: str
+    parts: list[str]
+    in_place: bool
+    evidence: dict
+
+    @property
+    def keys(self) -> list[str]:
+        """All its new-version keys, the matched one first."""
+        return [self.matched, *self.parts]
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Unchanged or moved, from a remembered object's old voxels and its found ones.
+
+    Attributes:
+        state: "unchanged" or "moved".
+        centroid_new: (3,) centroid of the found voxels (old frame).
+        surface_distance_m: min of the two directed median nearest-voxel distances.
+        motion: (4, 4) estimated rigid motion (identity when unchanged).
+        displacement_m: (3,) where the motion takes the old centroid, minus it.
+        rotation_deg: the motion's rotation angle.
+    """
+
+    state: str
+    centroid_new: np.ndarray
+    surface_distance_m: float
+    motion: np.ndarray
+    displacement_m: np.ndarray
+    rotation_deg: float
+
+
+@dataclass(frozen=True)
+class NewGroup:
+    """Adjacent unmatched pieces of the new version that pass the space check as one object.
+
+    Attributes:
+        keys: its keys, largest object first; n_voxels: their total size.
+        centroid_m: voxel-weighted centroid of the pieces (new frame).
+        old_surface_fraction: fraction of its voxels on surfaces the old version still has.
+    """
+
+    keys: list[str]
+    n_voxels: int
+    centroid_m: np.ndarray
+    old_surface_fraction: float
+
+
+class Matcher:
+    """Pairs remembered objects (``old``) with thing objects of the new version (``new``).
+
+    The cue scales are computed once, from all remembered objects (``refs`` add the old
+    version's other thing objects), so every comparison (single objects, grown matches,
+    unions) is on one scale.
+
+    Args:
+        old, new: the shapes compared (new ones with their points in the old frame).
+        refs: further old-version shapes for the cue scales.
+        model_distance: (len(old), len(new)) the in-situ model's distances.
+        model_scale: the model's distance between two different objects.
+        adjacency: new key -> adjacent new keys (:func:`object_adjacency`).
+        radius_m: a point within this distance of a surface lies on it.
+        in_place_fraction: share of a pair on each other's surface that makes it in place.
+        match_in_place, match_elsewhere: largest combined distance of a pair in place / not.
+    """
+
+    def __init__(
+        self,
+        old: Sequence[ObjectShape],
+        new: Sequence[ObjectShape],
+        *,
+        refs: Sequence[ObjectShape],
+        model_distance: np.ndarray,
+        model_scale: float,
+        adjacency: Mapping[str, set[str]],
+        radius_m: float,
+        in_place_fraction: float,
+        match_in_place: float,
+        match_elsewhere: float,
+    ):
+        self.old, self.new, self.model_distance = list(old), list(new), model_distance
+        self.adjacency, self.radius_m = adjacency, radius_m
+        self.in_place_fraction = in_place_fraction
+        self.bars = (match_in_place, match_elsewhere)
+        self.scales = evidence_scales(self.old, list(refs), model_scale)
+        self.col = {x.key: j for j, x in enumerate(self.new)}
+        self.claimed: set[str] = set()
+        """New keys taken by a match (matched or a part)."""
+
+    def match(self) -> dict[int, Match]:
+        """Remembered object (index into ``old``) -> its match, for those found: one-to-one
+        pairs with single new objects, each then grown by adjacent pieces, and the rest
+        against unions of adjacent unmatched pieces."""
+        matches = self._take(list(range(len(self.old))), [[x.key] for x in self.new])
+        for i in sorted(matches):
+            matches[i] = self._grow(i, matches[i])
+        rows = [i for i in range(len(self.old)) if i not in matches]
+        size = {x.key: x.n_voxels for x in self.new}
+        free = [x.key for x in self.new if x.key not in self.claimed]
+        groups = [g for g in adjacent_groups(self.adjacency, free, size) if len(g) > 1]
+        if rows and groups:
+            matches.update(self._take(rows, groups))
+        return matches
+
+    def evidence(
+        self, rows: list[int], groups: list[list[str]], *, place: bool = True
+    ) -> tuple[Evidence, np.ndarray | None]:
+        """Evidence between old objects ``rows`` and new candidates, each the union of
+        ``groups`` of new keys (the model's distance: the pieces' voxel-weighted mean), and
+        which pairs are in place (None without ``place``)."""
+        parts = [[self.new[self.col[k]] for k in g] for g in groups]
+        shapes = [merged_shape(p, p[0].key) if len(p) > 1 else p[0] for p in parts]
+        md = np.array(
+            [
+                [
+                    np.average(
+                        self.model_distance[i, [self.col[x.key] for x in p]],
+                        weights=[x.n_voxels for x in p],
+                    )
+                    for p in parts
+                ]
+                for i in rows
+            ]
+        )
+        olds = [self.old[i] for i in rows]
+        ev = gather_evidence(olds, shapes, [], md, 0.0, scales=self.scales)
+        if not place:
+            return ev, None
+        return ev, in_place(olds, shapes, radius_m=self.radius_m, fraction=self.in_place_fraction)
+
+    def _take(self, rows: list[int], groups: list[list[str]]) -> dict[int, Match]:
+        """The one-to-one matches of old objects ``rows`` among candidate ``groups``."""
+        ev, near = self.evidence(rows, groups)
+        out = {}
+        for a, b in assign(
+            ev.combined, near, match_in_place=self.bars[0], match_elsewhere=self.bars[1]
+        ):
+            out[rows[a]] = Match(
+                groups[b][0], list(groups[b][1:]), bool(near[a, b]), ev.explain(a, b)
+            )
+            self.claimed.update(groups[b])
+        return out
+
+    def _grow(self, i: int, match: Match) -> Match:
+        """The match with the adjacent unmatched pieces that bring it closer to remembered
+        object ``i``, taken one at a time (an object cut into pieces on the new version)."""
+        parts, evidence = list(match.parts), match.evidence
+        while True:
+            mine = [match.matched, *parts]
+            trials = sorted({m for k in mine for m in self.adjacency[k]} - self.claimed)
+            if not trials:
+                break
+            ev, _ = self.evidence([i], [[*mine, k] for k in trials], place=False)
+            j = int(np.argmin(ev.combined[0]))
+            if float(ev.combined[0, j]) > evidence["combined"]:
+                break
+            parts.append(trials[j])
+            evidence = ev.explain(0, j)
+            self.claimed.add(trials[j])
+        return dataclasses.replace(match, parts=parts, evidence=evidence)
+
+
+def settle(
+    match: Match,
+    old_points: np.ndarray,
+    new_points: Mapping[str, np.ndarray],
+    *,
+    claimed: Collection[str],
+    centroid_old: np.ndarray,
+    move_threshold_m: float,
+    up: np.ndarray,
+    voxel_size_m: float,
+    radius_m: float,
+    fragment_fraction: float,
+) -> tuple[Match, Placement]:
+    """Unchanged or moved; then the unclaimed pieces of ``new_points`` (thing key -> old-frame
+    voxel centres) lying mostly (``fragment_fraction``) on the surface the object has now (its
+    old voxels after its motion) join it as fragments, and it is placed again."""
+
+    def placed(m: Match) -> Placement:
+        found = np.concatenate([new_points[k] for k in m.keys])
+        return place(
+            old_points, found, centroid_old=centroid_old, move_threshold_m=move_threshold_m,
+            up=up, voxel_size_m=voxel_size_m,
+        )  # fmt: skip
+
+    placement = placed(match)
+    tree = cKDTree(transform_points(placement.motion, old_points))
+    pieces = []
+    for k, pts in new_points.items():
+        if k not in claimed:
+            d, _ = tree.query(pts, k=1, distance_upper_bound=radius_m)
+            if np.mean(np.isfinite(d)) >= fragment_fraction:
+                pieces.append(k)
+    if not pieces:
+        return match, placement
+    match = dataclasses.replace(match, parts=[*match.parts, *pieces])
+    return match, placed(match)
+
+
+def place(
+    old_points: np.ndarray,
+    found: np.ndarray,
+    *,
+    centroid_old: np.ndarray,
+    move_threshold_m: float,
+    up: np.ndarray,
+    voxel_size_m: float,
+) -> Placement:
+    """Unchanged or moved (with the motion) from the old and the found voxels (old frame)."""
+    centroid_new = found.mean(0)
+    dist = surface_distance(old_points, found)
+    if dist <= move_threshold_m:
+        return Placement("unchanged", centroid_new, dist, np.eye(4), np.zeros(3), 0.0)
+    motion = object_motion(old_points, found, up=up, voxel_size_m=voxel_size_m)
+    displacement = transform_points(motion, centroid_old[None])[0] - centroid_old
+    rotation_deg = float(np.degrees(rotation_angle(motion[:3, :3])))
+    return Placement("moved", centroid_new, dist, motion, displacement, rotation_deg)
+
+
+def surface_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """min(median d(a -> b), median d(b -> a)), nearest-neighbour distances."""
+    da = cKDTree(b).query(a, k=1)[0]
+    db = cKDTree(a).query(b, k=1)[0]
+    return float(min(np.median(da), np.median(db)))
+
+
+def in_place(
+    old: Sequence[ObjectShape], new: Sequence[ObjectShape], *, radius_m: float, fraction: float
+) -> np.ndarray:
+    """(n_old, n_new) bool: the old object's surface is mostly (``fraction``) seen again as
+    things, and the new object lies on it or covers it (a small piece on the spot of an
+    object that moved away is not in place)."""
+    out = np.zeros((len(old), len(new)), dtype=bool)
+    if not old or not new:
+        return out
+    pts = np.concatenate([x.points for x in new])
+    owner = np.repeat(np.arange(len(new)), [x.n_voxels for x in new])
+    tree = cKDTree(pts)
+    sizes = np.array([x.n_voxels for x in new], dtype=np.float64)
+    for i, o in enumerate(old):
+        d, j = tree.query(o.points, k=1, distance_upper_bound=radius_m)
+        hit = np.isfinite(d)
+        if hit.mean() < fraction:
+            continue
+        covered = np.bincount(owner[j[hit]], minlength=len(new)) / max(o.n_voxels, 1)
+        near = cKDTree(o.points).query_ball_point(pts, radius_m, return_length=True) > 0
+        on = np.bincount(owner[near], minlength=len(new)) / sizes
+        out[i] = (covered >= fraction) | (on >= fraction)
+    return out
+
+
+def assign(
+    combined: np.ndarray,
+    in_place_pairs: np.ndarray,
+    *,
+    match_in_place: float,
+    match_elsewhere: float,
+) -> list[tuple[int, int]]:
+    """One-to-one pairs (old row, new column) of least total scaled distance, each within its
+    bar (``match_in_place`` for an ``in_place_pairs`` pair, else ``match_elsewhere``)."""
+    if combined.size == 0:
+        return []
+    cost = combined / np.where(in_place_pairs, match_in_place, match_elsewhere)
+    cost = np.where(np.isfinite(cost), cost, 1e6)
+    rows, cols = linear_sum_assignment(cost)
+    return [(int(i), int(j)) for i, j in zip(rows, cols, strict=True) if cost[i, j] <= 1.0]
+
+
+def object_adjacency(scene: Scene, keys: list[str]) -> dict[str, set[str]]:
+    """For each object of ``keys``, the others of ``keys`` one of whose voxels is
+    26-adjacent to one of its voxels (computed once: matching asks it many times)."""
+    out: dict[str, set[str]] = {k: set() for k in keys}
+    if not keys:
+        return out
+    ids = np.array([scene.object(k).object_id for k in keys])
+    vo = np.asarray(scene.voxel_object)
+    rows = np.flatnonzero(np.isin(vo, ids))
+    key_of = {int(i): k for i, k in zip(ids, keys, strict=True)}
+    e = voxel_edges(np.asarray(scene.voxel_coords)[rows])
+    a, b = vo[rows[e[:, 0]]], vo[rows[e[:, 1]]]
+    touching = a != b
+    for x, y in np.unique(np.stack([a[touching], b[touching]], axis=1), axis=0).tolist():
+        out[key_of[x]].add(key_of[y])
+        out[key_of[y]].add(key_of[x])
+    return out
+
+
+def adjacent_groups(
+    adjacency: Mapping[str, set[str]], keys: Sequence[str], size: Mapping[str, int]
+) -> list[list[str]]:
+    """The objects ``keys`` grouped by adjacency among themselves (connected components),
+    each group largest object first."""
+    keys = list(keys)
+    col = {k: n for n, k in enumerate(keys)}
+    a = [col[k] for k in keys for m in adjacency.get(k, ()) if m in col]
+    b = [col[m] for k in keys for m in adjacency.get(k, ()) if m in col]
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(len(keys),) * 2)
+    n, label = connected_components(graph, directed=False)
+    groups = [[keys[m] for m in np.flatnonzero(label == c)] for c in range(n)]
+    return [sorted(g, key=lambda k: -size[k]) for g in groups]
+
+
+def occupied_fractions(
+    old_points: Mapping[str, np.ndarray], new_surface: np.ndarray, *, radius_m: float
+) -> dict[str, float]:
+    """Per object (key -> its old voxel centres), the fraction of its voxels within
+    ``radius_m`` of ``new_surface`` (the new version's voxels in the old frame)."""
+    if not old_points:
+        return {}
+    tree = cKDTree(new_surface)
+    out = {}
+    for key, pts in old_points.items():
+        d, _ = tree.query(pts, k=1, distance_upper_bound=radius_m)
+        out[key] = float(np.mean(np.isfinite(d)))
+    return out
+
+
+def new_groups(
+    new: Scene,
+    free: Sequence[str],
+    *,
+    adjacency: Mapping[str, set[str]],
+    new_points: Mapping[str, np.ndarray],
+    old_surface: cKDTree,
+    radius_m: float,
+    min_voxels: int,
+    max_old_surface_fraction: float,
+) -> list[NewGroup]:
+    """The unmatched thing objects ``free`` grouped by adjacency: those of at least
+    ``min_voxels`` voxels of which at most ``max_old_surface_fraction`` lies within
+    ``radius_m`` of ``old_surface`` (surfaces the old version still has, old frame)."""
+    out = []
+    size = {o.key: o.n_voxels for o in new.objects}
+    for group in adjacent_groups(adjacency, free, size):
+        n = sum(new.object(k).n_voxels for k in group)
+        if n < min_voxels:
+            continue
+        pts = np.concatenate([new_points[k] for k in group])
+        d, _ = old_surface.query(pts, k=1, distance_upper_bound=radius_m)
+        frac = float(np.mean(np.isfinite(d)))
+        if frac <= max_old_surface_fraction:
+            members = [new.object(k) for k in group]
+            c = np.average(
+                [m.centroid for m in members], axis=0, weights=[m.n_voxels for m in members]
+            )  # new frame
+            out.append(NewGroup(group, n, c, frac))
+    return out
