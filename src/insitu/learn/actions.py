@@ -271,7 +271,11 @@ def merge_objects(scene: Scene, keys: list[str], *, name: str | None = None) -> 
     )
 
 
-def _merged_record(scene: Scene, members: np.ndarray, kept: SceneObject, oid: int, name):
+def _merged_record(
+    scene: Scene, members: np.ndarray, kept: SceneObject, oid: int, name: str | None
+) -> SceneObject:
+    """The record of ``kept`` after a merge: the voxels ``members`` (bool mask) under id
+    ``oid``, with their box, centroid, colour and class score, and ``name`` if given."""
     pts = np.asarray(scene.voxel_coords)[members].astype(np.float64) * scene.voxel_size_m
     probs = np.asarray(scene.voxel_probs)[members, kept.class_index].astype(np.float64)
     return dataclasses.replace(

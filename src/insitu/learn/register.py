@@ -1,24 +1,10 @@
-"""Rigid registration of one version of a space to another: coarse candidates, trimmed ICP.
+"""Rigid motion between versions of a space and of one object: registration, trimmed ICP.
 
 Two scans of a space are usually in different world frames (every capture starts its own),
-so "moved" needs them in one frame. The paper aligned its scans by hand; here:
-
-1. Coarse: candidate rotations are the identity (scans relocalised in one frame, the common
-   case for AR devices) and the 24 rotations that map the principal axes of one cloud onto
-   the signed, permuted principal axes of the other, each with the centroids aligned. Each
-   candidate gets a few trimmed-ICP iterations on a small sample and is ranked by how many
-   points land within 1.5 voxels of the old cloud: all points, plus the voxels of thing
-   objects, because walls and floor alone are symmetric (a box room matches itself turned
-   by 180 degrees) and only the furniture tells the turns apart. If the identity already
-   fits within ``good_residual_voxels`` the others are skipped.
-2. Fine: trimmed ICP (point-to-point, Kabsch on the ``trim`` fraction of closest pairs),
-   so objects that moved, appeared or vanished, and areas seen in only one scan, are
-   outliers rather than pulling the fit.
-
-The static frame is all surface voxels: walls and floor dominate them, which is what one
-wants (they do not move); furniture that moved is a few percent and falls in the trimmed
-tail. The residual is the RMS distance of the kept pairs, in metres: on voxel grids of
-the same size it cannot go much below ~0.4 voxel (both clouds are quantised).
+so "moved" needs them in one frame: :func:`register_scenes` tries coarse candidates (the
+identity, then principal-axis turns) and refines the best by trimmed ICP, so that what moved,
+appeared or vanished falls in the trimmed tail. :func:`object_motion` estimates how one
+object moved. docs/diff.md ("Registration") gives the details and the reasons.
 """
 
 from __future__ import annotations

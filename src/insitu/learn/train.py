@@ -229,7 +229,9 @@ def train_model(
             )
             net = GraphClassifier(mc).to(device)
         model = InsituModel(net, labels, nodes, n_points=cfg.n_points, meta={})
-        result = _fit(model, pool, present, cfg, device, t_start, on_progress)
+        result = _fit(
+            model, pool, present, cfg, device=device, t_start=t_start, on_progress=on_progress
+        )
     model.openset = calibrate(model, pool, rounds=cfg.calibration_rounds, seed=cfg.seed)
     model.memory = _memory(pool, cfg).to_arrays()
     model.meta = {
@@ -305,7 +307,18 @@ def _class_table(pool: GraphPool, n_classes: int) -> tuple[torch.Tensor, torch.T
     return torch.from_numpy(table), torch.tensor([len(p) for p in per])
 
 
-def _fit(model, pool, present, cfg: TrainConfig, device, t_start, on_progress) -> TrainResult:
+def _fit(
+    model: InsituModel,
+    pool: GraphPool,
+    present: Sequence[int],
+    cfg: TrainConfig,
+    *,
+    device: torch.device,
+    t_start: float,
+    on_progress: ProgressFn | None,
+) -> TrainResult:
+    """Train ``model.net`` in place on graphs drawn from ``pool`` (classes ``present``) until
+    the stop rule, the epoch limit or the time budget (counted from ``t_start``)."""
     net, labels = model.net, model.labels
     C = len(labels)
     sampler = GraphSampler(pool, model.nodes, n_points=cfg.n_points, device=device, seed=cfg.seed)
