@@ -1,26 +1,10 @@
 """Evidence that two objects of two versions are the same object: the model and three cues.
 
-The in-situ model alone decides poorly when the encoder is weak (its features barely tell
-a vase from a bottle), so re-identification weighs four independent pieces of evidence,
-each a distance between an old object ``a`` and a new object ``b``:
-
-- ``model``: the cosine distance of ``b``'s embedding to the nearest training draw of
-  ``a``'s class (the learnt identity; :mod:`insitu.learn.reid`);
-- ``feature``: the cosine distance between the two objects' mean fused features (the
-  encoder's own say, independent of training);
-- ``color``: the Hellinger distance between their colour histograms (4 x 4 x 4 RGB bins);
-- ``shape``: the mean absolute log ratio of their sorted principal extents (rotation
-  invariant: an object turned on the floor keeps its extents).
-
-Each distance is divided by its *scale*: the median distance between a remembered object
-and the other thing objects of the version it was taught on, i.e. how different two
-different objects of this room are by that cue. A scaled distance of 1 means "as different
-as two objects usually are here", 0 "identical"; the combined distance is the median
-over the cues (the mean of the middle two): one cue that is off, such as colour under
-other light or extents of an object seen from one side, does not decide, and neither does
-the model alone. The scales come from the scan itself, so the same thresholds hold for an oracle
-encoder (whose feature distances between objects are large) and for a weak one (whose
-are small), and for synthetic rooms and real captures alike.
+Four distances between an old and a new object (the in-situ model's, the fused features',
+the colours', the extents'), each divided by how different two different objects of the old
+version are by that cue and combined by their median: a weak encoder, or one cue that is
+off, does not decide alone, and the thresholds hold for any encoder since the scales come
+from the scan. docs/diff.md ("Evidence") defines the cues and gives the reasons.
 """
 
 from __future__ import annotations

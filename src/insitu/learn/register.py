@@ -268,7 +268,7 @@ def scene_points(scene: Scene) -> np.ndarray:
 
 
 def register_scenes(old: Scene, new: Scene, **kwargs) -> Registration:
-    """Register version ``new`` to version ``old`` on their surface voxels (see module doc);
+    """Register version ``new`` to version ``old`` on their surface voxels (docs/diff.md);
     the voxels of thing objects are the salient points. ``kwargs`` go to
     :func:`register_points`."""
     kwargs.setdefault("voxel_size_m", max(old.voxel_size_m, new.voxel_size_m))

@@ -1,35 +1,10 @@
 """Re-identification: classify the objects of a new version, with an open-set rule.
 
-Each object is classified from ``n_graphs`` random graphs of its voxels (16 by default):
-their softmax probabilities are averaged (the predicted class) and their embeddings (the
-network's last hidden layer) are averaged (the object's embedding).
-
-Open-set rule: an object is *known* when its embedding is close to the embedding of some
-training object, *unknown* ("new") otherwise. The softmax alone cannot say this: it spreads
-its mass over the classes it knows, whatever the input, and the null class is trained on
-everything the user did not personalise, so a never-seen object gets a confident null or a
-confident wrong class as often as not (the limitation the paper names). Distances in the
-embedding space do not have that problem (deep nearest-neighbour open-set detection, Sun et
-al. 2022), and their scale can be read off the training data:
-
-- ``d_in``: how far a fresh object-level draw of a training object lands from the nearest
-  bank entry (the bank = object-level draws of every training object): the resampling
-  spread of a known object. Its 99th percentile is the in-distribution distance.
-- ``d_between``: the smallest distance between draws of two *different* personalised
-  objects: how close two objects are that the model has learnt to tell apart (with a
-  single personalised object: its distance to the large null objects; with none of
-  those either, ``100 * d_in``).
-
-The threshold is their geometric mean, ``tau = sqrt(q99(d_in) * d_between)``: halfway, on
-a log scale, between "the same object drawn again" and "two objects the model separates".
-An object farther than ``tau`` from everything the model was trained on is unknown (new,
-unless :mod:`insitu.learn.diff` finds it on old surfaces); one within ``tau`` takes the
-argmax of the averaged softmax if that class has a training draw within ``tau``, else the
-class of its nearest training draw (the two agree in the ordinary case). Distances are
-cosine distances of the object embeddings after standardising each dimension by the
-bank's mean and spread (:func:`standardize`). The rule is calibrated on the training
-scan only, so it does not see how much features drift between scans: encoders whose
-features change with the viewpoint need a looser threshold than oracle-like ones.
+Each object is classified from ``n_graphs`` random graphs of its voxels (their softmax and
+embeddings averaged). It is *known* when its embedding lies within ``tau`` of a training
+object's draws, else unknown (new): the softmax alone spreads its mass over the classes it
+knows, whatever the input. ``tau`` is read off the training data (:func:`calibrate`);
+docs/diff.md ("Open-set rule") gives the rule and its reasons.
 """
 
 from __future__ import annotations
@@ -94,7 +69,7 @@ def _cosine_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def calibrate(model: InsituModel, pool: GraphPool, *, rounds: int = 8, seed: int = 0) -> dict:
-    """The open-set rule of a trained model, from its training pool (see the module doc).
+    """The open-set rule of a trained model, from its training pool (docs/diff.md).
 
     Returns a dict: scalars ``threshold``, ``d_in``, ``d_between``, and arrays ``center``,
     ``scale`` (E,) (the standardisation) and the bank: ``bank`` (M, E) standardised unit
