@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from insitu.errors import ShapeError
-from insitu.learn.register import invert, register_points, register_scenes, scene_points
+from insitu.learn.register import (
+    invert,
+    object_motion,
+    register_points,
+    register_scenes,
+    rotation_angle,
+    scene_points,
+)
 
 
 def rot(axis, deg):
@@ -69,3 +76,18 @@ def test_box_symmetry_needs_the_furniture(days):
 def test_shape_check():
     with pytest.raises(ShapeError):
         register_points(np.zeros((5, 2)), np.zeros((20, 3)), voxel_size_m=0.03)
+
+
+def test_object_motion_recovers_a_turn_on_the_floor():
+    """An L-shaped object (no symmetry) turned 95 degrees about "up" and shifted: the motion
+    found from 12 starting turns takes its old voxels onto the new ones."""
+    vs = 0.03
+    g = np.mgrid[0:12, 0:4, 0:3].reshape(3, -1).T
+    old = np.concatenate([g, g[:, [1, 0, 2]] + [0, 4, 0]]) * vs
+    theta = np.radians(95.0)
+    R = np.array([[np.cos(theta), -np.sin(theta), 0], [np.sin(theta), np.cos(theta), 0], [0, 0, 1]])
+    new = old @ R.T + [0.5, -0.2, 0.0]
+    T = object_motion(old, new, up=np.array([0.0, 0.0, 2.0]), voxel_size_m=vs)
+    assert np.degrees(rotation_angle(T[:3, :3])) == pytest.approx(95.0, abs=0.5)
+    moved = old @ T[:3, :3].T + T[:3, 3]
+    assert np.abs(moved - new).max() < 0.1 * vs

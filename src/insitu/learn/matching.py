@@ -32,7 +32,7 @@ from insitu.scene.geometry import voxel_edges
 from insitu.scene.scene import Scene
 
 
-@dataclass
+@dataclass(frozen=True)
 class Match:
     """A remembered object found in the new version.
 
