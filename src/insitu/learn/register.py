@@ -1,24 +1,10 @@
-"""Rigid registration of one version of a space to another: coarse candidates, trimmed ICP.
+"""Rigid motion between versions of a space and of one object: registration, trimmed ICP.
 
 Two scans of a space are usually in different world frames (every capture starts its own),
-so "moved" needs them in one frame. The paper aligned its scans by hand; here:
-
-1. Coarse: candidate rotations are the identity (scans relocalised in one frame, the common
-   case for AR devices) and the 24 rotations that map the principal axes of one cloud onto
-   the signed, permuted principal axes of the other, each with the centroids aligned. Each
-   candidate gets a few trimmed-ICP iterations on a small sample and is ranked by how many
-   points land within 1.5 voxels of the old cloud: all points, plus the voxels of thing
-   objects, because walls and floor alone are symmetric (a box room matches itself turned
-   by 180 degrees) and only the furniture tells the turns apart. If the identity already
-   fits within ``good_residual_voxels`` the others are skipped.
-2. Fine: trimmed ICP (point-to-point, Kabsch on the ``trim`` fraction of closest pairs),
-   so objects that moved, appeared or vanished, and areas seen in only one scan, are
-   outliers rather than pulling the fit.
-
-The static frame is all surface voxels: walls and floor dominate them, which is what one
-wants (they do not move); furniture that moved is a few percent and falls in the trimmed
-tail. The residual is the RMS distance of the kept pairs, in metres: on voxel grids of
-the same size it cannot go much below ~0.4 voxel (both clouds are quantised).
+so "moved" needs them in one frame: :func:`register_scenes` tries coarse candidates (the
+identity, then principal-axis turns) and refines the best by trimmed ICP, so that what moved,
+appeared or vanished falls in the trimmed tail. :func:`object_motion` estimates how one
+object moved. docs/diff.md ("Registration") gives the details and the reasons.
 """
 
 from __future__ import annotations
@@ -28,8 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
-from insitu.errors import ShapeError
+from insitu.errors import ConfigError, ShapeError
 from insitu.scene.scene import Scene
 
 
@@ -60,8 +47,7 @@ class Registration:
         return transform_points(invert(self.T_old_new), points)
 
     def to_dict(self) -> dict:
-        R = self.T_old_new[:3, :3]
-        angle = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+        angle = float(np.degrees(rotation_angle(self.T_old_new[:3, :3])))
         return {
             "T_old_new": np.round(self.T_old_new, 6).tolist(),
             "residual_m": round(self.residual_m, 5),
@@ -74,10 +60,12 @@ class Registration:
 
 
 def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(N, 3) points ``p`` moved by the (4, 4) rigid transform ``T``."""
     return np.asarray(p, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
 
 
 def invert(T: np.ndarray) -> np.ndarray:
+    """The inverse of the (4, 4) rigid transform ``T``."""
     out = np.eye(4)
     out[:3, :3] = T[:3, :3].T
     out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
@@ -111,18 +99,14 @@ def _point_to_plane_step(src: np.ndarray, dst: np.ndarray, nrm: np.ndarray) -> n
     A = np.hstack([np.cross(src, nrm), nrm])  # (n, 6): rotation (omega), translation
     b = np.einsum("ij,ij->i", dst - src, nrm)
     x, *_ = np.linalg.lstsq(A, b, rcond=None)
-    w, t = x[:3], x[3:]
-    theta = np.linalg.norm(w)
-    K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
-    R = np.eye(3) + K if theta < 1e-12 else _rodrigues(w / theta, theta)
     T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
+    T[:3, :3], T[:3, 3] = Rotation.from_rotvec(x[:3]).as_matrix(), x[3:]
     return T
 
 
-def _rodrigues(axis: np.ndarray, theta: float) -> np.ndarray:
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * K @ K
+def rotation_angle(R: np.ndarray) -> float:
+    """The angle, in radians, of the (3, 3) rotation ``R``."""
+    return float(Rotation.from_matrix(R).magnitude())
 
 
 def trimmed_icp(
@@ -158,8 +142,7 @@ def trimmed_icp(
         else:
             step = _point_to_plane_step(moved[keep], dst[j[keep]], normals[j[keep]])
         T = step @ T
-        angle = np.arccos(np.clip((np.trace(step[:3, :3]) - 1) / 2, -1, 1))
-        if np.linalg.norm(step[:3, 3]) < tol_m and angle < tol_m / 10.0:
+        if np.linalg.norm(step[:3, 3]) < tol_m and rotation_angle(step[:3, :3]) < tol_m / 10.0:
             break
     d, _ = tree.query(transform_points(T, src), k=1, distance_upper_bound=max_dist_m)
     d = np.minimum(d, max_dist_m)
@@ -285,10 +268,61 @@ def scene_points(scene: Scene) -> np.ndarray:
 
 
 def register_scenes(old: Scene, new: Scene, **kwargs) -> Registration:
-    """Register version ``new`` to version ``old`` on their surface voxels (see module doc);
+    """Register version ``new`` to version ``old`` on their surface voxels (docs/diff.md);
     the voxels of thing objects are the salient points. ``kwargs`` go to
     :func:`register_points`."""
     kwargs.setdefault("voxel_size_m", max(old.voxel_size_m, new.voxel_size_m))
     things = np.array([0] + [o.object_id for o in new.objects if not o.stuff])
     kwargs.setdefault("salient_new", np.isin(np.asarray(new.voxel_object), things[1:]))
     return register_points(scene_points(new), scene_points(old), **kwargs)
+
+
+def up_axis(scene: Scene) -> np.ndarray:
+    """(3,) unit "up": the floor's normal (pointing to the rest of the scene), else +z."""
+    floor = [o for o in scene.objects if o.stuff and "floor" in o.class_name]
+    if not floor:
+        return np.array([0.0, 0.0, 1.0])
+    f = max(floor, key=lambda o: o.n_voxels)
+    p = (
+        np.asarray(scene.voxel_coords)[np.asarray(scene.voxel_object) == f.object_id]
+        * scene.voxel_size_m
+    )
+    if len(p) < 10:
+        return np.array([0.0, 0.0, 1.0])
+    c = p.mean(0)
+    _, V = np.linalg.eigh(np.cov((p - c).T))
+    n = V[:, 0]
+    allc = (np.asarray(scene.voxel_coords) * scene.voxel_size_m).mean(0)
+    return n if np.dot(allc - c, n) >= 0 else -n
+
+
+def object_motion(
+    old_pts: np.ndarray,
+    new_pts: np.ndarray,
+    *,
+    up: np.ndarray,
+    voxel_size_m: float,
+    turns: int = 12,
+) -> np.ndarray:
+    """(4, 4) rigid motion taking an object's old voxels onto its new ones (one frame).
+
+    Tries ``turns`` rotations about ``up`` through the centroids, refines each by trimmed ICP
+    (70 % of the pairs: the two scans see different parts) and keeps the best.
+    """
+    if len(old_pts) < 3 or len(new_pts) < 3:
+        raise ConfigError("object_motion: need at least 3 points on each side")
+    tree = cKDTree(new_pts)
+    co, cn = old_pts.mean(0), new_pts.mean(0)
+    axis = up / np.linalg.norm(up)
+    best = None
+    for k in range(turns):
+        R = Rotation.from_rotvec(axis * (2 * np.pi * k / turns)).as_matrix()
+        T0 = np.eye(4)
+        T0[:3, :3], T0[:3, 3] = R, cn - R @ co
+        T, rms, _ = trimmed_icp(
+            old_pts, tree, new_pts, T0, trim=0.7, iters=30, tol_m=0.01 * voxel_size_m,
+            max_dist_m=np.inf,
+        )  # fmt: skip
+        if best is None or rms < best[1]:
+            best = (T, rms)
+    return best[0]
