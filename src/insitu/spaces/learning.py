@@ -17,6 +17,7 @@ objects' mesh. One implementation for the CLI, the server and the Python API.
 
 from __future__ import annotations
 
+import json
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator
@@ -38,7 +39,7 @@ from insitu.pipeline import ProgressFn
 from insitu.scene.io import load_scene
 from insitu.scene.mesh import Mesh
 from insitu.scene.scene import Scene
-from insitu.spaces.labels import current_objects
+from insitu.spaces.labels import apply_labels
 from insitu.store import Label, Store, Version
 
 SceneFn = Callable[[Version], Scene]
@@ -112,8 +113,8 @@ class ModelCache:
 
 def space_model(
     store: Store, space: str, *, device: str | None = None, cache: ModelCache | None = None
-) -> InsituModel:
-    """The space's in-situ model.
+) -> tuple[Path, InsituModel]:
+    """The space's in-situ model and the folder it was read from.
 
     Raises:
         Conflict: the space has no model yet.
@@ -121,7 +122,8 @@ def space_model(
     folder = model_folder_found(store, space)
     if folder is not None:
         try:
-            return cache.load(folder, device) if cache else load_model(folder, device=device)
+            model = cache.load(folder, device) if cache else load_model(folder, device=device)
+            return folder, model
         except NotFound:  # replaced between finding and reading it
             pass
     name = store.get_space(space).name
@@ -134,8 +136,6 @@ def space_model(
 def model_status(store: Store, space: str) -> dict[str, Any]:
     """The model's header as a dict: ``trained`` false when there is none; else when and on
     which versions it was trained, its encoder, last epoch and accuracy, and its classes."""
-    import json
-
     name = store.get_space(space).name
     folder = model_folder_found(store, name)
     try:
@@ -181,9 +181,10 @@ def training_versions(store: Store, space: str, versions: Iterable[str] | None =
     )
     out, tracked = [], False
     for v in chosen:
-        objects = current_objects(store, name, v.name).values()
+        labels = store.list_labels(name, v.name)
+        objects = apply_labels(store.list_objects(name, v.name), labels).values()
         remembered = any(o["remembered"] and o["merged_into"] is None for o in objects)
-        forgot = any(lab.action == "forget" for lab in store.list_labels(name, v.name))
+        forgot = any(lab.action == "forget" for lab in labels)
         tracked |= remembered
         if remembered or forgot:
             out.append(v.name)
@@ -361,8 +362,7 @@ def diff_space(
     v = store.get_version(b.space, version)
     if b.name == v.name:
         raise ConfigError(f"base and version are both {v.name}: diff two different versions")
-    model = space_model(store, b.space, device=device, cache=models)
-    folder = model_folder_found(store, b.space)
+    folder, model = space_model(store, b.space, device=device, cache=models)
     b_labels = store.list_labels(b.space, b.name)
     v_labels = store.list_labels(v.space, v.name)
     key = (
@@ -370,7 +370,7 @@ def diff_space(
         b.created.isoformat(),
         v.name,
         v.created.isoformat(),
-        model_stamp(folder) if folder is not None else None,
+        model_stamp(folder),
         tuple(lab.id for lab in b_labels),
         tuple(lab.id for lab in v_labels),
     )
