@@ -16,13 +16,16 @@ from insitu.spaces.learning import previous_version
 
 router = APIRouter(prefix="/spaces/{space}", tags=["diff"])
 
+Base = Annotated[str, Query(description="The earlier version (vNNN).")]
+Later = Annotated[str, Query(description="The later version (vNNN or latest).")]
+
 
 @router.get("/diff", summary="What changed between two versions")
 def diff_versions(
     space: str,
     ctx: Ctx,
-    base: Annotated[str, Query(description="The earlier version (vNNN).")],
-    version: Annotated[str, Query(description="The later version (vNNN or latest).")] = "latest",
+    base: Base,
+    version: Later = "latest",
 ) -> DiffPublic:
     """For every object remembered on ``base`` (with the user's merges): found in
     ``version`` unchanged or moved (with its motion), or missing; and the objects the
@@ -35,8 +38,8 @@ def diff_versions(
 def carry_over(
     space: str,
     ctx: Ctx,
-    base: Annotated[str, Query(description="The earlier version (vNNN).")],
-    version: Annotated[str, Query(description="The later version (vNNN or latest).")] = "latest",
+    base: Base,
+    version: Later = "latest",
 ) -> CarryOverPublic:
     """For every object remembered on ``base`` that the diff finds in ``version``: log on
     ``version`` its merge with its fragments, remember it under its label and give it its
