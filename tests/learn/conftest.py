@@ -70,3 +70,22 @@ def trained(days):
     # busy the machine is.
     cfg = TrainConfig(seed=0, device="cpu", progress=False, time_budget_s=None)
     return train_model(src, config=cfg)
+
+
+@pytest.fixture(scope="session")
+def store_of_days(days):
+    """``make(data)``: a store at ``data`` with the space ``room``, v000 = day 1 and v001 =
+    day 2 (their scenes as processed above)."""
+    from insitu.scene.io import save_scene
+    from insitu.store import Store
+
+    def make(data):
+        with Store(data) as store:
+            store.create_space("room")
+            for scene in (days["scene1"], days["scene2"]):
+                with store.new_version("room", capture_name="synthetic") as draft:
+                    save_scene(scene, draft.path)
+                    draft.manifest = {"encoder": scene.encoder_name}
+        return data
+
+    return make

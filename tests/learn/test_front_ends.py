@@ -18,24 +18,12 @@ import insitu
 from insitu.cli import main
 from insitu.learn.persist import MODEL_DIR
 from insitu.learn.train import TrainConfig
-from insitu.scene.io import save_scene
 from insitu.server import ServerSettings, create_app
 from insitu.spaces import named_search
-from insitu.store import Store
 
 TOKEN = "front-end-token-0123456789"
 API = "/api/v1"
 EPOCHS = 12
-
-
-def _store(days, data):
-    with Store(data) as store:
-        store.create_space("room")
-        for scene in (days["scene1"], days["scene2"]):
-            with store.new_version("room", capture_name="synthetic") as draft:
-                save_scene(scene, draft.path)
-                draft.manifest = {"encoder": scene.encoder_name}
-    return data
 
 
 def _plan(days):
@@ -177,10 +165,10 @@ def _states(diff):
 
 
 @pytest.fixture(scope="module")
-def played(days, tmp_path_factory):
+def played(store_of_days, tmp_path_factory):
     """Stores taught through each front end (their CLI capture is per test)."""
     root = tmp_path_factory.mktemp("front_ends")
-    return {name: _store(days, root / name) for name in ("cli", "http", "python")}
+    return {name: store_of_days(root / name) for name in ("cli", "http", "python")}
 
 
 def test_every_front_end_gives_the_same_objects_names_model_and_diff(

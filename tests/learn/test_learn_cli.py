@@ -7,24 +7,11 @@ import json
 import pytest
 
 from insitu.cli import main
-from insitu.scene.io import save_scene
-from insitu.store import Store
-
-
-def _store_of_days(days, data):
-    """A store at ``data`` with the space ``room``: v000 = day 1, v001 = day 2."""
-    with Store(data) as store:
-        store.create_space("room")
-        for scene in (days["scene1"], days["scene2"]):
-            with store.new_version("room", capture_name="synthetic") as draft:
-                save_scene(scene, draft.path)
-                draft.manifest = {"encoder": scene.encoder_name}
-    return data
 
 
 @pytest.fixture(scope="module")
-def store_dir(days, tmp_path_factory):
-    return _store_of_days(days, tmp_path_factory.mktemp("cli_store"))
+def store_dir(store_of_days, tmp_path_factory):
+    return store_of_days(tmp_path_factory.mktemp("cli_store"))
 
 
 def test_label_learn_diff(store_dir, days, capsys, tmp_path):
@@ -55,10 +42,10 @@ def test_label_learn_diff(store_dir, days, capsys, tmp_path):
     assert out.is_file() and out.stat().st_size > 0
 
 
-def test_diff_carries_names_merges_and_labels_over(days, tmp_path, capsys):
+def test_diff_carries_names_merges_and_labels_over(days, store_of_days, tmp_path, capsys):
     """`insitu diff` gives each object found on v001 the name, label and merge it had on
     v000; `insitu objects` shows them; running the diff again adds nothing."""
-    d = ["--data", str(_store_of_days(days, tmp_path / "data"))]
+    d = ["--data", str(store_of_days(tmp_path / "data"))]
     truth = {c.instance_id: c.state for c in days["changes"]}
     stay = [k for k, i in days["tracked"].items() if truth[i] == "unchanged"]
     assert main(["label", *d, "room", "rename", stay[0], "Joe's chair", "--version", "v000"]) == 0
