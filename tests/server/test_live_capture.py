@@ -336,3 +336,84 @@ def test_insitu_stream_replays_a_capture_to_a_real_server(synth, seeded, tmp_pat
             assert c.get("/spaces/walk/versions/v000").json()["n_objects"] > 0
     finally:
         server.stop()
+
+
+def _crash(client) -> None:
+    """What a crash leaves of a server: its memory is gone (the sessions' threads end, no
+    version is made at shutdown), the data directory stays as it was."""
+    ctx = client.app.state.ctx
+    for session in ctx.live.close_all():
+        session.stop()
+    ctx.live = None
+
+
+def _assert_equals_processed(store: Store, version: str, synth, tmp_path) -> None:
+    """``version`` of ``room`` equals the library's processing of all of day 1 (what an
+    upload of the same frames stores; the round-trip test checks the two): same objects,
+    surface voxels and mesh, TSDF and weights within 1e-5."""
+    live_v = store.get_version("room", version)
+    opts = ProcessOptions(
+        fusion=FusionConfig(voxel_size_m=0.08), vocabulary_file=str(synth.vocab), keep_volume=True
+    )
+    with Store(tmp_path / "ref") as ref_store:
+        ref_v = process_capture(
+            ref_store, "room", synth.day1, opts, encoder=synth.encoder, progress=False
+        )
+        a, b = load_scene(live_v.path), load_scene(ref_v.path)
+        ref = load_volume(ref_v.path / VOLUME_DIR)
+    assert [(o.key, o.n_voxels) for o in a.objects] == [(o.key, o.n_voxels) for o in b.objects]
+    assert a.objects, "the version has objects"
+    assert np.array_equal(a.voxel_coords, b.voxel_coords)
+    np.testing.assert_allclose(a.mesh.vertices, b.mesh.vertices, atol=1e-5)
+    vol = load_volume(live_v.path / VOLUME_DIR)
+    rows = ref.rows_of(vol.block_coords)
+    assert vol.n_blocks == ref.n_blocks and bool((rows >= 0).all())
+    np.testing.assert_allclose(vol.tsdf().numpy(), ref.tsdf()[rows].numpy(), atol=1e-5)
+    np.testing.assert_allclose(vol.weight.numpy(), ref.weight[rows].numpy(), atol=1e-5)
+
+
+def test_a_session_survives_a_server_crash(synth, frames, tmp_path):
+    """Frames are recorded as they are fused: after a crash the next server rebuilds the
+    session from them, the device resumes it by id and sends the rest, and the version it
+    closes into equals the processing of all the frames."""
+    data = tmp_path / "data"
+    with client_for(synth, data) as c:
+        with c.websocket_connect(stream_url("room"), headers=AUTH) as ws:
+            session = open_session(ws, frames[0], feature_stride=1, keep_volume=True)["session"]
+            send_lockstep(ws, frames[:7])
+        _crash(c)
+    with client_for(synth, data) as c:  # a new server on the same data directory
+        assert c.get(f"{API}/spaces/room/live").json()["session"] == session
+        with c.websocket_connect(stream_url("room"), headers=AUTH) as ws:
+            ws.send_text(json.dumps({"type": "open", "session": session}))
+            hello = ws.receive_json()
+            assert hello["resumed"] and hello["fused"] == 7
+            assert hello["last_index"] == frames[6].index
+            answers = send_lockstep(ws, frames[5:])
+            assert [a["type"] for a in answers] == ["duplicate"] * 2 + ["fused"] * 5
+            closed = close_session(ws)
+        assert closed["type"] == "closed", closed
+        assert not (data / ".server" / "live" / session).exists(), "its frames are removed"
+    with Store(data) as store:
+        _assert_equals_processed(store, closed["version"], synth, tmp_path)
+
+
+def test_a_crashed_session_can_be_closed_without_its_device(synth, frames, tmp_path):
+    """A journal line torn by the crash is not fused (the device was never told it was);
+    the rebuilt session closes into a version of the frames before it."""
+    data = tmp_path / "data"
+    with client_for(synth, data) as c:
+        with c.websocket_connect(stream_url("room"), headers=AUTH) as ws:
+            session = open_session(ws, frames[0])["session"]
+            send_lockstep(ws, frames[:3])
+        _crash(c)
+    folder = data / ".server" / "live" / session
+    with open(folder / "fused.jsonl", "a") as journal:
+        journal.write('{"index": 3, "feat')
+    with client_for(synth, data) as c:
+        r = c.post(f"{API}/spaces/room/live/close")
+        assert r.status_code == 200, r.text
+        v = c.get(f"{API}/spaces/room/versions/{r.json()['version']}?manifest=true").json()
+        assert v["manifest"]["capture"]["frames_used"] == 3
+        assert c.get(f"{API}/spaces/room/live").status_code == 404
+    assert not folder.exists()

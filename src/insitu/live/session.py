@@ -7,6 +7,10 @@ queue is dropped (and the client told), and features are computed on every k-th 
 k chosen so that encoding keeps pace with the device's frame rate. Geometry and colour are
 fused from every frame that is not dropped. A frame is fused whole or not at all, so a
 client that disconnects leaves a volume of whole frames; it can resume with the session id.
+
+Every fused frame is recorded in the session's folder (:mod:`insitu.live.record`), so a
+server that crashed rebuilds the session from its folder when it starts again: the recorded
+frames are fused again first, in their order, before new ones.
 """
 
 from __future__ import annotations
@@ -29,6 +33,14 @@ from insitu.errors import CaptureError, Conflict, InsituError
 from insitu.execution.base import FusedCapture
 from insitu.live.mesh import LiveMesh
 from insitu.live.protocol import FrameMessage, LiveSetup, decode_frame, unpack_frame
+from insitu.live.record import (
+    JournalEntry,
+    SessionRecord,
+    append_journal,
+    frame_path,
+    read_journal,
+    write_record,
+)
 from insitu.models.segment import ZeroShotSegmenter
 from insitu.pipeline import Timings, scene_from_volume, semantic_volume
 from insitu.scene.scene import FEATURE, SEMANTIC, Scene
@@ -75,8 +87,11 @@ class LiveSession:
         opts: how frames become a version (:class:`insitu.spaces.ProcessOptions`).
         encoder: the space's encoder (loaded).
         vocabulary: the classes of the semantic channel.
-        folder: where the session keeps the frames it fused (object views are chosen from
-            them when it closes); removed when it ends.
+        folder: the server's live folder: the session records its frames in a folder of
+            its own in it (object views are chosen from them when it closes; a restarted
+            server rebuilds the session from it); removed when it ends.
+        session_id: rebuild the session recorded under this id in ``folder`` (its frames
+            are fused again, in their order, before any new one); None: a new session.
     """
 
     def __init__(
@@ -91,14 +106,18 @@ class LiveSession:
         config: LiveConfig | None = None,
         spec: str | None = None,
         weights: str | None = None,
+        session_id: str | None = None,
     ) -> None:
-        self.id = uuid.uuid4().hex
+        self.id = session_id or uuid.uuid4().hex
         self.space, self.setup, self.opts = space, setup, opts
         self.encoder, self.vocabulary = encoder, vocabulary
         self.config = config or LiveConfig()
         self.spec, self.weights = spec, weights
         self.folder = folder / self.id
-        (self.folder / "frames").mkdir(parents=True)
+        replay = read_journal(self.folder) if session_id else []
+        if session_id is None:
+            (self.folder / "frames").mkdir(parents=True)
+            write_record(self.folder, self.record())
         self.started = time.perf_counter()
         self.segmenter = ZeroShotSegmenter(encoder, vocabulary)
         self.volume = semantic_volume(opts.fusion, encoder, self.segmenter, device=opts.device)
@@ -116,16 +135,22 @@ class LiveSession:
         self.mesh_latency_s: collections.deque[float] = collections.deque(maxlen=2000)
         self._client: Send | None = None
         self._queue: collections.deque[tuple[FrameMessage, float]] = collections.deque()
-        self._seen: set[int] = set()
+        self._replay: collections.deque[JournalEntry] = collections.deque(replay)
+        self.restored = threading.Event()
+        """Set once the recorded frames of a rebuilt session are fused again (at once for a
+        new session)."""
+        if not replay:
+            self.restored.set()
+        self._seen: set[int] = {e.index for e in replay}
         self._fused: list[int] = []
         self._unmeshed: list[float] = []
         self._cv = threading.Condition()
-        self._busy = False
+        self._busy = bool(replay)  # until the recorded frames are fused again
         self._accepting = True
         self._finishing = False
         self._stop = threading.Event()
         self._since_features = math.inf
-        self._stride = setup.feature_stride or 1
+        self._stride = replay[-1].stride if replay else (setup.feature_stride or 1)
         self._ema: dict[str, float] = {}
         self._last_arrival: float | None = None
         self._scene: tuple[int, Scene] | None = None
@@ -246,7 +271,46 @@ class LiveSession:
         return int(min(top, max(1, math.ceil(enc / spare))))
 
     # --------------------------------------------------------------------------- worker
+    def record(self) -> SessionRecord:
+        """What the session's folder says of it (see :mod:`insitu.live.record`)."""
+        return SessionRecord(
+            id=self.id,
+            space=self.space,
+            setup=self.setup,
+            fusion=self.opts.fusion,
+            encoder=self.opts.encoder,
+            vocabulary_file=self.opts.vocabulary_file,
+            spec=self.spec,
+            weights=self.weights,
+        )
+
+    def wait_restored(self, timeout_s: float | None = None) -> bool:
+        """Wait until a rebuilt session has fused its recorded frames again."""
+        return self.restored.wait(timeout_s)
+
+    def _restore(self) -> None:
+        """Fuse the recorded frames again, in their order, each with or without features as
+        it was: the volume the session had (before any new frame is taken from the queue)."""
+        try:
+            while self._replay and not self._stop.is_set():
+                entry = self._replay.popleft()
+                try:
+                    msg = unpack_frame(frame_path(self.folder, entry.index).read_bytes())
+                    self._fuse(msg, time.perf_counter(), replay=entry)
+                except Exception:  # a damaged file: the device may send the frame again
+                    log.exception("live %s: recorded frame %s not fused", self.id, entry.index)
+                    with self._cv:
+                        self._seen.discard(entry.index)
+        finally:
+            self.restored.set()
+            with self._cv:
+                self._busy = False
+                self._cv.notify_all()
+        log.info("live %s: rebuilt from %d recorded frames", self.id, self.counts.fused)
+
     def _work(self) -> None:
+        if not self.restored.is_set():
+            self._restore()
         while True:
             with self._cv:
                 while not self._queue and not self._stop.is_set():
@@ -275,7 +339,10 @@ class LiveSession:
                     self._busy = False
                     self._cv.notify_all()
 
-    def _fuse(self, msg: FrameMessage, arrival: float) -> None:
+    def _fuse(self, msg: FrameMessage, arrival: float, replay: JournalEntry | None = None) -> None:
+        """Decode, encode (every k-th frame) and integrate one frame, record it, tell the
+        device. ``replay``: a recorded frame fused again (features as recorded; not recorded
+        or answered again)."""
         i = msg.index
         t0 = time.perf_counter()
         try:
@@ -286,12 +353,16 @@ class LiveSession:
                 self.counts.errors += 1
             self._send({"type": "error", "index": i, "error": "CaptureError", "detail": str(exc)})
             return
-        with self._cv:
-            self._stride = self._choose_stride()
         self._since_features += 1
+        if replay is None:
+            with self._cv:
+                self._stride = self._choose_stride()
+            with_features = self._since_features >= self._stride
+        else:
+            self._stride, with_features = replay.stride, replay.features
         maps = None
         t1 = time.perf_counter()
-        if self._since_features >= self._stride:
+        if with_features:
             self._since_features = 0
             fmap = self.encoder.encode_image_dense(frame.rgb)
             maps = {FEATURE: fmap, SEMANTIC: self.segmenter.segment(frame.rgb, fmap)}
@@ -299,21 +370,27 @@ class LiveSession:
         with self.lock:
             blocks = self.volume.integrate(frame, maps)
         t3 = time.perf_counter()
-        (self.folder / "frames" / f"{i:012d}.bin").write_bytes(msg.to_bytes())
+        if replay is None:
+            frame_path(self.folder, i).write_bytes(msg.to_bytes())
+            append_journal(self.folder, JournalEntry(i, maps is not None, self._stride))
         with self._cv:
             self.counts.fused += 1
+            self.counts.received += replay is not None
             self.counts.with_features += maps is not None
             self._fused.append(i)
-            self._unmeshed.append(arrival)
             self.timings.frames += 1
             self.timings.encode_s += t2 - t1
             self.timings.fuse_s += t3 - t2
-            self._smooth("geometry", (t1 - t0) + (t3 - t2) + (time.perf_counter() - t3))
-            if maps is not None:
-                self._smooth("encode", t2 - t1)
+            if replay is None:  # replayed frames say nothing of the device's pace
+                self._unmeshed.append(arrival)
+                self._smooth("geometry", (t1 - t0) + (t3 - t2) + (time.perf_counter() - t3))
+                if maps is not None:
+                    self._smooth("encode", t2 - t1)
             if self.last_index is None or i >= self.last_index:  # the device's newest view
                 self.last_index, self.last_pose = i, frame.T_world_cam
                 self.last_K, self.last_hw = frame.K_depth, frame.depth_hw
+        if replay is not None:
+            return
         self._send(
             {
                 "type": "fused",
@@ -473,7 +550,7 @@ class LiveSession:
             self.discard()
 
     def _recorded(self, index: int):
-        data = (self.folder / "frames" / f"{index:012d}.bin").read_bytes()
+        data = frame_path(self.folder, index).read_bytes()
         return decode_frame(unpack_frame(data), self.setup)
 
     def discard(self) -> None:

@@ -19,7 +19,7 @@ from insitu.server.docs import DOCS_HTML
 from insitu.server.errors import install_error_handlers
 from insitu.server.jobs import JobRunner
 from insitu.server.routers import PUBLIC, ROUTERS, SOCKETS
-from insitu.server.routers.live import shutdown_live
+from insitu.server.routers.live import recover_live, shutdown_live
 from insitu.server.routers.viewer import router as viewer_router
 from insitu.server.scenes import EncoderFactory, SceneCache
 from insitu.server.settings import API_PREFIX, ServerSettings
@@ -97,6 +97,7 @@ def create_app(
                 )
             app.state.ctx = ctx
             _clean_uploads(ctx)
+            recover_live(ctx)
             if settings.demo:
                 from insitu.server.demo import ensure_demo
 

@@ -10,6 +10,7 @@ import base64
 import dataclasses
 import json
 import logging
+import shutil
 from typing import Annotated, Any
 
 import numpy as np
@@ -18,6 +19,7 @@ from starlette.concurrency import run_in_threadpool
 
 from insitu.errors import CaptureError, ConfigError, Conflict, InsituError, NotFound
 from insitu.live.protocol import PROTOCOL, LiveSetup
+from insitu.live.record import recorded_sessions
 from insitu.live.registry import LiveSessions
 from insitu.live.session import LiveConfig, LiveSession
 from insitu.models.registry import full_spec, weights_sha256
@@ -77,27 +79,38 @@ def _new_session(ctx: ServerContext, space: str, setup: LiveSetup) -> LiveSessio
     versions = ctx.store.list_versions(space) if _exists(ctx, space) else []
     if versions:  # the space's own encoder, so that search, learning and diff compare alike
         spec = versions[-1].manifest.get("encoder_spec") or spec
-    opts = ctx.process_options()
-    opts = dataclasses.replace(opts, encoder=spec)
-    encoder = ctx.encoder_for(spec)
     full = full_spec(spec)
+    encoder = ctx.encoder_for(spec)
     if full.partition(":")[0] != encoder.name.partition(":")[0]:
         full = None  # a test's encoder: only its embedding space's name is kept
-    session = LiveSession(
-        space,
-        setup,
-        opts,
-        encoder,
-        load_vocabulary(opts.vocabulary_file),
-        s.server_dir / "live",
-        config=LiveConfig(
-            queue_frames=s.live_queue_frames,
-            resume_s=s.live_resume_s,
-            max_image_pixels=s.max_image_pixels,
+    opts = dataclasses.replace(ctx.process_options(), encoder=spec)
+    return _start(
+        ctx,
+        lambda: LiveSession(
+            space,
+            setup,
+            opts,
+            encoder,
+            load_vocabulary(opts.vocabulary_file),
+            s.server_dir / "live",
+            config=_live_config(ctx),
+            spec=full,
+            weights=weights_sha256(full) if full else None,
         ),
-        spec=full,
-        weights=weights_sha256(full) if full else None,
     )
+
+
+def _live_config(ctx: ServerContext) -> LiveConfig:
+    s = ctx.settings
+    return LiveConfig(
+        queue_frames=s.live_queue_frames,
+        resume_s=s.live_resume_s,
+        max_image_pixels=s.max_image_pixels,
+    )
+
+
+def _start(ctx: ServerContext, make) -> LiveSession:
+    session = make()
     try:
         live_sessions(ctx).add(session)
         session.warm_up()
@@ -106,6 +119,64 @@ def _new_session(ctx: ServerContext, space: str, setup: LiveSetup) -> LiveSessio
         session.discard()
         raise
     return session
+
+
+def recover_live(ctx: ServerContext) -> list[LiveSession]:
+    """Server start: rebuild the live sessions a crashed server left unfinished (their
+    recorded frames are fused again in the background; a device resumes with its session
+    id, or the session is closed into a version after ``live_resume_s`` like any whose
+    device went away). A session whose version was stored already (the crash came after)
+    is only cleaned up; one that cannot be rebuilt is left on disk, with a warning."""
+    root = ctx.settings.server_dir / "live"
+    out = []
+    for record in recorded_sessions(root):
+        folder = root / record.id
+        if _stored_already(ctx, record):
+            log.info("live %s: its version is stored already; removing its frames", record.id)
+            shutil.rmtree(folder, ignore_errors=True)
+            continue
+        try:
+            if not _exists(ctx, record.space):
+                ctx.store.create_space(record.space)
+            opts = dataclasses.replace(
+                ctx.process_options(),
+                encoder=record.encoder,
+                fusion=record.fusion,
+                vocabulary_file=record.vocabulary_file,
+            )
+            session = _start(
+                ctx,
+                lambda r=record, o=opts: LiveSession(
+                    r.space,
+                    r.setup,
+                    o,
+                    ctx.encoder_for(r.encoder),
+                    load_vocabulary(o.vocabulary_file),
+                    root,
+                    config=_live_config(ctx),
+                    spec=r.spec,
+                    weights=r.weights,
+                    session_id=r.id,
+                ),
+            )
+        except InsituError as exc:
+            log.warning(
+                "live %s: not rebuilt (%s); its frames are kept in %s", record.id, exc, folder
+            )
+            continue
+        log.info("live %s: rebuilding the unfinished session of %r", session.id, session.space)
+        out.append(session)
+    return out
+
+
+def _stored_already(ctx: ServerContext, record) -> bool:
+    if not _exists(ctx, record.space):
+        return False
+    path = f"live:{record.id}"
+    return any(
+        (v.manifest.get("capture") or {}).get("path") == path
+        for v in ctx.store.list_versions(record.space)
+    )
 
 
 def _exists(ctx: ServerContext, space: str) -> bool:
@@ -118,7 +189,9 @@ async def _open(ctx: ServerContext, space: str, msg: Any) -> tuple[LiveSession, 
     if msg.get("protocol", PROTOCOL) != PROTOCOL:
         raise CaptureError(f"open.protocol: this server speaks {PROTOCOL!r}")
     if msg.get("session"):
-        return live_sessions(ctx).resume(space, str(msg["session"])), True
+        session = live_sessions(ctx).resume(space, str(msg["session"]))
+        await run_in_threadpool(session.wait_restored)  # rebuilt after a crash: replayed
+        return session, True
     setup = LiveSetup.from_message(msg)
     if not _exists(ctx, space):
         ctx.store.create_space(space)  # as an upload does; checks the name
