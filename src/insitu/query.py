@@ -115,15 +115,7 @@ class QueryResult:
         grey version of its colours (context that recedes); above it, turbo of the relevance
         stretched over ``low``..``high``, blended over that grey from 45 % (at ``low``) to
         fully opaque (at ``high`` and above)."""
-        low, high = self.heat_range()
-        base = np.asarray(base_rgb, dtype=np.float32)[:, :3]
-        luma = base @ np.array([0.299, 0.587, 0.114], np.float32)
-        grey = np.repeat((40 + 0.5 * luma)[:, None], 3, axis=1)
-        t = np.clip((self.relevance - low) / (high - low), 0, 1)
-        lit = self.relevance >= low
-        alpha = np.where(lit, 0.45 + 0.55 * t, 0.0)[:, None]
-        out = (1 - alpha) * grey + alpha * turbo(t) * 255
-        return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+        return heat_colors(self.relevance, base_rgb, *self.heat_range())
 
     def to_dict(self) -> dict:
         return {
@@ -131,6 +123,21 @@ class QueryResult:
             "negatives": self.negatives,
             "objects": [o.to_dict() for o in self.objects],
         }
+
+
+def heat_colors(relevance: np.ndarray, base_rgb: np.ndarray, low: float, high: float) -> np.ndarray:
+    """(V, 3) uint8 heat colours of (V,) relevance over (V, 3) base colours, the ramp from
+    ``low`` to ``high`` (see :meth:`QueryResult.heat_colors`; a live mesh's chunks are
+    coloured with their search's range)."""
+    relevance = np.asarray(relevance, dtype=np.float32)
+    base = np.asarray(base_rgb, dtype=np.float32)[:, :3]
+    luma = base @ np.array([0.299, 0.587, 0.114], np.float32)
+    grey = np.repeat((40 + 0.5 * luma)[:, None], 3, axis=1)
+    t = np.clip((relevance - low) / (high - low), 0, 1)
+    lit = relevance >= low
+    alpha = np.where(lit, 0.45 + 0.55 * t, 0.0)[:, None]
+    out = (1 - alpha) * grey + alpha * turbo(t) * 255
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
 class SceneSearch:
@@ -143,7 +150,14 @@ class SceneSearch:
         'knife:0'
     """
 
-    def __init__(self, scene: Scene, encoder: Encoder, config: QueryConfig | None = None) -> None:
+    def __init__(
+        self,
+        scene: Scene,
+        encoder: Encoder,
+        config: QueryConfig | None = None,
+        *,
+        text_cache: dict[str, torch.Tensor] | None = None,
+    ) -> None:
         if encoder.name != scene.encoder_name:
             raise InsituError(
                 f"scene was fused with encoder {scene.encoder_name!r}; cannot search it with "
@@ -158,7 +172,9 @@ class SceneSearch:
         self.global_feature = g / g.norm().clamp(min=1e-12)
         self.vertex_object = np.asarray(scene.vertex_object)
         self.object_features = _object_features(scene)  # (K + 1, D), row 0: no object
-        self._text_cache: dict[str, torch.Tensor] = {}
+        self._text_cache: dict[str, torch.Tensor] = {} if text_cache is None else text_cache
+        """Prompt embeddings by text; shareable by searchers of one encoder and template (a
+        live session's scene is built again as frames arrive, its texts stay embedded)."""
         self.negatives = list(scene.vocabulary.names)
 
     def embed(self, texts: list[str]) -> torch.Tensor:

@@ -237,7 +237,7 @@ def test_the_socket_and_the_live_routes_need_the_token(synth, frames, tmp_path):
                 with c.websocket_connect(stream_url("room"), headers=headers) as ws:
                     ws.receive_json()
             assert err.value.code == 1008
-        for path in ("", "/mesh", "/objects", "/search?text=chair"):
+        for path in ("", "/mesh", "/objects", "/search?text=chair", "/search/heat?text=chair"):
             assert c.get(f"{API}/spaces/room/live{path}").status_code == 401
         assert c.post(f"{API}/spaces/room/live/close").status_code == 401
 
@@ -296,6 +296,71 @@ def test_viewers_get_mesh_deltas_objects_and_search_while_scanning(synth, frames
             hits = c.get(f"{API}/spaces/room/live/search", params={"text": target}).json()
             assert hits["objects"][0]["class_name"] == target
             c.delete(f"{API}/spaces/room/live")
+
+
+def _heat(c, text: str) -> tuple[dict, dict[tuple, tuple[np.ndarray, np.ndarray]]]:
+    """The live heat search and, per chunk key, (vertices, relevance) with the chunk's
+    vertices as `/live/mesh` has them at the same revision."""
+    heat = c.get(f"{API}/spaces/room/live/search/heat", params={"text": text}).json()
+    mesh = {tuple(ch["key"]): ch for ch in c.get(f"{API}/spaces/room/live/mesh").json()["chunks"]}
+    out = {}
+    for ch in heat["chunks"]:
+        rel = np.frombuffer(base64.b64decode(ch["relevance"]), "<f2").astype(np.float32)
+        colors = np.frombuffer(base64.b64decode(ch["colors"]), "u1")
+        assert len(rel) == ch["n_vertices"] and len(colors) == 3 * len(rel)
+        assert ((rel >= 0) & (rel <= 1)).all()
+        drawn = mesh[tuple(ch["key"])]
+        assert drawn["revision"] == ch["revision"], "the heat is for the chunk as meshed"
+        out[tuple(ch["key"])] = (_decode(drawn)[0], rel)
+    return heat, out
+
+
+def test_live_search_paints_the_growing_mesh(synth, frames, tmp_path):
+    """While scanning, a search ranks the live objects and gives the relevance of every
+    vertex of every mesh chunk: hot on the object the text names, and covering the chunks
+    that later frames add."""
+    with client_for(synth, tmp_path / "data") as c:
+        with c.websocket_connect(stream_url("room"), headers=AUTH) as ws:
+            open_session(ws, frames[0], feature_stride=1)
+            send_lockstep(ws, frames[:4])
+            _settled_mesh(c)
+            objects = c.get(f"{API}/spaces/room/live/objects").json()["data"]
+            target = sorted(o["class_name"] for o in objects if not o["stuff"])[0]
+            heat, chunks = _heat(c, target)
+            assert heat["fused"] == 4 and heat["session"] and heat["heat_low"] < heat["heat_high"]
+            top = heat["objects"][0]
+            assert top["class_name"] == target and top["score"] > 0
+            assert set(heat) > set(c.get(f"{API}/spaces/room/live/search?text={target}").json())
+            v = np.concatenate([v for v, _ in chunks.values()])
+            rel = np.concatenate([r for _, r in chunks.values()])
+            inside = np.all(
+                (v >= np.subtract(top["bbox_min"], 0.04)) & (v <= np.add(top["bbox_max"], 0.04)),
+                axis=1,
+            )
+            assert inside.any() and not inside.all()
+            assert rel[inside].mean() > heat["heat_low"] > rel[~inside].mean()
+            send_lockstep(ws, frames[4:])
+            later = _settled_mesh(c)
+            heat2, chunks2 = _heat(c, target)
+            assert heat2["fused"] == len(frames) and heat2["seq"] == later > heat["seq"]
+            new = [k for k in chunks2 if k not in chunks]
+            assert new, "the later frames added chunks, and the heat map covers them"
+            assert heat2["objects"][0]["class_name"] == target
+            c.delete(f"{API}/spaces/room/live")
+
+
+def _settled_mesh(c, timeout_s: float = 20.0) -> int:
+    """Wait until the ticker has meshed every fused frame (no new frames arrive); returns
+    the mesh sequence number."""
+    deadline = time.monotonic() + timeout_s
+    last = None
+    while time.monotonic() < deadline:
+        seq = c.get(f"{API}/spaces/room/live").json()["mesh_seq"]
+        if seq == last and seq > 0:
+            return seq
+        last = seq
+        time.sleep(0.8)  # longer than the ticker's 0.5 s
+    raise AssertionError("the live mesh did not settle")
 
 
 def _wait_mesh(c, since: int, timeout_s: float = 10.0) -> dict:

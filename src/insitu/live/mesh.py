@@ -128,8 +128,9 @@ class LiveMesh:
         return seq
 
     def since(self, seq: int) -> list[ChunkMesh]:
-        """Chunks meshed after sequence number ``seq`` (0: all)."""
-        return [c for c in self.chunks.values() if c.revision > seq]
+        """Chunks meshed after sequence number ``seq`` (0: all). Safe beside ``update``
+        on another thread: the dict's values are copied in one step first."""
+        return [c for c in list(self.chunks.values()) if c.revision > seq]
 
 
 def _rows_in(keys: np.ndarray, wanted: np.ndarray) -> np.ndarray:

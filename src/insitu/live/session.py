@@ -41,6 +41,7 @@ from insitu.live.record import (
     read_journal,
     write_record,
 )
+from insitu.live.search import LiveSearch
 from insitu.models.segment import ZeroShotSegmenter
 from insitu.pipeline import Timings, scene_from_volume, semantic_volume
 from insitu.scene.scene import FEATURE, SEMANTIC, Scene
@@ -124,6 +125,8 @@ class LiveSession:
         self.lock = threading.RLock()
         """Held while the volume is integrated or read."""
         self.mesh = LiveMesh(self.volume, self.lock)
+        self.search = LiveSearch(self)
+        """Search what is fused so far (objects, and the heat map on the mesh's chunks)."""
         self.counts = LiveCounts()
         self.timings = Timings()
         self.last_pose: np.ndarray | None = None
@@ -462,11 +465,15 @@ class LiveSession:
     def scene(self) -> Scene:
         """The scene (mesh, objects) of what is fused so far; built again only when frames
         were fused since the last call. Fusion goes on while it is built (from a copy)."""
+        return self.scene_fused()[1]
+
+    def scene_fused(self) -> tuple[int, Scene]:
+        """(frames fused into it, :meth:`scene`)."""
         with self._scene_lock:
             with self.lock:
                 n = self.counts.fused
                 if self._scene is not None and self._scene[0] == n:
-                    return self._scene[1]
+                    return self._scene
                 if n == 0:
                     raise Conflict(f"the live session of {self.space!r} has fused no frame yet")
                 snapshot = self.volume.to(self.volume.device)
@@ -474,7 +481,7 @@ class LiveSession:
                 snapshot, self.vocabulary, encoder_name=self.encoder.name, config=self.opts.scene
             )
             self._scene = (n, scene)
-            return scene
+            return self._scene
 
     # ----------------------------------------------------------------------------- end
     def drain(self, timeout_s: float | None = None) -> bool:

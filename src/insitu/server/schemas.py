@@ -224,6 +224,47 @@ class SearchPublic(BaseModel):
     )
 
 
+class LiveRankedObjectPublic(RankedObjectPublic):
+    """A ranked object of a live scene, with where it is (to outline it, or fly to it)."""
+
+    centroid: list[float]
+    bbox_min: list[float]
+    bbox_max: list[float]
+    box: dict[str, Any] | None = Field(
+        None, description="Its box upright on gravity: {center, size, axes}, when known."
+    )
+
+
+class LiveSearchPublic(BaseModel):
+    space: str
+    session: str
+    fused: int = Field(description="Frames fused into the scene searched.")
+    text: str
+    negatives: list[str] = Field(description="Texts the query was contrasted with.")
+    objects: list[LiveRankedObjectPublic]
+    vertex_count: int = Field(description="Vertices of the live scene's mesh.")
+    heat_low: float = Field(description="As a version's search: grey below this relevance.")
+    heat_high: float = Field(description="Relevance drawn in the ramp's full colour.")
+
+
+class LiveHeatChunkPublic(BaseModel):
+    key: list[int] = Field(description="The chunk of `.../live/mesh` these values are for.")
+    revision: int = Field(
+        description="The chunk's revision they are for: apply them to that revision only "
+        "(its vertex order)."
+    )
+    n_vertices: int
+    relevance: str = Field(
+        description="Base64 little-endian float16, one value in [0, 1] per chunk vertex."
+    )
+    colors: str = Field(description="Base64 uint8 r, g, b per chunk vertex: the heat colours.")
+
+
+class LiveHeatPublic(LiveSearchPublic):
+    seq: int = Field(description="The mesh sequence number the chunks are from.")
+    chunks: list[LiveHeatChunkPublic]
+
+
 # -- learning and diff ---------------------------------------------------------------------------
 
 

@@ -23,10 +23,15 @@ from insitu.live.record import recorded_sessions
 from insitu.live.registry import LiveSessions
 from insitu.live.session import LiveConfig, LiveSession
 from insitu.models.registry import full_spec, weights_sha256
-from insitu.query import QueryConfig, SceneSearch
 from insitu.server.auth import require_socket_token
 from insitu.server.context import Ctx, ServerContext
 from insitu.server.errors import without_server_paths
+from insitu.server.schemas import (
+    LiveHeatChunkPublic,
+    LiveHeatPublic,
+    LiveRankedObjectPublic,
+    LiveSearchPublic,
+)
 from insitu.spaces import load_vocabulary
 
 log = logging.getLogger("insitu.server")
@@ -388,22 +393,62 @@ def live_objects(space: str, ctx: Ctx) -> dict:
     return {"data": data, "count": len(data), "vertex_count": scene.mesh.n_vertices}
 
 
-@router.get("/search", summary="Live session: search what is fused so far")
-def live_search(
-    space: str, text: Text, ctx: Ctx, top_k: Annotated[int, Query(ge=1, le=1000)] = 10
-) -> dict:
+def _live_search(space: str, text: str, ctx: ServerContext, top_k: int, *, heat: bool):
     session = live_sessions(ctx).get(space)
-    result = SceneSearch(session.scene(), session.encoder, QueryConfig(top_k=1000))(text)
-    objects = [
-        {
-            "key": r.key,
-            "class_name": r.class_name,
-            "score": round(r.score, 5),
-            "relevance": round(r.relevance, 5),
-        }
-        for r in result.objects[:top_k]
+    found = session.search(text, heat=heat)
+    result, objects = found.result, {o.key: o for o in found.scene.objects}
+    low, high = result.heat_range()
+    fields = {
+        "space": session.space,
+        "session": session.id,
+        "fused": found.fused,
+        "text": result.text,
+        "negatives": result.negatives,
+        "objects": [
+            LiveRankedObjectPublic(
+                **r.to_dict(),
+                **{k: v for k, v in objects[r.key].to_dict().items() if k in _WHERE},
+            )
+            for r in result.objects[:top_k]
+        ],
+        "vertex_count": len(result.relevance),
+        "heat_low": low,
+        "heat_high": high,
+    }
+    if not heat:
+        return LiveSearchPublic(**fields)
+    chunks = [
+        LiveHeatChunkPublic(
+            key=list(c.key),
+            revision=c.revision,
+            n_vertices=len(c.relevance),
+            relevance=_b64(c.relevance, "<f2"),
+            colors=_b64(c.colors, "u1"),
+        )
+        for c in found.chunks
     ]
-    return {"text": result.text, "objects": objects, "vertex_count": len(result.relevance)}
+    return LiveHeatPublic(**fields, seq=found.seq, chunks=chunks)
+
+
+_WHERE = ("centroid", "bbox_min", "bbox_max", "box")
+TopK = Annotated[int, Query(ge=1, le=1000, description="Objects to return.")]
+
+
+@router.get("/search", summary="Live session: search what is fused so far")
+def live_search(space: str, text: Text, ctx: Ctx, top_k: TopK = 10) -> LiveSearchPublic:
+    """Objects ranked for a text on the scene fused so far, scored as a version's search
+    is (`.../versions/{v}/search`), with each object's place; the heat map on the live
+    mesh is at `.../live/search/heat`."""
+    return _live_search(space, text, ctx, top_k, heat=False)
+
+
+@router.get("/search/heat", summary="Live session: search, with the heat map per mesh chunk")
+def live_search_heat(space: str, text: Text, ctx: Ctx, top_k: TopK = 10) -> LiveHeatPublic:
+    """What `.../live/search` answers, plus the relevance and heat colours of every vertex
+    of every chunk of the live mesh (`.../live/mesh`) as of `seq`: each chunk's values are
+    for its `revision` (its vertex order). Relevance is standardised over the whole scene,
+    so a new frame can change it anywhere: search again when the mesh's `seq` moves on."""
+    return _live_search(space, text, ctx, top_k, heat=True)
 
 
 @router.post("/close", summary="Live session: close into a version")
