@@ -4,6 +4,7 @@ device's frustum moves, and the closed session's version appears."""
 
 from __future__ import annotations
 
+import base64
 import json
 import threading
 
@@ -11,7 +12,7 @@ import httpx
 import numpy as np
 import pytest
 from server_helpers import AUTH, TOKEN
-from viewer_helpers import ARTIFACTS, login
+from viewer_helpers import ARTIFACTS, login, wait_mesh
 from websockets.sync.client import connect
 
 from insitu.capture import open_capture
@@ -70,3 +71,103 @@ def test_live_space_grows_and_its_frustum_moves(page, live_viewer, demo_synth):
     page.wait_for_function("() => document.querySelector('#version').value === 'v000'")
     assert not page.errors, page.errors
     httpx.delete(f"{api}/spaces/walk", headers=AUTH)
+
+
+def _watch_error_toasts(page) -> None:
+    """Record every error message the page shows (they go after 12 s; the test is longer)."""
+    page.evaluate(
+        """() => {
+          window.errorToasts = [];
+          new MutationObserver((records) => {
+            for (const r of records) for (const n of r.addedNodes)
+              if (n.classList?.contains('error')) window.errorToasts.push(n.textContent);
+          }).observe(document.getElementById('messages'), { childList: true });
+        }"""
+    )
+
+
+def _drawn_chunks(page) -> dict[str, tuple[int, bool, list[int]]]:
+    """Per live chunk drawn: (revision, painted with a heat answer, its vertex colours)."""
+    return page.evaluate(
+        """() => Object.fromEntries([...window.insitu.live.chunks].map(([k, m]) => [k,
+             [m.userData.revision, m.userData.heated, Array.from(m.geometry.attributes.color.array)]]))"""
+    )
+
+
+def _server_heat(api: str, space: str, text: str) -> dict[str, tuple[int, list[int]]]:
+    r = httpx.get(
+        f"{api}/spaces/{space}/live/search/heat", params={"text": text}, headers=AUTH, timeout=60
+    )
+    assert r.status_code == 200, r.text
+    return {
+        ",".join(map(str, c["key"])): (c["revision"], list(base64.b64decode(c["colors"])))
+        for c in r.json()["chunks"]
+    }
+
+
+def _wait_painted(page, fused: int) -> None:
+    """Until the page has painted every live chunk it draws with a heat answer for the mesh
+    it has, made from a scene of ``fused`` frames."""
+    page.wait_for_function(
+        """([n]) => {
+          const l = window.insitu.live, s = window.insitu.state.search;
+          const [seq, counts] = (document.body.dataset.liveHeat || '').split(':');
+          const [painted, total] = (counts || '').split('/').map(Number);
+          return s?.live && s.fused === n && l.status?.fused === n && Number(seq) === l.seq
+            && total > 0 && painted === total;
+        }""",
+        arg=[fused],
+        timeout=30_000,
+    )
+
+
+def test_search_while_scanning_paints_the_growing_live_mesh(page, live_viewer, demo_synth):
+    """A space being scanned, no version yet: the search box goes to the live scene, its
+    heat map is painted on the live chunks (the server's colours, chunk by chunk), its
+    objects ranked; more frames arrive and the map covers the new chunks; when the session
+    closes, the new version is searched for the same text."""
+    api = live_viewer.url
+    frames = list(open_capture(demo_synth.day1))
+    url = api.replace("http://", "ws://") + "/spaces/scan/live/stream"
+    first = stream_frames(
+        frames[:5], url, token=TOKEN, fps=0, color_format="png", feature_stride=1, close=False
+    )
+    objects = httpx.get(f"{api}/spaces/scan/live/objects", headers=AUTH).json()["data"]
+    target = sorted(o["class_name"] for o in objects if not o["stuff"])[0]
+    login(page)
+    _watch_error_toasts(page)
+    page.select_option("#space", "scan")
+    page.wait_for_function("() => (document.body.dataset.live || '').split(':')[2] > 0")
+    page.fill("#search-text", target)
+    page.click("#search-go")
+    _wait_painted(page, 5)
+    assert page.locator("#results li .tag").first.inner_text() == target
+    assert page.locator("#heat-legend").is_visible()
+    drawn, served = _drawn_chunks(page), _server_heat(api, "scan", target)
+    assert drawn and all(painted for _, painted, _ in drawn.values())
+    for key, (revision, _, colors) in drawn.items():
+        assert served[key] == (revision, colors), f"chunk {key} drawn as the server paints it"
+    rgb = np.array([c for _, _, cs in drawn.values() for c in cs]).reshape(-1, 3)
+    assert (rgb.max(1) - rgb.min(1) > 30).any(), "part of the surface is lit (not grey)"
+
+    with connect(url, additional_headers=AUTH) as ws:  # the device goes on scanning
+        ws.send(json.dumps({"type": "open", "session": first.session}))
+        assert json.loads(ws.recv())["resumed"]
+        for f in frames[5:]:
+            ws.send(encode_frame(f, color_format="png"))
+            while json.loads(ws.recv())["type"] not in ("fused", "dropped", "error"):
+                pass
+    _wait_painted(page, len(frames))
+    later, served = _drawn_chunks(page), _server_heat(api, "scan", target)
+    assert set(later) - set(drawn), "the later frames added chunks"
+    for key, (revision, _, colors) in later.items():
+        assert served[key] == (revision, colors), f"chunk {key} drawn as the server paints it"
+    page.screenshot(path=str(ARTIFACTS / "viewer-live-search.png"))
+
+    r = httpx.post(f"{api}/spaces/scan/live/close", headers=AUTH, timeout=120)
+    assert r.status_code == 200, r.text
+    wait_mesh(page, f"/search/mesh?text={target}", timeout_ms=60_000)
+    assert page.evaluate("() => window.insitu.state.search.live") is None
+    assert page.evaluate("() => window.errorToasts") == []
+    assert not page.errors, page.errors
+    httpx.delete(f"{api}/spaces/scan", headers=AUTH)

@@ -13,12 +13,21 @@ const state = {
   mine: JSON.parse(sessionStorage.getItem('insitu-mine') || '[]'),
 };
 const saveMine = () => sessionStorage.setItem('insitu-mine', JSON.stringify(state.mine.slice(-200)));
-// A device streaming into the shown space: its mesh grows, its frustum moves; when the
-// session closes, its new version is listed.
+// A device streaming into the shown space: its mesh grows, its frustum moves, a search goes
+// to the live scene; when the session closes, its new version is listed (and searched for
+// the text searched while scanning).
 const live = new LiveView(view, (s) => {
-  if (s) status(`live: ${s.fused} frames fused, ${s.dropped} dropped, features every ${s.feature_stride}`);
-  else task('Loading the new version', () => loadVersions());
+  if (s) { status(`live: ${s.fused} frames fused, ${s.dropped} dropped, features every ${s.feature_stride}`); return; }
+  const text = state.search?.live ? state.search.text : null;
+  task('Loading the new version', async () => { await loadVersions(); if (text) await search(text); });
 });
+// Each new answer of the live search (the scene grew): its ranked objects replace the list.
+live.onHeat = (result) => {
+  if (!state.search?.live || state.search.text !== result.text) return;
+  state.search = { ...result, live: true };
+  renderResults();
+  renderSelection();
+};
 window.insitu = { state, view, live };  // for tests and the curious
 
 // Messages ---------------------------------------------------------------------------------
@@ -107,7 +116,7 @@ async function loadVersions(pick) {
   $('diff-base').replaceChildren(...opts());
   $('diff-version').replaceChildren(...opts());
   if (!data.length) {
-    state.version = null; state.selection = []; state.search = null; state.diff = null; state.objects = new Map();
+    state.version = null; state.selection = []; state.search = null; state.diff = null; state.objects = new Map(); live.search(null);
     renderResults(); renderDiff(); renderSelection(); view.clearOverlays(); view.hover(null); view.select([]); view.setObjects([]); view.clearMesh();
     document.body.dataset.mesh = '';
     status('this space has no version yet (see Jobs)'); return;
@@ -121,7 +130,7 @@ async function loadVersions(pick) {
 
 async function selectVersion(v) {
   const first = state.version === null;
-  state.version = v; state.selection = []; state.search = null; state.diff = null;
+  state.version = v; state.selection = []; state.search = null; state.diff = null; live.search(null);
   renderResults(); renderDiff(); view.clearOverlays(); view.hover(null); view.select([]);
   applyUp();
   await Promise.all([loadObjects(), loadMesh({ frame: first })]);
@@ -145,7 +154,7 @@ async function loadObjects() {
 }
 
 async function loadMesh({ frame = false } = {}) {
-  const rel = state.search
+  const rel = state.search && !state.search.live
     ? `${vbase()}/search/mesh?text=${encodeURIComponent(state.search.text)}`
     : `${vbase(state.diff?.version ?? state.version)}/mesh?color=${state.color}`;
   const buf = await bytes(rel);
@@ -228,19 +237,40 @@ function renderSelection() {
 // Search ----------------------------------------------------------------------------------------
 $('search-form').addEventListener('submit', (e) => { e.preventDefault(); search($('search-text').value.trim()); });
 $('search-clear').onclick = () => task('Back to the mesh', async () => {
-  state.search = null; $('search-text').value = ''; renderResults(); renderSelection(); await loadMesh();
+  const stored = state.search && !state.search.live;
+  state.search = null; $('search-text').value = ''; renderResults(); renderSelection();
+  live.search(null);
+  if (stored) await loadMesh();
 });
 
+// While the space is being scanned, a search goes to the live scene (its heat map painted on
+// the growing live mesh, its objects ranked); otherwise to the version shown.
 async function search(text) {
-  if (!text || !state.version) return;
+  if (!text) return;
+  if (live.status) { await searchLive(text); return; }
+  if (!state.version) return;
   await task(`Searching “${text}”`, async () => {
     exitDiff(false);
+    live.search(null);
     const result = await api(`${vbase()}/search?text=${encodeURIComponent(text)}&top_k=20`);
     state.search = result;
     await loadMesh();
     renderResults();
     renderSelection();
     if (!result.objects.length) say(`No objects for “${text}” (only walls and floors matched).`, 'info');
+  });
+}
+
+async function searchLive(text) {
+  await task(`Searching “${text}” in the live scan`, async () => {
+    exitDiff(false);
+    const stored = state.search && !state.search.live;
+    const result = await live.search(text);
+    state.search = { ...result, live: true };
+    if (stored && state.version) await loadMesh();  // the version's own colours again
+    renderResults();
+    renderSelection();
+    if (!result.objects.length) say(`No objects for “${text}” in the scan so far.`, 'info');
   });
 }
 
@@ -256,7 +286,8 @@ function renderHeat() {
   $('heat-low').textContent = f(r.heat_low); $('heat-low-2').textContent = f(r.heat_low);
   $('heat-high').textContent = `${f(r.heat_high)}+`;
   const best = r.objects.filter((o) => o.relevance >= r.heat_low).slice(0, 3);
-  view.outlineTop(best.map((o) => view.objects.find((x) => x.key === o.key)).filter(Boolean));
+  // A live search's objects carry their boxes; a version's are the version's objects.
+  view.outlineTop(best.map((o) => (r.live ? box3(o) : view.objects.find((x) => x.key === o.key))).filter(Boolean));
   $('heat-help').textContent = `Coloured: the surface that matches “${r.text}” clearly better than this room's typical surface, `
     + `from relevance ${f(r.heat_low)} (blue) to ${f(r.heat_high)} and above (red); grey is below ${f(r.heat_low)}. `
     + 'Relevance runs from 0 (typical) to 1 (3 standard deviations above typical). '
@@ -278,7 +309,7 @@ function renderResults() {
     li.querySelector('.label').textContent = r.label;
     li.querySelector('.tag').textContent = r.class_name;
     li.querySelector('.bar').style.width = `${Math.round(40 * r.relevance / top)}px`;
-    li.onclick = (e) => flyAndSelect(r.key, e.shiftKey);
+    li.onclick = (e) => (state.search.live ? view.flyTo(box3(r)) : flyAndSelect(r.key, e.shiftKey));
     return li;
   }));
 }
@@ -296,7 +327,7 @@ async function act(label, rel, body, done) {
     if (rel !== '/undo' && res.label) { state.mine.push({ where: vbase(), id: res.label.id }); saveMine(); }
     await loadObjects();
     if (state.color === 'object' && !state.search) await loadMesh();
-    if (state.search) await refreshSearchList();
+    if (state.search && !state.search.live) await refreshSearchList();
     const keep = state.selection.filter((k) => state.objects.has(k) && !state.objects.get(k).merged_into);
     await select(null); for (const k of keep) await select(k, true);
     say(done(res));
@@ -405,7 +436,7 @@ async function showDiff(b, v) {
     const kept = carried.added.filter((l) => l.action === 'remember').length;
     if (kept) say(`${kept} object${kept === 1 ? '' : 's'} of ${v} keep their names and labels from ${b}.`, 'info');
     const [old, now] = await Promise.all([b, v].map((x) => api(`${vbase(x)}/objects`).then((r) => new Map(r.data.map((o) => [o.key, o])))));
-    state.search = null; renderResults();
+    state.search = null; live.search(null); renderResults();
     state.diff = { ...diff, data: diffEntries(diff), base: b, version: v, old, now };
     if (state.version !== v) { state.version = v; $('version').value = v; await loadObjects(); }
     await loadMesh();
@@ -462,7 +493,7 @@ function renderDiff() {
 // Controls ------------------------------------------------------------------------------------
 $('space').onchange = (e) => task('Opening the space', () => { state.version = null; return selectSpace(e.target.value); });
 $('version').onchange = (e) => task('Opening the version', () => selectVersion(e.target.value));
-$('color').onchange = (e) => task('Colouring', async () => { state.color = e.target.value; state.search = null; renderResults(); renderSelection(); await loadMesh(); });
+$('color').onchange = (e) => task('Colouring', async () => { state.color = e.target.value; state.search = null; live.search(null); renderResults(); renderSelection(); await loadMesh(); });
 $('up').onchange = (e) => view.setUp(e.target.value);
 $('change-token').onclick = () => { token.clear(); askToken().then(start); };
 View.arSupported().then((ok) => {

@@ -1,11 +1,30 @@
 // A live session in the viewer: while a device streams into the space, the mesh grows chunk
 // by chunk (GET .../live/mesh?since=SEQ, every 0.5 s) and the device's camera frustum moves
 // (its newest pose and intrinsics). The same public API any client uses (docs/live-protocol.md).
+//
+// Search while scanning (search(text)): the live chunks are painted with the heat colours of
+// GET .../live/search/heat. Relevance is standardised over the whole live scene, so a new
+// frame can change it anywhere, not only in the chunks it touched: whenever the mesh drawn
+// has moved on past the answer painted, the search is sent again (one request at a time),
+// rather than only new chunks scored. An answer's colours are kept per chunk revision, so a
+// chunk whose delta arrives after its answer is painted at once; a chunk with no answer yet
+// is drawn grey (as the heat map draws what is below its range) until the next one.
 import * as THREE from 'three';
 import { api, path, ApiError } from './api.js';
 
 const POLL_MS = 500;
 const FRUSTUM_DEPTH_M = 0.4;
+
+// What the heat map draws below its range: a dim grey of the surface's own colours (the
+// server's insitu.query.heat_colors below `heat_low`).
+function grey(rgb) {
+  const out = new Uint8Array(rgb.length);
+  for (let i = 0; i < rgb.length; i += 3) {
+    const g = Math.round(40 + 0.5 * (0.299 * rgb[i] + 0.587 * rgb[i + 1] + 0.114 * rgb[i + 2]));
+    out[i] = out[i + 1] = out[i + 2] = g;
+  }
+  return out;
+}
 
 function decode(b64, Type) {
   const bin = atob(b64);
@@ -25,6 +44,62 @@ export class LiveView {
     this.view.world.add(this.group, this.frustum);
     this.chunks = new Map();
     this.space = null; this.seq = 0; this.timer = null; this.status = null; this.framed = false;
+    this.heat = null;  // {text, seq, answers: key -> {revision, colors}, busy, first}
+    this.onHeat = null;  // called with every heat answer after the first
+  }
+
+  // Send ``text`` to the live scene's search and paint its heat map on the live chunks, now
+  // and as chunks arrive; resolves with the first answer (the ranked objects), rejects with
+  // its error. search(null) ends it and gives the chunks their colours back.
+  search(text) {
+    if (!text) { this.heat = null; this.paintAll(); return Promise.resolve(null); }
+    const first = {};
+    const done = new Promise((resolve, reject) => { first.resolve = resolve; first.reject = reject; });
+    this.heat = { text, seq: -1, answers: new Map(), busy: false, first };
+    this.queryHeat();
+    return done;
+  }
+
+  async queryHeat() {
+    const h = this.heat, space = this.space;
+    if (!h || h.busy || space === null) return;
+    h.busy = true;
+    try {
+      const r = await api(`/spaces/${path(space)}/live/search/heat?text=${encodeURIComponent(h.text)}&top_k=20`);
+      if (h !== this.heat || space !== this.space) return;
+      h.seq = r.seq;
+      h.answers = new Map(r.chunks.map((c) => [c.key.join(','), { revision: c.revision, colors: decode(c.colors, Uint8Array) }]));
+      this.paintAll();
+      const { chunks, ...result } = r;
+      if (h.first) { h.first.resolve(result); h.first = null; } else this.onHeat?.(result);
+    } catch (e) {
+      if (h.first) { h.first.reject(e); h.first = null; if (h === this.heat) this.heat = null; }
+      else if (!(e instanceof ApiError) || e.status !== 404) console.warn('live search:', e.message);
+    } finally {
+      h.busy = false;
+    }
+    if (h === this.heat && this.seq > h.seq) this.queryHeat();  // the mesh moved on meanwhile
+  }
+
+  // A chunk's colours: its heat colours when the answer painted is for its revision; grey
+  // while searching without one; else its own.
+  paint(mesh) {
+    const { rgb, key, revision } = mesh.userData;
+    let colors = rgb, heated = false;
+    if (this.heat) {
+      const a = this.heat.answers.get(key);
+      heated = !!a && a.revision === revision && a.colors.length === rgb.length;
+      colors = heated ? a.colors : grey(rgb);
+    }
+    mesh.geometry.setAttribute('color', new THREE.BufferAttribute(colors, 3, true));
+    mesh.userData.heated = heated;
+  }
+
+  paintAll() {
+    let painted = 0;
+    for (const m of this.chunks.values()) { this.paint(m); painted += m.userData.heated; }
+    document.body.dataset.liveHeat = this.heat ? `${this.heat.seq}:${painted}/${this.chunks.size}` : '';
+    this.view.dirty = true;
   }
 
   // Follow ``space``'s live session, if it has one (polls until it ends).
@@ -36,9 +111,10 @@ export class LiveView {
 
   stop() {
     clearTimeout(this.timer);
-    this.timer = null; this.space = null; this.status = null;
+    this.timer = null; this.space = null; this.status = null; this.heat = null;
     this.reset();
     document.body.dataset.live = '';
+    document.body.dataset.liveHeat = '';
   }
 
   // Every POLL_MS: is the space being scanned (GET /live, never a 404 to log), and if so its
@@ -59,7 +135,7 @@ export class LiveView {
       }
       const ended = this.status && !status;
       this.status = status;
-      if (ended) document.body.dataset.live = '';
+      if (ended) { document.body.dataset.live = ''; document.body.dataset.liveHeat = ''; this.heat = null; }
       if (status || ended) this.onStatus?.(status);
     } catch (e) {
       if (!(e instanceof ApiError) || e.status !== 404) console.warn('live view:', e.message);
@@ -70,6 +146,7 @@ export class LiveView {
   reset() {
     for (const m of this.chunks.values()) { this.group.remove(m); m.geometry.dispose(); }
     this.chunks.clear();
+    if (this.heat) { this.heat.answers = new Map(); this.heat.seq = -1; }  // another session's
     this.seq = 0; this.framed = false; this.frustum.visible = false;
     this.view.dirty = true;
   }
@@ -82,15 +159,19 @@ export class LiveView {
       if (!c.n_faces) continue;
       const g = new THREE.BufferGeometry();
       g.setAttribute('position', new THREE.BufferAttribute(decode(c.vertices, Float32Array), 3));
-      g.setAttribute('color', new THREE.BufferAttribute(decode(c.colors, Uint8Array), 3, true));
       g.setIndex(new THREE.BufferAttribute(decode(c.faces, Uint32Array), 1));
       g.computeVertexNormals();
       const mesh = new THREE.Mesh(g, new THREE.MeshLambertMaterial({ vertexColors: true, side: THREE.FrontSide }));
-      mesh.userData.live = key;
+      mesh.userData = { live: key, key, revision: c.revision, rgb: decode(c.colors, Uint8Array) };
+      this.paint(mesh);
       this.group.add(mesh);
       this.chunks.set(key, mesh);
     }
     this.seq = delta.seq;
+    if (this.heat) {
+      this.paintAll();
+      if (this.seq > this.heat.seq) this.queryHeat();
+    }
     if (this.chunks.size && !this.framed && !this.view.mesh) { this.view.frameAll(); this.framed = true; }
     this.view.dirty = true;
   }
