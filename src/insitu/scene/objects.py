@@ -19,6 +19,7 @@ from collections import Counter
 
 import cc3d
 import numpy as np
+from scipy.sparse import csr_matrix
 
 from insitu.models.vocabulary import Vocabulary
 from insitu.scene.calibrate import confident_class
@@ -109,9 +110,14 @@ def segment_objects(
 
 def _pooled(q, labels, mask, n_labels):
     """(n_labels, C) mean of ``q`` rows over the voxels in ``mask`` per label, and the counts."""
-    sums = np.zeros((n_labels, q.shape[1]))
-    np.add.at(sums, labels[mask], q[mask])
-    size = np.bincount(labels[mask], minlength=n_labels)
+    rows = labels[mask]
+    # A sparse (labels x voxels) sum: the rows added in voxel order, as np.add.at does, at a
+    # twentieth of its time (which was most of a live scene's build).
+    member = csr_matrix(
+        (np.ones(len(rows)), (rows, np.arange(len(rows)))), shape=(n_labels, len(rows))
+    )
+    sums = member @ np.asarray(q[mask], dtype=np.float64)
+    size = np.bincount(rows, minlength=n_labels)
     return sums / np.maximum(size, 1)[:, None], size
 
 
