@@ -11,9 +11,15 @@ measured). Three runs, the load average beside each figure (the machine is share
 2. geometry only (features on the first frame only), frames sent one after another as soon
    as the previous one is fused: frames/s;
 3. the peer, measured in the same run: the batch pipeline (encode every frame, then fuse,
-   as an upload's processing does) on the same frames: frames/s, and the ratio.
+   as an upload's processing does) on the same frames: frames/s, and the ratio;
+4. search while scanning: run 1 again with a viewer searching the live scene the way the web
+   viewer does (``GET .../live/search/heat``: a text, again as soon as the answer came and
+   the mesh has moved on): the search's latency p50 / p90 (what a viewer waits for: the
+   scene built again from the frames fused since, scoring, the heat of every chunk), the
+   scene build alone, and the fused rate meanwhile; beside it the peer, the same text
+   searched on the finished scene (a stored version's searcher, scene loaded): p50.
 
-Usage: ``python benchmarks/live.py [--frames 150] [--fps 30] [--voxel 0.04]``
+Usage: ``python benchmarks/live.py [--frames 150] [--fps 30] [--voxel 0.04] [--text "a kettle"]``
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ import argparse
 import os
 import statistics
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -46,14 +53,58 @@ def make_session(encoder, vocab, voxel: float, folder: Path, *, stride: int | No
     return LiveSession("bench", setup, opts, encoder, vocab, folder, config=LiveConfig())
 
 
-def run_live(messages, encoder, vocab, voxel, fps, folder) -> dict:
+def p50_p90(values: list[float]) -> tuple[float, float]:
+    v = sorted(values)
+    return (v[len(v) // 2], v[int(0.9 * len(v))]) if v else (float("nan"), float("nan"))
+
+
+class Viewer(threading.Thread):
+    """Searches a live session as the web viewer does: ``text`` again as soon as the last
+    answer came and the mesh has moved on past it."""
+
+    def __init__(self, session, text: str) -> None:
+        super().__init__(daemon=True)
+        self.session, self.text = session, text
+        self.stop = threading.Event()
+        self.total_s: list[float] = []
+        self.scene_s: list[float] = []
+        self.chunks: list[int] = []
+
+    def run(self) -> None:
+        from insitu.errors import Conflict
+
+        seq = -1
+        while not self.stop.is_set():
+            if self.session.mesh.seq <= seq:
+                time.sleep(0.02)
+                continue
+            t0 = time.perf_counter()
+            try:
+                fused, _ = self.session.scene_fused()
+                t1 = time.perf_counter()
+                found = self.session.search(self.text, heat=True)
+            except Conflict:  # nothing fused yet
+                time.sleep(0.05)
+                continue
+            t2 = time.perf_counter()
+            self.total_s.append(t2 - t0)
+            if found.fused == fused:  # no frame fused between the two: the build alone
+                self.scene_s.append(t1 - t0)
+            self.chunks.append(len(found.chunks))
+            seq = found.seq
+
+
+def run_live(messages, encoder, vocab, voxel, fps, folder, search: str | None = None) -> dict:
     session = make_session(encoder, vocab, voxel, folder, stride=None)
+    viewer = Viewer(session, search) if search else None
     strides = []
     session.attach(
         lambda m: strides.append(session.feature_stride) if m["type"] == "fused" else None
     )
     t0 = time.perf_counter()
     dropped = 0
+    if viewer is not None:
+        viewer.start()
     for k, data in enumerate(messages):
         wait = t0 + k / fps - time.perf_counter()
         if wait > 0:
@@ -64,6 +115,9 @@ def run_live(messages, encoder, vocab, voxel, fps, folder) -> dict:
     elapsed = time.perf_counter() - t0
     time.sleep(session.config.mesh_interval_s * 1.5)  # the last frames' mesh delta
     lat = sorted(session.mesh_latency_s)
+    if viewer is not None:
+        viewer.stop.set()
+        viewer.join()
     out = {
         "fused": session.counts.fused,
         "features": session.counts.with_features,
@@ -77,6 +131,24 @@ def run_live(messages, encoder, vocab, voxel, fps, folder) -> dict:
         "mesh_chunks": statistics.median(n for n, _ in session.mesh.updates),
         "mesh_s": statistics.median(t for _, t in session.mesh.updates),
     }
+    if viewer is not None:
+        from insitu.query import QueryConfig, SceneSearch
+
+        stored = SceneSearch(session.scene(), encoder, QueryConfig(top_k=1000))
+        stored(search)  # the text embedded once, as the live searcher's cache has it
+        peer = []
+        for _ in range(10):
+            t = time.perf_counter()
+            stored(search)
+            peer.append(time.perf_counter() - t)
+        out |= {
+            "searches": len(viewer.total_s),
+            "search": p50_p90(viewer.total_s),
+            "scene": p50_p90(viewer.scene_s),
+            "chunks": statistics.median(viewer.chunks) if viewer.chunks else 0,
+            "stored_p50": statistics.median(peer),
+            "vertices": session.scene().mesh.n_vertices,
+        }
     session.discard()
     return out
 
@@ -114,6 +186,7 @@ def main() -> None:
     ap.add_argument("--voxel", type=float, default=0.04)
     ap.add_argument("--encoder", default="bridge:lite0")
     ap.add_argument("--batch-frames", type=int, default=30, help="frames of the batch peer")
+    ap.add_argument("--text", default="a kettle", help="what the viewer searches while scanning")
     args = ap.parse_args()
 
     from insitu.threads import apply_thread_budget
@@ -154,6 +227,20 @@ def main() -> None:
         f"peer: batch pipeline, features on every frame: {batch['fps']:.1f} frames/s "
         f"({batch['load']}); live/batch = {live['fps'] / batch['fps']:.1f}x, "
         f"geometry/batch = {geo['fps'] / batch['fps']:.1f}x"
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        s = run_live(messages, encoder, vocab, args.voxel, args.fps, Path(tmp), search=args.text)
+    ms = lambda pair: f"p50 {1000 * pair[0]:.0f} ms, p90 {1000 * pair[1]:.0f} ms"  # noqa: E731
+    print(
+        f"search while scanning ({args.text!r}, {s['searches']} searches, {s['chunks']:.0f} "
+        f"chunks painted, final scene {s['vertices']} vertices): {ms(s['search'])}; the scene "
+        f"built again: {ms(s['scene'])}; fused meanwhile {s['fps']:.1f} frames/s "
+        f"(k median {s['k_median']}, {s['dropped']} dropped) ({s['load']})"
+    )
+    print(
+        f"peer: the same text on the finished scene (a stored version's search): "
+        f"p50 {1000 * s['stored_p50']:.1f} ms; live/stored = {s['search'][0] / s['stored_p50']:.0f}x "
+        f"({load()})"
     )
 
 

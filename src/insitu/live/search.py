@@ -56,7 +56,7 @@ class LiveSearch:
     def __init__(self, session) -> None:
         self.session = session
         self._lock = threading.Lock()
-        self._texts: dict = {}
+        self._texts: dict = _class_name_embeddings(session.segmenter, QueryConfig().template)
         self._scene: Scene | None = None
         self._searcher: SceneSearch | None = None
         self._tree: cKDTree | None = None
@@ -117,3 +117,13 @@ class LiveSearch:
             found = np.where(np.isfinite(d), j, -1).astype(np.int64)
         self._where[(chunk.key, chunk.revision)] = found
         return found
+
+
+def _class_name_embeddings(segmenter, template: str) -> dict:
+    """The vocabulary's prompt embeddings the session's segmenter computed already, by
+    class name: the search's negatives, so a first search embeds only its own text (the
+    same prompts; a segmenter with another template gives none)."""
+    names = getattr(segmenter.vocabulary, "names", None)
+    if getattr(segmenter, "template", None) != template or names is None:
+        return {}
+    return dict(zip(names, segmenter.text_embeddings.float().cpu(), strict=True))
