@@ -80,16 +80,12 @@ class Viewer(threading.Thread):
                 continue
             t0 = time.perf_counter()
             try:
-                fused, _ = self.session.scene_fused()
-                t1 = time.perf_counter()
                 found = self.session.search(self.text, heat=True)
             except Conflict:  # nothing fused yet
                 time.sleep(0.05)
                 continue
-            t2 = time.perf_counter()
-            self.total_s.append(t2 - t0)
-            if found.fused == fused:  # no frame fused between the two: the build alone
-                self.scene_s.append(t1 - t0)
+            self.total_s.append(time.perf_counter() - t0)
+            self.scene_s.append(found.scene_s)
             self.chunks.append(len(found.chunks))
             seq = found.seq
 
@@ -187,6 +183,9 @@ def main() -> None:
     ap.add_argument("--encoder", default="bridge:lite0")
     ap.add_argument("--batch-frames", type=int, default=30, help="frames of the batch peer")
     ap.add_argument("--text", default="a kettle", help="what the viewer searches while scanning")
+    ap.add_argument(
+        "--search-frames", type=int, default=300, help="frames of the search-while-scanning run"
+    )
     args = ap.parse_args()
 
     from insitu.threads import apply_thread_budget
@@ -228,13 +227,18 @@ def main() -> None:
         f"({batch['load']}); live/batch = {live['fps'] / batch['fps']:.1f}x, "
         f"geometry/batch = {geo['fps'] / batch['fps']:.1f}x"
     )
+    if args.search_frames > len(messages):
+        more = CaptureOptions(max_frames=args.search_frames, color_intrinsics=COLOR_K)
+        messages += [encode_frame(f) for f in list(open_capture(DATA, more))[len(messages) :]]
+    messages = messages[: args.search_frames]
     with tempfile.TemporaryDirectory() as tmp:
         s = run_live(messages, encoder, vocab, args.voxel, args.fps, Path(tmp), search=args.text)
     ms = lambda pair: f"p50 {1000 * pair[0]:.0f} ms, p90 {1000 * pair[1]:.0f} ms"  # noqa: E731
     print(
-        f"search while scanning ({args.text!r}, {s['searches']} searches, {s['chunks']:.0f} "
-        f"chunks painted, final scene {s['vertices']} vertices): {ms(s['search'])}; the scene "
-        f"built again: {ms(s['scene'])}; fused meanwhile {s['fps']:.1f} frames/s "
+        f"search while scanning, {len(messages)} frames offered ({args.text!r}, "
+        f"{s['searches']} searches, {s['chunks']:.0f} "
+        f"chunks painted, final scene {s['vertices']} vertices): {ms(s['search'])}; of which "
+        f"waiting for the scene (built again): {ms(s['scene'])}; fused meanwhile {s['fps']:.1f} frames/s "
         f"(k median {s['k_median']}, {s['dropped']} dropped) ({s['load']})"
     )
     print(

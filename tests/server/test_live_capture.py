@@ -448,7 +448,8 @@ def test_a_session_survives_a_server_crash(synth, frames, tmp_path):
             send_lockstep(ws, frames[:7])
         _crash(c)
     with client_for(synth, data) as c:  # a new server on the same data directory
-        assert c.get(f"{API}/spaces/room/live").json()["session"] == session
+        status = c.get(f"{API}/spaces/room/live").json()
+        assert status["session"] == session and not status["connected"]
         with c.websocket_connect(stream_url("room"), headers=AUTH) as ws:
             ws.send_text(json.dumps({"type": "open", "session": session}))
             hello = ws.receive_json()

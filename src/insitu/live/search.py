@@ -19,6 +19,7 @@ per changed chunk; the texts' embeddings are kept for the session.
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,6 +49,8 @@ class LiveSearchResult:
     seq: int = 0
     """The mesh sequence number of the chunks in ``chunks``."""
     chunks: list[ChunkHeat] | None = None
+    scene_s: float = 0.0
+    """Seconds this search waited for the scene (built again, or by another search)."""
 
 
 class LiveSearch:
@@ -73,14 +76,16 @@ class LiveSearch:
         """
         session = self.session
         with self._lock:
+            t0 = time.perf_counter()
             fused, scene = session.scene_fused()
+            scene_s = time.perf_counter() - t0
             if scene is not self._scene:
                 self._scene, self._where, self._tree = scene, {}, None
                 self._searcher = SceneSearch(
                     scene, session.encoder, QueryConfig(top_k=1000), text_cache=self._texts
                 )
             result = self._searcher(text)
-            out = LiveSearchResult(fused, scene, result)
+            out = LiveSearchResult(fused, scene, result, scene_s=scene_s)
             if heat:
                 out.seq, out.chunks = self._heat(result)
         return out

@@ -139,11 +139,11 @@ class LiveSession:
         self._client: Send | None = None
         self._queue: collections.deque[tuple[FrameMessage, float]] = collections.deque()
         self._replay: collections.deque[JournalEntry] = collections.deque(replay)
-        self.restored = threading.Event()
+        self._restored = threading.Event()
         """Set once the recorded frames of a rebuilt session are fused again (at once for a
         new session)."""
         if not replay:
-            self.restored.set()
+            self._restored.set()
         self._seen: set[int] = {e.index for e in replay}
         self._fused: list[int] = []
         self._unmeshed: list[float] = []
@@ -289,7 +289,7 @@ class LiveSession:
 
     def wait_restored(self, timeout_s: float | None = None) -> bool:
         """Wait until a rebuilt session has fused its recorded frames again."""
-        return self.restored.wait(timeout_s)
+        return self._restored.wait(timeout_s)
 
     def _restore(self) -> None:
         """Fuse the recorded frames again, in their order, each with or without features as
@@ -305,14 +305,14 @@ class LiveSession:
                     with self._cv:
                         self._seen.discard(entry.index)
         finally:
-            self.restored.set()
+            self._restored.set()
             with self._cv:
                 self._busy = False
                 self._cv.notify_all()
         log.info("live %s: rebuilt from %d recorded frames", self.id, self.counts.fused)
 
     def _work(self) -> None:
-        if not self.restored.is_set():
+        if not self._restored.is_set():
             self._restore()
         while True:
             with self._cv:
@@ -453,6 +453,7 @@ class LiveSession:
             "session": self.id,
             "space": self.space,
             "connected": self._client is not None,
+            "rebuilding": not self._restored.is_set(),
             "last_index": self.last_index,
             "pose": pose,
             "K_depth": K,

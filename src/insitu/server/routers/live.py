@@ -114,11 +114,12 @@ def _live_config(ctx: ServerContext) -> LiveConfig:
     )
 
 
-def _start(ctx: ServerContext, make) -> LiveSession:
+def _start(ctx: ServerContext, make, *, warm_up: bool = True) -> LiveSession:
     session = make()
     try:
         live_sessions(ctx).add(session)
-        session.warm_up()
+        if warm_up:
+            session.warm_up()
     except BaseException:
         live_sessions(ctx).remove(session)
         session.discard()
@@ -163,6 +164,7 @@ def recover_live(ctx: ServerContext) -> list[LiveSession]:
                     weights=r.weights,
                     session_id=r.id,
                 ),
+                warm_up=False,  # fusing its recorded frames again warms the encoder up
             )
         except InsituError as exc:
             log.warning(
