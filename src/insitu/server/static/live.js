@@ -5,8 +5,8 @@
 // Search while scanning (search(text)): the live chunks are painted with the heat colours of
 // GET .../live/search/heat. Relevance is standardised over the whole live scene, so a new
 // frame can change it anywhere, not only in the chunks it touched: whenever the mesh drawn
-// has moved on past the answer painted, the search is sent again (one request at a time),
-// rather than only new chunks scored. An answer's colours are kept per chunk revision, so a
+// has moved on past the answer painted, or frames were fused after the scene it searched,
+// the search is sent again (one request at a time), rather than only new chunks scored. An answer's colours are kept per chunk revision, so a
 // chunk whose delta arrives after its answer is painted at once; a chunk with no answer yet
 // is drawn grey (as the heat map draws what is below its range) until the next one.
 import * as THREE from 'three';
@@ -55,7 +55,7 @@ export class LiveView {
     if (!text) { this.heat = null; this.paintAll(); return Promise.resolve(null); }
     const first = {};
     const done = new Promise((resolve, reject) => { first.resolve = resolve; first.reject = reject; });
-    this.heat = { text, seq: -1, answers: new Map(), busy: false, first };
+    this.heat = { text, seq: -1, fused: 0, answers: new Map(), busy: false, first };
     this.queryHeat();
     return done;
   }
@@ -67,7 +67,7 @@ export class LiveView {
     try {
       const r = await api(`/spaces/${path(space)}/live/search/heat?text=${encodeURIComponent(h.text)}&top_k=20`);
       if (h !== this.heat || space !== this.space) return;
-      h.seq = r.seq;
+      h.seq = r.seq; h.fused = r.fused;
       h.answers = new Map(r.chunks.map((c) => [c.key.join(','), { revision: c.revision, colors: decode(c.colors, Uint8Array) }]));
       this.paintAll();
       const { chunks, ...result } = r;
@@ -78,7 +78,14 @@ export class LiveView {
     } finally {
       h.busy = false;
     }
-    if (h === this.heat && this.seq > h.seq) this.queryHeat();  // the mesh moved on meanwhile
+    this.heatAgain();
+  }
+
+  // Search again when the answer painted is older than the mesh drawn or than the frames
+  // fused (its scene may have been built before the last frames that the mesh shows).
+  heatAgain() {
+    const h = this.heat;
+    if (h && !h.busy && !h.first && (this.seq > h.seq || (this.status?.fused ?? 0) > h.fused)) this.queryHeat();
   }
 
   // A chunk's colours: its heat colours when the answer painted is for its revision; grey
@@ -137,6 +144,7 @@ export class LiveView {
       this.status = status;
       if (ended) { document.body.dataset.live = ''; document.body.dataset.liveHeat = ''; this.heat = null; }
       if (status || ended) this.onStatus?.(status);
+      this.heatAgain();
     } catch (e) {
       if (!(e instanceof ApiError) || e.status !== 404) console.warn('live view:', e.message);
     }
@@ -168,10 +176,7 @@ export class LiveView {
       this.chunks.set(key, mesh);
     }
     this.seq = delta.seq;
-    if (this.heat) {
-      this.paintAll();
-      if (this.seq > this.heat.seq) this.queryHeat();
-    }
+    if (this.heat) this.paintAll();
     if (this.chunks.size && !this.framed && !this.view.mesh) { this.view.frameAll(); this.framed = true; }
     this.view.dirty = true;
   }
