@@ -112,6 +112,7 @@ def test_tour_of_every_route(synth, client):
         call("GET", "/spaces/office/live/mesh?since=0", 200)
         call("GET", "/spaces/office/live/objects", 200)
         call("GET", "/spaces/office/live/search?text=tv", 200)
+        assert call("GET", "/spaces/office/live/search/heat?text=tv", 200).json()["fused"] == 3
         assert call("POST", "/spaces/office/live/close", 200).json()["version"] == "v001"
     with client.websocket_connect(f"{API}/spaces/office/live/stream") as ws:
         ws.send_text(json.dumps(setup_for(frames[0]).to_message()))
