@@ -90,6 +90,7 @@ class Volume:
         }
         self._index: HashBlockIndex | None = None
         self._sorted: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._band: tuple[np.ndarray, ...] | None = None
 
     # ----------------------------------------------------------------------------- views
     @property
@@ -299,12 +300,7 @@ class Volume:
                 self._index.size = self.n_blocks
                 self._index.reserve(self.n_blocks, self._keys.numpy())
         self._index.size = self.n_blocks
-        m = n_touched * self.nvox
-        band_flat = np.empty(m, dtype=np.int64)
-        band_uv = np.empty((m, 3), dtype=np.float32)
-        band_w = np.empty(m, dtype=np.float32)
-        band_count = np.empty(n_touched, dtype=np.int64)
-        band_sdf = np.empty(m, dtype=np.float32)
+        band_flat, band_uv, band_w, band_count, band_sdf = self._band_buffers(n_touched)
         kn.integrate_tsdf(
             touched,
             n_touched,
@@ -327,6 +323,24 @@ class Volume:
             band_sdf,
         )
         return touched[:n_touched], (band_flat, band_uv, band_w, band_count, band_sdf)
+
+    def _band_buffers(self, n_touched: int) -> tuple[np.ndarray, ...]:
+        """The numba kernels' per-frame band arrays for ``n_touched`` blocks (``B^3`` entries
+        per block, see ``kernels_numba.integrate_tsdf``), kept from frame to frame: fresh
+        arrays of this size cost a page fault per 4 KiB on first write, several ms a frame."""
+        if self._band is None or len(self._band[3]) < n_touched:
+            cap = max(n_touched, 2 * (len(self._band[3]) if self._band is not None else 0), 256)
+            m = cap * self.nvox
+            self._band = (
+                np.empty(m, dtype=np.int64),
+                np.empty((m, 3), dtype=np.float32),
+                np.empty(m, dtype=np.float32),
+                np.empty(cap, dtype=np.int64),
+                np.empty(m, dtype=np.float32),
+            )
+        m = n_touched * self.nvox
+        flat, uv, w, count, sdf = self._band
+        return flat[:m], uv[:m], w[:m], count[:n_touched], sdf[:m]
 
     def _integrate_torch(self, frame, depth, T_world_cam, T_cam_world, view_w):
         cfg, dev = self.config, self.device
