@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from insitu.fusion.blockindex import pack_keys_torch
+from insitu.fusion.channels import POOLED_RTOL
 
 N_FRAMES = 20
 
@@ -46,13 +47,21 @@ def canonical(vol) -> dict[str, np.ndarray]:
 
 
 def assert_same_volume(a, b) -> None:
-    """Same blocks, same sampled voxels, sums equal up to float32 summation order."""
+    """Same blocks, same sampled voxels, sums equal up to float32 summation order (pooled
+    channels: their means to fp16 precision, ``POOLED_RTOL``, and weights as exact)."""
     assert a.frames_integrated == b.frames_integrated
     ca, cb = canonical(a), canonical(b)
     assert ca.keys() == cb.keys()
+    pooled = {f"{n}.sum" for n, ch in a.channels.items() if ch.spec.pooled}
     for name in ca:
         assert ca[name].shape == cb[name].shape, name
         if name == "keys" or name.endswith(".voxels"):
             np.testing.assert_array_equal(ca[name], cb[name], err_msg=name)
+        elif name in pooled:
+            w = np.maximum(ca[name.replace(".sum", ".weight")][:, None], 1e-12)
+            scale = np.abs(cb[name] / w).max()
+            np.testing.assert_allclose(
+                ca[name] / w, cb[name] / w, rtol=0, atol=POOLED_RTOL * scale, err_msg=name
+            )
         else:
             np.testing.assert_allclose(ca[name], cb[name], rtol=1e-5, atol=1e-4, err_msg=name)

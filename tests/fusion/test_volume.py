@@ -12,6 +12,7 @@ from insitu.capture import CaptureOptions, open_capture
 from insitu.capture.frame import Frame
 from insitu.errors import ConfigError, ShapeError
 from insitu.fusion import ChannelSpec, FusionConfig, Volume, load_volume, save_volume
+from insitu.fusion.channels import POOLED_RTOL
 from insitu.models.base import FeatureMap
 from insitu.scene import extract_mesh
 
@@ -141,10 +142,11 @@ class TestChannels:
         vol.integrate(plane_frame(1.0), maps={"feat": fmap})
         assert 0 < vol.channels["feat"].n_rows < vol.n_voxels / 4
 
-    def test_pooled_channel_equals_dense_while_rows_grow(self):
+    def test_pooled_channel_matches_dense_while_rows_grow(self):
         # The same map fused into a pooled and a dense channel must give every voxel the same
-        # sums, also when the pooled rows run out in the middle of a frame (each frame sees
-        # a new strip of the plane, so new rows are needed every frame).
+        # weights and, to the pooled channel's fp16 precision, means, also when the pooled
+        # rows run out in the middle of a frame (each frame sees a new strip of the plane, so
+        # new rows are needed every frame).
         specs = (ChannelSpec("pooled", 2, pooled=True), ChannelSpec("dense", 2))
         vol = Volume(FusionConfig(voxel_size_m=0.005), channels=specs, device="cpu")
         rng = np.random.default_rng(0)
@@ -160,7 +162,29 @@ class TestChannels:
         pooled_mean, pooled_w = vol.channels["pooled"].mean(flat)
         dense_mean, dense_w = vol.channels["dense"].mean(flat)
         torch.testing.assert_close(pooled_w, dense_w)
-        torch.testing.assert_close(pooled_mean, dense_mean)
+        torch.testing.assert_close(pooled_mean, dense_mean, rtol=0, atol=POOLED_RTOL)
+
+    @pytest.mark.parametrize("backend", ["numba", "torch"])
+    def test_pooled_fp16_means_stay_near_the_float32_average(self, backend):
+        # Hundreds of frames of noisy values (a surface seen all along a scan): every fp16
+        # running mean stays within POOLED_RTOL of the exact average, with no drift.
+        spec = ChannelSpec("feat", 4, pooled=True)
+        vol = Volume(
+            FusionConfig(voxel_size_m=0.04), channels=(spec,), device="cpu", backend=backend
+        )
+        rng = np.random.default_rng(1)
+        centre = np.array([0.9, 0.3, -0.05, 0.002], np.float32)
+        total = np.zeros(4)
+        for _ in range(400):
+            value = centre + rng.normal(0, 0.05, 4).astype(np.float32)
+            total += value
+            fmap = FeatureMap.regular(torch.from_numpy(np.tile(value, (6, 8, 1))), (48, 64))
+            vol.integrate(plane_frame(1.0), maps={"feat": fmap})
+        mean, w = vol.channels["feat"].mean(torch.arange(vol.n_voxels))
+        sampled = mean[w > 0].double().numpy()
+        assert len(sampled) > 50
+        np.testing.assert_allclose(sampled, np.broadcast_to(total / 400, sampled.shape), atol=POOLED_RTOL)
+        assert vol.channels["feat"].means.dtype == torch.float16
 
     def test_map_width_is_checked(self):
         vol = Volume(channels=(ChannelSpec("feat", 5),), device="cpu")
@@ -241,11 +265,11 @@ class TestIO:
         torch.testing.assert_close(
             back.channels["color"].mean(flat), vol.channels["color"].mean(flat)
         )
-        # Compact: pooled means to fp16 precision (what the scene stores), weights exact.
-        tol = {"atol": 1e-3, "rtol": 1e-3} if compact else {}
+        # Pooled means are fused as fp16: both layouts give them back exactly (compact as
+        # stored, sums divided by their weights round back to the same fp16 values).
         (m0, w0), (m1, w1) = vol.channels["feat"].mean(flat), back.channels["feat"].mean(flat)
-        torch.testing.assert_close(m1, m0, **tol)
-        torch.testing.assert_close(w1, w0)
+        torch.testing.assert_close(m1, m0, rtol=0, atol=0)
+        torch.testing.assert_close(w1, w0, rtol=0, atol=0)
         # Integration continues after loading (the index is rebuilt).
         np.testing.assert_array_equal(back.view_down_sum, vol.view_down_sum)
         np.testing.assert_array_equal(back.view_origin_sum, vol.view_origin_sum)

@@ -1,8 +1,13 @@
 """Storage and update of one named channel of a volume.
 
-A dense channel keeps a row for every voxel of every block (cheap for 3-wide colour). A pooled
-channel keeps rows only for voxels that received a sample, through a per-voxel slot table:
-512-wide features then cost memory per surface voxel, not per allocated voxel.
+A dense channel keeps a row for every voxel of every block (cheap for 3-wide colour): exact
+float32 weighted sums. A pooled channel keeps rows only for voxels that received a sample,
+through a per-voxel slot table, so 512-wide features cost memory per surface voxel, not per
+allocated voxel; and its rows are fp16 running means beside float32 weights, half the bytes of
+float32 sums (the largest arrays of a semantic volume). Each update is computed in float32 and
+rounded once to fp16: a mean is within about ``POOLED_RTOL`` (relative) of the exact float32
+average after hundreds of frames, and two volumes merge into the volume of all their frames to
+that precision (exactly, before: float32 sums add).
 """
 
 from __future__ import annotations
@@ -15,6 +20,12 @@ import torch
 from insitu.fusion import kernels_numba as kn
 from insitu.fusion import kernels_torch as kt
 from insitu.fusion.config import ChannelSpec
+from insitu.fusion.fp16 import HALF_TO_FLOAT
+
+POOLED_RTOL = 2e-3
+"""How close a pooled channel's fp16 running means stay to exact float32 averages (relative
+to the values' scale): what tests of merged or re-fused volumes allow. fp16 alone rounds to
+2^-11 = 4.9e-4; the per-frame roundings add up to a few times that."""
 
 
 class Channel:
@@ -22,7 +33,10 @@ class Channel:
         self.spec = spec
         self.nvox = nvox
         self.device = device
+        # Dense: float32 weighted sums, a row per voxel (N * B^3, C). Pooled: fp16 running
+        # means, a row per sampled voxel (rows, C). Both: float32 summed weights per row.
         self.sum = torch.zeros((0, spec.width), dtype=torch.float32, device=device)
+        self.means = torch.zeros((0, spec.width), dtype=torch.float16, device=device)
         self.w = torch.zeros(0, dtype=torch.float32, device=device)
         # Pooled rows on CPU live in anonymous memory maps that grow in place (see _reserve_rows).
         self._maps: tuple[mmap.mmap, mmap.mmap] | None = None
@@ -42,11 +56,11 @@ class Channel:
             self.w = _grow(self.w, n_new, n_old)
 
     def _reserve_rows(self, rows: int) -> None:
-        if rows <= self.sum.shape[0]:
+        if rows <= self.means.shape[0]:
             return
-        cap = max(rows, 2 * self.sum.shape[0], 4096)
+        cap = max(rows, 2 * self.means.shape[0], 4096)
         if self.device.type != "cpu":
-            self.sum = _grow(self.sum, cap, self.n_rows)
+            self.means = _grow(self.means, cap, self.n_rows)
             self.w = _grow(self.w, cap, self.n_rows)
             return
         # On CPU the rows are anonymous memory maps: the kernel hands out zero pages only
@@ -57,58 +71,66 @@ class Channel:
         width = self.spec.width
         old = self._maps
         if old is not None:
-            self.sum = self.w = None  # release our views, or the maps refuse to resize
+            self.means = self.w = None  # release our views, or the maps refuse to resize
             try:
-                for m, per_row in zip(old, (4 * width, 4), strict=True):
+                for m, per_row in zip(old, (2 * width, 4), strict=True):
                     m.resize(cap * per_row)
-                self.sum, self.w = _map_rows(old, width)
+                self.means, self.w = _map_rows(old, width)
                 return
             except (BufferError, OSError, SystemError, ValueError):
-                self.sum, self.w = _map_rows(old, width)
-        maps = (_anonymous_map(cap * 4 * width), _anonymous_map(cap * 4))
-        new_sum, new_w = _map_rows(maps, width)
-        new_sum[: self.n_rows] = self.sum[: self.n_rows]
+                self.means, self.w = _map_rows(old, width)
+        maps = (_anonymous_map(cap * 2 * width), _anonymous_map(cap * 4))
+        new_means, new_w = _map_rows(maps, width)
+        new_means[: self.n_rows] = self.means[: self.n_rows]
         new_w[: self.n_rows] = self.w[: self.n_rows]
-        self._maps, self.sum, self.w = maps, new_sum, new_w
+        self._maps, self.means, self.w = maps, new_means, new_w
 
     def nbytes(self, n_blocks: int) -> int:
-        rows = self.n_rows if self.spec.pooled else n_blocks * self.nvox
-        per_row = (self.spec.width + 1) * 4
-        return rows * per_row + (n_blocks * self.nvox * 4 if self.spec.pooled else 0)
+        if not self.spec.pooled:
+            return n_blocks * self.nvox * (self.spec.width + 1) * 4
+        return self.n_rows * (2 * self.spec.width + 4) + n_blocks * self.nvox * 4
 
     # ---------------------------------------------------------------------- as arrays
-    def to_arrays(self, n_blocks: int) -> dict[str, np.ndarray]:
-        """The running sums as numpy arrays: ``sum`` (rows, C) and ``weight`` (rows,), per
-        voxel of the ``n_blocks`` blocks (dense), or per sampled voxel with their flat voxel
-        indices in ``voxels`` (pooled, in voxel order)."""
+    def to_arrays(self, n_blocks: int, *, means: bool = False) -> dict[str, np.ndarray]:
+        """The channel as numpy arrays: ``weight`` (rows,) and the float32 weighted sums
+        ``sum`` (rows, C), per voxel of the ``n_blocks`` blocks (dense), or per sampled voxel
+        with their flat voxel indices in ``voxels`` (pooled, in voxel order). ``means``: a
+        pooled channel gives its fp16 running means as they are (``mean``) instead of sums,
+        without a float32 copy."""
         if not self.spec.pooled:
             n = n_blocks * self.nvox
             return {"sum": self.sum[:n].cpu().numpy(), "weight": self.w[:n].cpu().numpy()}
         slots = self.slots[: n_blocks * self.nvox].cpu().numpy()
         voxels = np.flatnonzero(slots >= 0)
         rows = slots[voxels]
-        return {
-            "voxels": voxels.astype(np.int64),
-            "sum": self.sum[: self.n_rows].cpu().numpy()[rows],
-            "weight": self.w[: self.n_rows].cpu().numpy()[rows],
-        }
+        w = self.w[: self.n_rows].cpu().numpy()[rows]
+        mean = self.means[: self.n_rows].cpu().numpy()[rows]
+        out = {"voxels": voxels.astype(np.int64), "weight": w}
+        if means:
+            return out | {"mean": mean}
+        return out | {"sum": np.multiply(mean, w[:, None], dtype=np.float32)}
 
     def load_arrays(self, arrays: dict[str, np.ndarray], n_blocks: int) -> None:
-        """Set the sums of a channel with room for ``n_blocks`` blocks and nothing sampled
-        yet from :meth:`to_arrays` output."""
-        s = torch.as_tensor(arrays["sum"], device=self.device)
+        """Set a channel with room for ``n_blocks`` blocks and nothing sampled yet from
+        :meth:`to_arrays` output (a pooled channel's as sums or as means)."""
         w = torch.as_tensor(arrays["weight"], device=self.device)
         if not self.spec.pooled:
             n = n_blocks * self.nvox
-            self.sum[:n] = s
+            self.sum[:n] = torch.as_tensor(arrays["sum"], device=self.device)
             self.w[:n] = w
             return
         voxels = torch.as_tensor(arrays["voxels"], device=self.device)
-        self._reserve_rows(len(voxels))
-        self.slots[voxels] = torch.arange(len(voxels), dtype=torch.int32, device=self.device)
-        self.sum[: len(voxels)] = s
-        self.w[: len(voxels)] = w
-        self.n_rows = len(voxels)
+        n = len(voxels)
+        self._reserve_rows(n)
+        self.slots[voxels] = torch.arange(n, dtype=torch.int32, device=self.device)
+        self.w[:n] = w
+        if "mean" in arrays:
+            self.means[:n] = torch.as_tensor(arrays["mean"], device=self.device)
+        else:
+            s = torch.as_tensor(arrays["sum"], device=self.device)
+            for sl in _slices(n, self.spec.width):
+                self.means[sl] = _divide(s[sl].float(), w[sl]).to(self.means.dtype)
+        self.n_rows = n
 
     # -------------------------------------------------------------------------- access
     def rows_for(self, flat: torch.Tensor) -> torch.Tensor:
@@ -117,25 +139,30 @@ class Channel:
             return flat.to(torch.int64)
         return self.slots[flat.to(torch.int64)].to(torch.int64)
 
-    def mean(self, flat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Running means (M, C) and weights (M,) at flat voxel indices (0 where unsampled).
+    def mean(
+        self, flat: torch.Tensor, *, dtype: torch.dtype = torch.float32
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Running means (M, C) as ``dtype`` and weights (M,) at flat voxel indices (0 where
+        unsampled).
 
         Computed a slice of rows at a time into the one output, so a wide channel's means
-        cost their own size and no temporaries of it.
+        cost their own size and no temporaries of it (a pooled channel's fp16 means asked for
+        as fp16 are copied as they are).
         """
         rows = self.rows_for(flat)
-        out = torch.zeros((len(flat), self.spec.width), device=self.device)
+        out = torch.zeros((len(flat), self.spec.width), dtype=dtype, device=self.device)
         if self.w.numel() == 0:  # nothing sampled yet
             return out, torch.zeros(len(flat), device=self.device)
         ok = rows >= 0
         r = rows.clamp(min=0)
         w = torch.where(ok, self.w[r], torch.zeros_like(self.w[r]))
-        step = max(1, _MEAN_SLICE_BYTES // (4 * self.spec.width))
-        for i in range(0, len(flat), step):
-            sl = slice(i, i + step)
-            torch.index_select(self.sum, 0, r[sl], out=out[sl])
-            out[sl] /= w[sl].clamp(min=1e-12)[:, None]
-            out[sl][w[sl] <= 0] = 0
+        for sl in _slices(len(flat), self.spec.width):
+            if self.spec.pooled:
+                part = self.means[r[sl]]
+            else:
+                part = _divide(self.sum[r[sl]], w[sl])
+            part[w[sl] <= 0] = 0
+            out[sl] = part
         return out, w
 
     # ------------------------------------------------------------------------- updates
@@ -175,38 +202,26 @@ class Channel:
                 values = values.astype(np.float32, copy=False)
             gx = _np(x).astype(np.float64)
             gy = _np(y).astype(np.float64)
-            slots = np.zeros(0, np.int32)
-            if self.spec.pooled:
-                # Room for every new band voxel first: a kernel that ran out of rows half-way
-                # would leave slots pointing at rows a retry hands out again (two voxels
-                # sharing one row).
-                slots = self.slots.numpy()
-                new = kn.count_new_slots(flat, count, sdf, max_sdf_m, self.nvox, slots)
-                self._reserve_rows(self.n_rows + new)
-                n = kn.assign_slots(
-                    flat, count, sdf, max_sdf_m, self.nvox, slots, self.n_rows, self.sum.shape[0]
-                )
-                assert n >= 0, "pooled channel rows were reserved for the whole band"
-                self.n_rows = n
-            kn.accumulate_channel(
-                flat,
-                uv,
-                wv,
-                count,
-                sdf,
-                max_sdf_m,
-                self.nvox,
-                gx,
-                gy,
-                W,
-                H,
-                values,
-                cell_depth,
-                depth_tol_m,
-                depth_tol_per_m,
-                slots,
-                self.sum.numpy(),
-                self.w.numpy(),
+            sampling = (
+                flat, uv, wv, count, sdf, max_sdf_m, self.nvox, gx, gy, W, H, values,
+                cell_depth, depth_tol_m, depth_tol_per_m,
+            )  # fmt: skip
+            if not self.spec.pooled:
+                kn.accumulate_channel(*sampling, self.sum.numpy(), self.w.numpy())
+                return
+            # Room for every new band voxel first: a kernel that ran out of rows half-way
+            # would leave slots pointing at rows a retry hands out again (two voxels
+            # sharing one row).
+            slots = self.slots.numpy()
+            new = kn.count_new_slots(flat, count, sdf, max_sdf_m, self.nvox, slots)
+            self._reserve_rows(self.n_rows + new)
+            n = kn.assign_slots(
+                flat, count, sdf, max_sdf_m, self.nvox, slots, self.n_rows, self.means.shape[0]
+            )
+            assert n >= 0, "pooled channel rows were reserved for the whole band"
+            self.n_rows = n
+            kn.accumulate_channel_means(
+                *sampling, slots, self.means.numpy().view(np.uint16), self.w.numpy(), HALF_TO_FLOAT
             )
             return
         flat, uv, wv, sdf = band
@@ -215,7 +230,7 @@ class Channel:
             flat, uv, wv = flat[near], uv[near], wv[near]
         if self.spec.pooled:
             self._assign_torch(flat)
-        kt.accumulate_channel(
+        flat, samples, wv = kt.bilinear_samples(
             flat,
             uv,
             wv,
@@ -224,13 +239,16 @@ class Channel:
             width=W,
             height=H,
             values=_t(values, self.device),
-            slots=self.slots if self.spec.pooled else None,
             cell_depth=_t(cell_depth, self.device) if cell_depth.size else None,
             depth_tol_m=depth_tol_m,
             depth_tol_per_m=depth_tol_per_m,
-            ch_sum=self.sum,
-            ch_w=self.w,
         )
+        if self.spec.pooled:
+            kt.accumulate_channel_means(
+                flat, samples, wv, slots=self.slots, ch_mean=self.means, ch_w=self.w
+            )
+        else:
+            kt.accumulate_channel(flat, samples, wv, ch_sum=self.sum, ch_w=self.w)
 
     def _assign_torch(self, flat: torch.Tensor) -> None:
         new = flat[self.slots[flat] < 0]
@@ -243,25 +261,48 @@ class Channel:
             self.n_rows += len(new)
 
     def add_arrays(self, arrays: dict[str, np.ndarray], rows: torch.Tensor) -> None:
-        """Add another volume's channel sums (its :meth:`to_arrays`); ``rows[i]`` is this
-        volume's block for the other volume's block i."""
+        """Add another volume's channel (its :meth:`to_arrays`, sums or means); ``rows[i]``
+        is this volume's block for the other volume's block i."""
         nv = self.nvox
-        s = torch.as_tensor(arrays["sum"], device=self.device)
         w = torch.as_tensor(arrays["weight"], device=self.device)
         rows = rows.to(torch.int64)
         if not self.spec.pooled:
             local = torch.arange(nv, device=self.device)
             target = (rows[:, None] * nv + local).reshape(-1)
-        else:
-            voxels = torch.as_tensor(arrays["voxels"], device=self.device).to(torch.int64)
-            flat = rows[voxels // nv] * nv + voxels % nv
-            self._assign_torch(flat)
-            target = self.slots[flat].to(torch.int64)
-        self.sum.index_add_(0, target, s.to(self.sum.dtype))
-        self.w.index_add_(0, target, w.to(self.w.dtype))
+            self.sum.index_add_(0, target, torch.as_tensor(arrays["sum"], device=self.device))
+            self.w.index_add_(0, target, w.to(self.w.dtype))
+            return
+        voxels = torch.as_tensor(arrays["voxels"], device=self.device).to(torch.int64)
+        flat = rows[voxels // nv] * nv + voxels % nv
+        self._assign_torch(flat)
+        target = self.slots[flat].to(torch.int64)  # one row per voxel: no two alike
+        theirs = torch.as_tensor(arrays["mean" if "mean" in arrays else "sum"], device=self.device)
+        for sl in _slices(len(target), self.spec.width):
+            t, w_other = target[sl], w[sl].to(torch.float32)
+            w_mine = self.w[t]
+            s_other = theirs[sl].float()
+            if "mean" in arrays:
+                s_other = s_other * w_other[:, None]
+            total = w_mine + w_other
+            s = self.means[t].float() * w_mine[:, None] + s_other
+            self.means[t] = _divide(s, total).to(self.means.dtype)
+            self.w[t] = total
 
 
 _MEAN_SLICE_BYTES = 16 << 20
+
+
+def _slices(n: int, width: int) -> list[slice]:
+    """Row slices of about ``_MEAN_SLICE_BYTES`` of float32 each (bounded temporaries)."""
+    step = max(1, _MEAN_SLICE_BYTES // (4 * width))
+    return [slice(i, min(n, i + step)) for i in range(0, n, step)]
+
+
+def _divide(s: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``s / w`` per row (float32), 0 where the weight is 0."""
+    out = s / w.clamp(min=1e-12)[:, None]
+    out[w <= 0] = 0
+    return out
 
 
 def _anonymous_map(nbytes: int) -> mmap.mmap:
@@ -271,8 +312,8 @@ def _anonymous_map(nbytes: int) -> mmap.mmap:
 
 
 def _map_rows(maps: tuple[mmap.mmap, mmap.mmap], width: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """float32 (rows, width) sums and (rows,) weights over the two maps' memory."""
-    s = np.frombuffer(maps[0], dtype=np.float32).reshape(-1, width)
+    """fp16 (rows, width) means and float32 (rows,) weights over the two maps' memory."""
+    s = np.frombuffer(maps[0], dtype=np.float16).reshape(-1, width)
     return torch.from_numpy(s), torch.from_numpy(np.frombuffer(maps[1], dtype=np.float32))
 
 
@@ -298,4 +339,4 @@ def _grow(t: torch.Tensor, cap: int, keep: int) -> torch.Tensor:
     return out
 
 
-_NP_DTYPE = {torch.float32: np.float32, torch.int32: np.int32}
+_NP_DTYPE = {torch.float32: np.float32, torch.float16: np.float16, torch.int32: np.int32}

@@ -4,10 +4,11 @@ The arrays and header are the volume's own (:meth:`Volume.to_arrays`,
 :meth:`Volume.from_arrays`); this module only lays them out in files. Two layouts, both read
 by :func:`load_volume`:
 
-- exact (format 1): every running sum as fused, fp32 (``insitu fuse``, Ray partials);
+- sums (format 1): every running sum as float32 (``insitu fuse``, Ray partials), pooled
+  channels' sums from their fp16 means;
 - compact (format 2, the versions that keep their volume): the pooled channels (features,
-  class probabilities) stored as fp16 means beside their fp32 weights, the precision the
-  scene keeps for search anyway; geometry, colour and weights exact and deflate-compressed.
+  class probabilities) as the fp16 means they are fused in, beside their fp32 weights;
+  geometry, colour and weights exact and deflate-compressed.
 """
 
 from __future__ import annotations
@@ -38,31 +39,6 @@ def _write_npz_deflating(path: Path, arrays: dict[str, np.ndarray], *, keep_stor
                 np.lib.format.write_array(fh, np.asanyarray(arr), allow_pickle=False)
 
 
-def compact_arrays(
-    header: dict, arrays: dict[str, np.ndarray]
-) -> tuple[dict, dict[str, np.ndarray]]:
-    """The compact layout of :meth:`Volume.to_arrays` output: each pooled channel's sums
-    become fp16 means (``NAME.mean``); weights, geometry and dense channels are unchanged."""
-    out = dict(arrays)
-    for c in header["channels"]:
-        if c["pooled"]:
-            name = c["name"]
-            s, w = out.pop(f"{name}.sum"), arrays[f"{name}.weight"]
-            mean = s / np.where(w > 0, w, 1).astype(np.float32)[:, None]
-            out[f"{name}{_MEAN_SUFFIX}"] = mean.astype(np.float16)
-    return header | {"format_version": 2, "pooled": "mean_fp16"}, out
-
-
-def _expand_compact(header: dict, arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    out = dict(arrays)
-    for c in header["channels"]:
-        if c["pooled"]:
-            name = c["name"]
-            mean, w = out.pop(f"{name}{_MEAN_SUFFIX}"), arrays[f"{name}.weight"]
-            out[f"{name}.sum"] = mean.astype(np.float32) * w.astype(np.float32)[:, None]
-    return out
-
-
 def save_volume(vol: Volume, folder: str | Path, *, compact: bool = False) -> Path:
     """Write ``volume.json`` and ``volume.npz`` into ``folder`` (created if needed).
 
@@ -71,9 +47,7 @@ def save_volume(vol: Volume, folder: str | Path, *, compact: bool = False) -> Pa
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    header, arrays = vol.to_arrays()
-    if compact:
-        header, arrays = compact_arrays(header, arrays)
+    header, arrays = vol.to_arrays(compact=compact)
     tmp = folder / "volume.npz.tmp"
     if compact:
         _write_npz_deflating(tmp, arrays, keep_stored=_MEAN_SUFFIX)
@@ -106,8 +80,6 @@ def load_volume(folder: str | Path, *, device=None) -> Volume:
     except (OSError, ValueError, zipfile.BadZipFile) as exc:
         raise InsituError(f"{apath}: unreadable array file ({exc})") from None
     try:
-        if header.get("pooled") == "mean_fp16":
-            arrays = _expand_compact(header, arrays)
         return Volume.from_arrays(header, arrays, device=device)
     except KeyError as exc:
         raise InsituError(f"{folder}: {exc} is missing from the volume files") from None

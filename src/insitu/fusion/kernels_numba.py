@@ -17,6 +17,7 @@ import numba as nb
 import numpy as np
 
 from insitu.fusion.blockindex import hash_find, hash_insert, pack_key
+from insitu.fusion.fp16 import float_bits_to_half
 
 # Status codes of allocate_blocks.
 OK, NEED_BLOCKS, NEED_TABLE = 0, 1, 2
@@ -275,16 +276,15 @@ def accumulate_channel(
     cell_depth,
     depth_tol_m,
     depth_tol_per_m,
-    slots,
     ch_sum,
     ch_w,
 ):
-    """Add bilinear samples of a (h, w, C) map at each band voxel's projection.
+    """Add bilinear samples of a (h, w, C) map at each band voxel's projection into a dense
+    channel's float32 sums: row = flat voxel index.
 
     ``values`` may be any numeric dtype (uint8 colour, float features); the map's cells lie at
     ``(gx[j], gy[i])`` in a ``width x height`` colour image. Projections outside the image
-    are skipped. ``slots`` maps flat voxel -> storage row (pooled channel) or is empty, in
-    which case the row is the flat voxel index (dense channel).
+    are skipped.
 
     Depth-consistent sampling: ``cell_depth`` (h, w) is the depth seen at each cell (empty:
     no check). Only band voxels within ``max_sdf`` metres of this frame's surface are sampled.
@@ -294,43 +294,18 @@ def accumulate_channel(
     features of a chair do not bleed onto the wall behind it.
     """
     C = values.shape[2]
-    check_depth = cell_depth.shape[0] > 0
-    pooled = slots.shape[0] > 0
     sx = _uniform_step(gx)
     sy = _uniform_step(gy)
     for t in nb.prange(band_count.shape[0]):
         for k in range(band_count[t]):
             e = t * nvox + k
-            if abs(band_sdf[e]) >= max_sdf:
+            ok, i0, i1, j0, j1, w00, w01, w10, w11 = _corners(
+                e, band_uv, band_sdf, max_sdf, gx, gy, sx, sy, width, height,
+                cell_depth, depth_tol_m, depth_tol_per_m,
+            )  # fmt: skip
+            if not ok:
                 continue
-            u = band_uv[e, 0]
-            v = band_uv[e, 1]
-            if u < -0.5 or v < -0.5 or u > width - 0.5 or v > height - 0.5:
-                continue
-            f = band_flat[e]
-            row = slots[f] if pooled else f
-            i0, fy = _grid_pos(gy, gy[0], sy, v)
-            j0, fx = _grid_pos(gx, gx[0], sx, u)
-            i1 = min(i0 + 1, gy.shape[0] - 1)
-            j1 = min(j0 + 1, gx.shape[0] - 1)
-            w00 = (1 - fy) * (1 - fx)
-            w01 = (1 - fy) * fx
-            w10 = fy * (1 - fx)
-            w11 = fy * fx
-            if check_depth:
-                z = band_uv[e, 2]
-                tol = depth_tol_m + depth_tol_per_m * z
-                w00 *= _consistent(cell_depth[i0, j0], z, tol)
-                w01 *= _consistent(cell_depth[i0, j1], z, tol)
-                w10 *= _consistent(cell_depth[i1, j0], z, tol)
-                w11 *= _consistent(cell_depth[i1, j1], z, tol)
-                total = w00 + w01 + w10 + w11
-                if total <= 1e-6:
-                    continue
-                w00 /= total
-                w01 /= total
-                w10 /= total
-                w11 /= total
+            row = band_flat[e]
             wv = band_w[e]
             for c in range(C):
                 s = (
@@ -341,6 +316,105 @@ def accumulate_channel(
                 )
                 ch_sum[row, c] += wv * s
             ch_w[row] += wv
+
+
+@nb.njit(parallel=True, cache=True, error_model="numpy")
+def accumulate_channel_means(
+    band_flat,
+    band_uv,
+    band_w,
+    band_count,
+    band_sdf,
+    max_sdf,
+    nvox,
+    gx,
+    gy,
+    width,
+    height,
+    values,
+    cell_depth,
+    depth_tol_m,
+    depth_tol_per_m,
+    slots,
+    mean_bits,
+    ch_w,
+    half_to_float,
+):
+    """The same samples as :func:`accumulate_channel`, folded into a pooled channel's fp16
+    running means: ``m += w / (W + w) * (sample - m)`` in float32, stored rounded to fp16.
+
+    ``slots`` maps flat voxel -> row (every sampled band voxel has one); ``mean_bits`` are the
+    means' fp16 bit patterns (rows, C) uint16, ``half_to_float`` their decoding table
+    (:mod:`insitu.fusion.fp16`). A frame's band lists each voxel once, so rows never race.
+    """
+    C = values.shape[2]
+    sx = _uniform_step(gx)
+    sy = _uniform_step(gy)
+    for t in nb.prange(band_count.shape[0]):
+        new = np.empty(C, dtype=np.float32)  # one row's updated means, as float32 bits below
+        new_bits = new.view(np.uint32)
+        for k in range(band_count[t]):
+            e = t * nvox + k
+            ok, i0, i1, j0, j1, w00, w01, w10, w11 = _corners(
+                e, band_uv, band_sdf, max_sdf, gx, gy, sx, sy, width, height,
+                cell_depth, depth_tol_m, depth_tol_per_m,
+            )  # fmt: skip
+            if not ok:
+                continue
+            row = slots[band_flat[e]]
+            wv = band_w[e]
+            total = ch_w[row] + wv
+            ch_w[row] = total
+            a = np.float32(wv / total)
+            for c in range(C):
+                s = (
+                    w00 * values[i0, j0, c]
+                    + w01 * values[i0, j1, c]
+                    + w10 * values[i1, j0, c]
+                    + w11 * values[i1, j1, c]
+                )
+                m = half_to_float[mean_bits[row, c]]
+                new[c] = m + a * (np.float32(s) - m)
+            for c in range(C):
+                mean_bits[row, c] = float_bits_to_half(new_bits[c])
+
+
+@nb.njit(inline="always", cache=True)
+def _corners(
+    e, band_uv, band_sdf, max_sdf, gx, gy, sx, sy, width, height,
+    cell_depth, depth_tol_m, depth_tol_per_m,
+):  # fmt: skip
+    """Whether band entry ``e`` is sampled, its map cell corners (i0, i1, j0, j1) and their
+    bilinear weights (w00, w01, w10, w11), depth-consistent corners only (renormalised)."""
+    if abs(band_sdf[e]) >= max_sdf:
+        return False, 0, 0, 0, 0, 0.0, 0.0, 0.0, 0.0
+    u = band_uv[e, 0]
+    v = band_uv[e, 1]
+    if u < -0.5 or v < -0.5 or u > width - 0.5 or v > height - 0.5:
+        return False, 0, 0, 0, 0, 0.0, 0.0, 0.0, 0.0
+    i0, fy = _grid_pos(gy, gy[0], sy, v)
+    j0, fx = _grid_pos(gx, gx[0], sx, u)
+    i1 = min(i0 + 1, gy.shape[0] - 1)
+    j1 = min(j0 + 1, gx.shape[0] - 1)
+    w00 = (1 - fy) * (1 - fx)
+    w01 = (1 - fy) * fx
+    w10 = fy * (1 - fx)
+    w11 = fy * fx
+    if cell_depth.shape[0] > 0:
+        z = band_uv[e, 2]
+        tol = depth_tol_m + depth_tol_per_m * z
+        w00 *= _consistent(cell_depth[i0, j0], z, tol)
+        w01 *= _consistent(cell_depth[i0, j1], z, tol)
+        w10 *= _consistent(cell_depth[i1, j0], z, tol)
+        w11 *= _consistent(cell_depth[i1, j1], z, tol)
+        total = w00 + w01 + w10 + w11
+        if total <= 1e-6:
+            return False, 0, 0, 0, 0, 0.0, 0.0, 0.0, 0.0
+        w00 /= total
+        w01 /= total
+        w10 /= total
+        w11 /= total
+    return True, i0, i1, j0, j1, w00, w01, w10, w11
 
 
 @nb.njit(inline="always", cache=True)

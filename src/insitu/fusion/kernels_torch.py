@@ -124,7 +124,7 @@ def _grid_pos(g: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     return i, f
 
 
-def accumulate_channel(
+def bilinear_samples(
     flat: torch.Tensor,
     uv: torch.Tensor,
     wv: torch.Tensor,
@@ -134,17 +134,12 @@ def accumulate_channel(
     width: int,
     height: int,
     values: torch.Tensor,
-    slots: torch.Tensor | None,
     cell_depth: torch.Tensor | None = None,
     depth_tol_m: float = 0.0,
     depth_tol_per_m: float = 0.0,
-    ch_sum: torch.Tensor,
-    ch_w: torch.Tensor,
-) -> None:
-    """Add bilinear samples of ``values`` (h, w, C) at the band voxels' projections, in place.
-
-    ``slots`` (pooled channels) must already hold a row for every band voxel.
-    """
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Bilinear samples of ``values`` (h, w, C) at the band voxels' projections: the flat
+    indices (M',), samples (M', C) and view weights (M',) of the voxels sampled."""
     u, v, z = uv[:, 0], uv[:, 1], uv[:, 2]
     inside = (u >= -0.5) & (v >= -0.5) & (u <= width - 0.5) & (v <= height - 0.5)
     flat, u, v, z, wv = flat[inside], u[inside], v[inside], z[inside], wv[inside]
@@ -167,6 +162,30 @@ def accumulate_channel(
         flat, wv = flat[keep], wv[keep]
         corners = [(a[keep], b[keep]) for a, b in corners]
     s = sum(w[:, k : k + 1] * vals[a, b] for k, (a, b) in enumerate(corners))
-    rows = flat if slots is None else slots[flat].to(torch.int64)
-    ch_sum.index_add_(0, rows, s * wv[:, None])
-    ch_w.index_add_(0, rows, wv)
+    return flat, s, wv
+
+
+def accumulate_channel(
+    flat: torch.Tensor, samples: torch.Tensor, wv: torch.Tensor, *, ch_sum, ch_w
+) -> None:
+    """Add :func:`bilinear_samples` into a dense channel's sums (row = flat voxel), in place."""
+    ch_sum.index_add_(0, flat, samples * wv[:, None])
+    ch_w.index_add_(0, flat, wv)
+
+
+def accumulate_channel_means(
+    flat: torch.Tensor,
+    samples: torch.Tensor,
+    wv: torch.Tensor,
+    *,
+    slots: torch.Tensor,
+    ch_mean: torch.Tensor,
+    ch_w: torch.Tensor,
+) -> None:
+    """Fold :func:`bilinear_samples` into a pooled channel's fp16 running means, in place
+    (as ``kernels_numba.accumulate_channel_means``; each voxel at most once per call)."""
+    rows = slots[flat].to(torch.int64)
+    total = ch_w[rows] + wv
+    ch_w[rows] = total
+    m = ch_mean[rows].to(torch.float32)
+    ch_mean[rows] = (m + (wv / total)[:, None] * (samples - m)).to(ch_mean.dtype)

@@ -34,8 +34,9 @@ from insitu.models.base import FeatureMap
 
 ARRAYS_FORMAT = "insitu-volume"
 ARRAYS_FORMAT_VERSION = 2
-"""Of :meth:`Volume.to_arrays` and the files of :mod:`insitu.fusion.io`: 1, exact sums; 2
-adds the compact file layout (``pooled: "mean_fp16"``)."""
+"""The newest layout of :meth:`Volume.to_arrays` and the files of :mod:`insitu.fusion.io`:
+1, float32 sums; 2 adds the compact layout (``pooled: "mean_fp16"``: pooled channels as
+their fp16 means)."""
 VIEW_SUMS = ("view_down_sum", "view_origin_sum")
 """Per-frame camera sums a volume keeps beside its voxels (added when volumes merge)."""
 
@@ -416,11 +417,15 @@ class Volume:
         return self
 
     # -------------------------------------------------------------------------- as arrays
-    def to_arrays(self) -> tuple[dict, dict[str, np.ndarray]]:
-        """The volume as a JSON-able header and numpy arrays of its exact running sums
+    def to_arrays(self, *, compact: bool = False) -> tuple[dict, dict[str, np.ndarray]]:
+        """The volume as a JSON-able header and numpy arrays of its running sums
         (``block_coords``, ``tsdf_sum``, ``weight``, and ``NAME.sum`` / ``NAME.weight`` /
         ``NAME.voxels`` per channel, see :meth:`Channel.to_arrays`): what files and Ray's
-        object store hold. :meth:`from_arrays` reads it back."""
+        object store hold. :meth:`from_arrays` and :meth:`merge_arrays_` read it back.
+
+        ``compact``: pooled channels as their fp16 means (``NAME.mean``, what they store)
+        instead of float32 sums, half the bytes (format 2, ``pooled: "mean_fp16"``).
+        """
         from insitu import __version__
 
         arrays = {
@@ -429,10 +434,11 @@ class Volume:
             "weight": self.weight.cpu().numpy(),
         }
         for name, ch in self.channels.items():
-            arrays |= {f"{name}.{k}": v for k, v in ch.to_arrays(self.n_blocks).items()}
+            parts = ch.to_arrays(self.n_blocks, means=compact)
+            arrays |= {f"{name}.{k}": v for k, v in parts.items()}
         header = {
             "format": ARRAYS_FORMAT,
-            "format_version": ARRAYS_FORMAT_VERSION,
+            "format_version": 2 if compact else 1,
             "software": f"insitu {__version__}",
             "config": self.config.to_dict(),
             "channels": [
@@ -442,6 +448,8 @@ class Volume:
             "n_blocks": self.n_blocks,
             "frames_integrated": self.frames_integrated,
         } | {key: [float(v) for v in getattr(self, key)] for key in VIEW_SUMS}
+        if compact:
+            header["pooled"] = "mean_fp16"
         return header, arrays
 
     @classmethod
