@@ -1,15 +1,17 @@
 """The multimodal scene on RedKitchen: fusion with features, post-processing, size, query latency.
 
-For each voxel size, in a fresh process (so peak RSS is that run's):
+For each voxel size, in a fresh process (so peak RSS is that run's), the capture processed as
+``insitu process`` does (:func:`insitu.spaces.process_capture` into a temporary store):
 - fusion time per frame with colour + D-dim features + C class probabilities (the encoder's
   maps come from a warm feature cache, so encoding is reported separately);
-- post-processing: mesh + surface voxels + objects + per-vertex arrays + saving;
+- post-processing: mesh + surface voxels + objects + per-vertex arrays, object views, saving;
 - database size on disk against the dense fp32 grid the paper stores (bounding-box voxels x
   (D + C) x 4 bytes), as a ratio;
 - query latency p50 / p95 over 50 different queries, with the text embedding (a new text)
   and without (a text seen before: scoring every vertex and ranking objects only);
-- peak RSS, and the peak reached by the end of each stage (models loaded, fusion, scene
-  building, object-centred views, saving, search), with the load average.
+- peak RSS, and the peak reached by the end of each stage (models loaded and the first frame
+  fused, fusion, scene building, object-centred views, saving, then the searches on the
+  stored version), with the load average.
 
 The first run fills the feature cache (reported as the encoder's ms/frame); later runs read it.
 Usage: ``python benchmarks/scene.py [--frames 1000] [--voxel 0.04 0.02] [--encoder bridge:lite0]``
@@ -89,12 +91,12 @@ def child(voxel: float, frames: int, encoder_spec: str, cache: str) -> dict:
     # insitu first, as the CLI loads it: its thread budget is in place before torch's
     # OpenMP pool starts (a pool started by torch first spins when idle, and a search timed
     # under other load then measures the contention, not the search).
-    from insitu.capture import CaptureOptions, open_capture
+    from insitu.capture import CaptureOptions
     from insitu.fusion import FusionConfig
-    from insitu.models import ZeroShotSegmenter, coco_panoptic, load_encoder
-    from insitu.pipeline import process_frames
+    from insitu.pipeline import ProcessOptions
     from insitu.query import SceneSearch
-    from insitu.scene.io import save_scene
+    from insitu.spaces.process import loaded_encoder, open_scene, process_capture
+    from insitu.store import Store
     from insitu.threads import apply_thread_budget
 
     apply_thread_budget(2)
@@ -103,41 +105,38 @@ def child(voxel: float, frames: int, encoder_spec: str, cache: str) -> dict:
     def stage_done(name: str) -> None:
         stages[name] = peak_rss_mb()
 
-    def on_progress(_fraction: float, stage: str) -> None:
-        if stage == "scene":  # fusion is over, post-processing starts
-            stage_done("fusion")
-        elif stage == "done":  # mesh, surface voxels, objects; object views come next
-            stage_done("scene")
+    # What `insitu process` runs: the encoder loaded once, fusion, post-processing, object
+    # views, the version written; the stages end where the next one reports its start.
+    ends = {"scene": "fusion", "done": "scene", "save": "object views"}
 
-    reader = open_capture(
-        DATA, CaptureOptions(max_frames=frames, color_intrinsics=(525, 525, 314, 238))
-    )
-    encoder = load_encoder(encoder_spec, cache_dir=cache)
-    segmenter = ZeroShotSegmenter(encoder, coco_panoptic())
-    stage_done("models")
-    t0 = time.perf_counter()
-    scene, _, tm = process_frames(
-        reader,
-        encoder,
-        segmenter,
+    def on_progress(_fraction: float, stage: str) -> None:
+        if stage == "fuse" and "models" not in stages and _fraction > 0:
+            stage_done("models")  # the encoder and segmenter loaded, the first frame fused
+        elif stage in ends:
+            stage_done(ends[stage])
+
+    opts = ProcessOptions(
+        encoder=encoder_spec,
+        capture=CaptureOptions(max_frames=frames, color_intrinsics=(525, 525, 314, 238)),
         fusion=FusionConfig(voxel_size_m=voxel, weight_mode="quality"),
-        total=len(reader),
-        progress=False,
-        on_progress=on_progress,
+        cache_dir=cache,
     )
+    data = Path(tempfile.mkdtemp())
+    store = Store(data)
+    t0 = time.perf_counter()
+    version = process_capture(store, "kitchen", DATA, opts, progress=False, on_progress=on_progress)
     wall = time.perf_counter() - t0
-    stage_done("object views")
-    load = os.getloadavg()[0]
-    out = Path(tempfile.mkdtemp())
-    t1 = time.perf_counter()
-    save_scene(scene, out)
-    save_s = time.perf_counter() - t1
     stage_done("save")
-    size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    load = os.getloadavg()[0]
+    tm = version.manifest["timings"]
+    n = max(1, tm["frames"])
+    size = sum(p.stat().st_size for p in version.path.rglob("*") if p.is_file())
+    _, scene = open_scene(store, "kitchen")
     c = np.asarray(scene.voxel_coords)
     bbox_voxels = int(np.prod(c.max(0) - c.min(0) + 1))
-    dense = bbox_voxels * (encoder.dim + len(segmenter.vocabulary)) * 4
-    search = SceneSearch(scene, encoder)
+    dense = bbox_voxels * (scene.voxel_features.shape[1] + len(scene.vocabulary)) * 4
+    # The model itself, not the text cache processing used: each query's first time embeds it.
+    search = SceneSearch(scene, loaded_encoder(encoder_spec, None))
     search.embed(search.negatives)  # the scene's class names: embedded once per scene
     lat, lat_warm = [], []
     for q in QUERIES:  # first time each text: includes its embedding
@@ -149,16 +148,18 @@ def child(voxel: float, frames: int, encoder_spec: str, cache: str) -> dict:
         search(q)
         lat_warm.append(time.perf_counter() - t)
     stage_done("search")
-    shutil.rmtree(out)
+    store.close()
+    shutil.rmtree(data)
     return {
         "voxel": voxel,
-        "frames": tm.frames,
+        "frames": tm["frames"],
         "wall_s": wall,
-        "encode_cached_ms": 1000 * tm.encode_s / tm.frames,
-        "fuse_ms": 1000 * tm.fuse_s / tm.frames,
-        "post_s": tm.scene_s + save_s,
-        "scene_s": tm.scene_s,
-        "save_s": save_s,
+        "encode_cached_ms": 1000 * tm["encode_s"] / n,
+        "fuse_ms": 1000 * tm["fuse_s"] / n,
+        "post_s": tm["scene_s"] + tm.get("views_s", 0) + tm["save_s"],
+        "scene_s": tm["scene_s"],
+        "views_s": tm.get("views_s", 0),
+        "save_s": tm["save_s"],
         "db_mb": size / 2**20,
         "dense_mb": dense / 2**20,
         "bbox": (c.max(0) - c.min(0) + 1).tolist(),
@@ -242,7 +243,8 @@ def main() -> None:
         print(
             f"{voxel * 100:g} cm: fusion with features {r['fuse_ms']:.1f} ms/frame (cached maps read "
             f"{r['encode_cached_ms']:.1f} ms/frame); post-processing {r['post_s']:.1f} s "
-            f"(scene {r['scene_s']:.1f} s, save {r['save_s']:.1f} s); {r['objects']} objects, "
+            f"(scene {r['scene_s']:.1f} s, object views {r['views_s']:.1f} s, save "
+            f"{r['save_s']:.1f} s); {r['objects']} objects, "
             f"{r['vertices']:,} vertices, {r['surface_voxels']:,} surface voxels"
         )
         print(
@@ -256,6 +258,10 @@ def main() -> None:
         )
         by_stage = ", ".join(f"{k} {v:.0f} MB" for k, v in r["stage_peak_rss_mb"].items())
         print(f"    peak RSS by the end of each stage: {by_stage} (load {r['load']:.2f})")
+        print(
+            f"    peak RSS of processing (everything up to the saved version): "
+            f"{r['stage_peak_rss_mb']['save']:.0f} MB"
+        )
 
 
 if __name__ == "__main__":

@@ -115,7 +115,10 @@ class FrameSample:
 
 
 def describe_objects(
-    scene: Scene, frames: list[Frame], encoder: Encoder, config: AppearanceConfig | None = None
+    scene: Scene,
+    frames: Iterable[Frame],
+    encoder: Encoder,
+    config: AppearanceConfig | None = None,
 ) -> int:
     """Object features from object-centred views, and object names from them and the fused
     evidence (:mod:`insitu.scene.appearance`); returns the number of objects viewed."""
@@ -176,15 +179,24 @@ def scene_from_volume(
     config: SceneConfig | None = None,
     timings: Timings | None = None,
     on_progress: ProgressFn | None = None,
+    release_pooled: bool = False,
 ) -> Scene:
     """Post-processing, once per capture whatever ran the fusion: mesh, objects, scene.
 
     ``timings`` (when given) gets ``scene_s`` and is recorded in the scene's metadata.
+    ``release_pooled``: the volume is not needed afterwards: its feature and class rows are
+    freed once read (see :func:`~insitu.scene.build.build_scene`).
     """
     if on_progress is not None:
         on_progress(0.9, "scene")
     t0 = time.perf_counter()
-    sc = build_scene(volume, vocabulary, encoder_name=encoder_name, config=config)
+    sc = build_scene(
+        volume,
+        vocabulary,
+        encoder_name=encoder_name,
+        config=config,
+        release_pooled=release_pooled,
+    )
     if timings is not None:
         timings.scene_s = time.perf_counter() - t0
         sc.meta["timings"] = timings.to_dict()

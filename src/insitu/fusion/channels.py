@@ -85,10 +85,19 @@ class Channel:
         new_w[: self.n_rows] = self.w[: self.n_rows]
         self._maps, self.means, self.w = maps, new_means, new_w
 
+    def release(self) -> None:
+        """Drop a pooled channel's rows and slots (see :meth:`Volume.release_pooled`)."""
+        self.means = torch.zeros((0, self.spec.width), dtype=torch.float16, device=self.device)
+        self.w = torch.zeros(0, dtype=torch.float32, device=self.device)
+        self.slots = torch.zeros(0, dtype=torch.int32, device=self.device)
+        self._maps = None  # unmapped once the last view of them is gone
+        self.n_rows = 0
+
     def nbytes(self, n_blocks: int) -> int:
         if not self.spec.pooled:
             return n_blocks * self.nvox * (self.spec.width + 1) * 4
-        return self.n_rows * (2 * self.spec.width + 4) + n_blocks * self.nvox * 4
+        slots = n_blocks * self.nvox * 4 if self.slots.numel() else 0
+        return self.n_rows * (2 * self.spec.width + 4) + slots
 
     # ---------------------------------------------------------------------- as arrays
     def to_arrays(self, n_blocks: int, *, means: bool = False) -> dict[str, np.ndarray]:

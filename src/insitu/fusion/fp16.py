@@ -51,3 +51,34 @@ def floats_to_half(x, out):
     bits = x.view(np.uint32)
     for i in range(x.shape[0]):
         out[i] = float_bits_to_half(bits[i])
+
+
+@nb.njit(parallel=True, cache=True)
+def nonzero_rows(bits):
+    """(N,) bool: whether row i of fp16 bits (N, D) holds a non-zero value (-0 counts as 0)."""
+    out = np.zeros(bits.shape[0], dtype=np.bool_)
+    for i in nb.prange(bits.shape[0]):
+        for d in range(bits.shape[1]):
+            if bits[i, d] & np.uint16(0x7FFF):
+                out[i] = True
+                break
+    return out
+
+
+@nb.njit(parallel=True, cache=True)
+def normalize_rows_(bits, half_to_float):
+    """Scale every row of fp16 bits (N, D) to unit length in place (float32 arithmetic, one
+    rounding to fp16; zero rows stay zero)."""
+    for i in nb.prange(bits.shape[0]):
+        row = np.empty(bits.shape[1], dtype=np.float32)
+        row_bits = row.view(np.uint32)
+        n = np.float32(0.0)
+        for d in range(bits.shape[1]):
+            row[d] = half_to_float[bits[i, d]]
+            n += row[d] * row[d]
+        if n <= 0:
+            continue
+        inv = np.float32(1.0) / np.float32(np.sqrt(n))
+        for d in range(bits.shape[1]):
+            row[d] *= inv
+            bits[i, d] = float_bits_to_half(row_bits[d])

@@ -92,6 +92,7 @@ class Volume:
         self._index: HashBlockIndex | None = None
         self._sorted: tuple[torch.Tensor, torch.Tensor] | None = None
         self._band: tuple[np.ndarray, ...] | None = None
+        self._released = False
 
     # ----------------------------------------------------------------------------- views
     @property
@@ -147,6 +148,20 @@ class Volume:
     def nbytes(self) -> int:
         own = sum(t.numel() * t.element_size() for t in (self.tsdf_sum, self.weight))
         return own + sum(c.nbytes(self.n_blocks) for c in self.channels.values())
+
+    def release_pooled(self) -> None:
+        """Free the pooled channels' rows (features, class probabilities: most of a semantic
+        volume's memory) once nothing will read them again, e.g. when the scene has read its
+        surface's and the volume is not kept. Geometry and colour stay (meshing works); the
+        volume can no longer be integrated into, merged or saved."""
+        for ch in self.channels.values():
+            if ch.spec.pooled:
+                ch.release()
+        self._released = True
+
+    def _check_whole(self, action: str) -> None:
+        if self._released:
+            raise InsituError(f"cannot {action}: the volume's pooled channels were released")
 
     # ----------------------------------------------------------------------------- growth
     def _reserve_blocks(self, needed: int) -> None:
@@ -204,6 +219,7 @@ class Volume:
                 probabilities), in colour-image pixel positions. A channel without a map in
                 this call is left unchanged for this frame.
         """
+        self._check_whole("integrate")
         maps = maps or {}
         unknown = set(maps) - set(self.channels)
         if unknown:
@@ -388,6 +404,7 @@ class Volume:
         """Add a volume given as :meth:`to_arrays` output (a Ray partial, say) into this one,
         without building it; returns self. The sums add exactly: each voxel of the other
         volume lands on one voxel here."""
+        self._check_whole("merge")
         geometry = ("voxel_size_m", "trunc_voxels", "block_voxels")
         mine = tuple(getattr(self.config, k) for k in geometry)
         theirs = tuple(header["config"][k] for k in geometry)
@@ -428,6 +445,7 @@ class Volume:
         """
         from insitu import __version__
 
+        self._check_whole("export the volume's arrays")
         arrays = {
             "block_coords": self.block_coords.cpu().numpy(),
             "tsdf_sum": self.tsdf_sum.cpu().numpy(),

@@ -536,7 +536,7 @@ class LiveSession:
 
         def view_frames():
             picks = [order[k] for k in view_sample(len(order))]
-            return [self._recorded(i) for i in picks]
+            return (self._recorded(i) for i in picks)  # one at a time, as they are used
 
         opts = dataclasses.replace(self.opts, keep_volume=self.setup.keep_volume)
         try:

@@ -73,6 +73,9 @@ class BridgeConfig:
     """Tiled mode: stride between tiles in resized pixels."""
     batch_size: int = 16
     """Tiles per forward pass."""
+    crop_batch_size: int = 4
+    """Whole images (object crops) per forward pass: 16 at a time held about 280 MB of
+    activations at the crop side for no gain in speed on a CPU (4: about 80 MB)."""
     crop_px: int = 192
     """Whole images (object crops, :meth:`BridgeEncoder.encode_images`) are classified at
     this side length."""
@@ -94,6 +97,10 @@ class BridgeConfig:
             raise ConfigError(f"top_k must be in [0, 1000], got {self.top_k}")
         if self.dense_long_side and self.dense_long_side < 64:
             raise ConfigError(f"dense_long_side must be 0 or >= 64, got {self.dense_long_side}")
+        if self.batch_size < 1 or self.crop_batch_size < 1:
+            raise ConfigError(
+                f"batch sizes must be >= 1, got {self.batch_size} and {self.crop_batch_size}"
+            )
         if self.crop_px < 32:
             raise ConfigError(f"crop_px must be >= 32, got {self.crop_px}")
         if "{}" not in self.class_template:
@@ -250,7 +257,7 @@ class BridgeEncoder:
         """Identifies everything that changes the image features (for the feature cache)."""
         c = dataclasses.asdict(self.config)
         # Batch size and the crop side do not change the dense feature maps.
-        skip = ("batch_size", "crop_px")
+        skip = ("batch_size", "crop_batch_size", "crop_px")
         return f"{self.name}?" + "&".join(f"{k}={c[k]}" for k in sorted(c) if k not in skip)
 
     def encode_text(self, texts: list[str]) -> torch.Tensor:
@@ -306,13 +313,13 @@ class BridgeEncoder:
         the class mix of its ImageNet probabilities, without the frame-context subtraction
         that only makes sense between cells of one frame."""
         c = self.config
-        side = c.crop_px
+        side, step = c.crop_px, c.crop_batch_size
         out = []
-        for i in range(0, len(images), c.batch_size):
+        for i in range(0, len(images), step):
             batch = torch.cat(
                 [
                     resize(to_tensor(check_rgb(im), self.device), (side, side))
-                    for im in images[i : i + c.batch_size]
+                    for im in images[i : i + step]
                 ]
             )
             logits = self.net(self._normalize(batch)).float()

@@ -244,7 +244,9 @@ class CachedEncoder:
     """An encoder whose ``encode_image_dense`` reads from / writes to a :class:`FeatureCache`.
 
     Maps come back as fp16-rounded float32 (what fusion stores anyway), the same on a miss
-    as on a hit; texts pass through (memoised in memory).
+    as on a hit; text embeddings are remembered in memory and beside the maps
+    (:class:`TextMemo`), so a process whose frames and class names were all seen before
+    runs no model at all.
 
     Args:
         encoder: the encoder to wrap.
@@ -258,7 +260,7 @@ class CachedEncoder:
         self.cache = FeatureCache(
             cache_dir or default_cache_dir(), encoder_key(encoder), encoder.dim
         )
-        self._texts: dict[str, torch.Tensor] = {}
+        self._texts = TextMemo(encoder, root=self.cache.root)
 
     @property
     def cache_key(self) -> str:
@@ -271,13 +273,7 @@ class CachedEncoder:
         return getattr(self.encoder, item)
 
     def encode_text(self, texts: list[str]) -> torch.Tensor:
-        missing = [t for t in dict.fromkeys(texts) if t not in self._texts]
-        if missing:
-            for t, v in zip(missing, self.encoder.encode_text(missing), strict=True):
-                self._texts[t] = v
-        if not texts:
-            return torch.zeros(0, self.dim)
-        return torch.stack([self._texts[t] for t in texts])
+        return self._texts.encode_text(texts)
 
     def encode_image_dense(self, rgb: np.ndarray) -> FeatureMap:
         digest = frame_hash(rgb)

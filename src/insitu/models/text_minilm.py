@@ -9,6 +9,8 @@ token states over the attention mask, L2-normalised (what sentence-transformers'
 from __future__ import annotations
 
 import json
+import threading
+from functools import cached_property
 from pathlib import Path
 
 import torch
@@ -109,7 +111,6 @@ class MiniLMText:
         device: torch.device | str = "cpu",
         batch_size: int = 256,
     ) -> None:
-        from safetensors.torch import load_file
         from tokenizers import Tokenizer
 
         path = Path(model_dir) if model_dir is not None else minilm_dir()
@@ -118,11 +119,23 @@ class MiniLMText:
         # Never padded by the tokenizer: switching its padding on and off per call is shared
         # state, and one encoder serves concurrent searches (threads). Padding is done here.
         self.tokenizer.no_padding()
-        config = json.loads((path / "config.json").read_text())
+        self._config = json.loads((path / "config.json").read_text())
         self.device = torch.device(device)
         self.weights_file = path / "model.safetensors"
-        self.model = _Bert(load_file(str(self.weights_file)), config).to(self.device)
         self.batch_size = batch_size
+        self._lock = threading.Lock()
+
+    @cached_property
+    def model(self) -> _Bert:
+        """The BERT stack, loaded on the first text to embed: a process whose texts all come
+        from a cache (processing a capture with the class names embedded before) never
+        pays its 90 MB."""
+        from safetensors.torch import load_file
+
+        with self._lock:  # concurrent first searches build it once
+            if "model" in self.__dict__:
+                return self.__dict__["model"]
+            return _Bert(load_file(str(self.weights_file)), self._config).to(self.device)
 
     @torch.inference_mode()
     def encode(self, texts: list[str]) -> torch.Tensor:

@@ -15,8 +15,8 @@ on. For every object (not stuff) this module
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Iterable
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -60,12 +60,18 @@ class View:
     box: tuple[int, int, int, int]
     """(x0, y0, x1, y1) crop in colour pixels, end exclusive."""
     score: float
+    image: np.ndarray | None = field(default=None, repr=False, compare=False)
+    """The frame's colour image (H, W, 3) uint8, shared by the views of one frame."""
 
 
 def select_views(
-    scene: Scene, frames: Sequence[Frame], config: AppearanceConfig | None = None
+    scene: Scene, frames: Iterable[Frame], config: AppearanceConfig | None = None
 ) -> dict[int, list[View]]:
-    """Best views per thing object id (objects never seen well enough have none)."""
+    """Best views per thing object id (objects never seen well enough have none).
+
+    ``frames`` are read once, in order (a generator reading them from disk will do): a
+    view keeps its frame's colour image, and only the best views per object are kept, so
+    the frames' depth and the images no view needs are freed as the pass goes on."""
     cfg = config or AppearanceConfig()
     rng = np.random.default_rng(0)
     vo = np.asarray(scene.voxel_object)
@@ -86,14 +92,14 @@ def select_views(
     owner, points = np.concatenate(ids), np.concatenate(pts)
     n_obj = len(scene.objects) + 1
     sampled = np.bincount(owner, minlength=n_obj)
-    scored: dict[int, list[View]] = {}
+    best: dict[int, list[View]] = {}
     for fi, frame in enumerate(frames):
         for oid, view in _frame_views(frame, points, owner, sampled, fi, cfg).items():
-            scored.setdefault(oid, []).append(view)
-    best = {
-        oid: sorted(views, key=lambda v: -v.score)[: cfg.views_per_object]
-        for oid, views in scored.items()
-    }
+            view.image = frame.rgb
+            views = best.setdefault(oid, [])
+            views.append(view)
+            views.sort(key=lambda v: -v.score)  # stable: the earlier frame wins a tie
+            del views[cfg.views_per_object :]
     size = {o.object_id: o.n_voxels for o in scene.objects}
     kept, budget = {}, cfg.max_views
     for oid in sorted(best, key=lambda k: -size[k]):
@@ -163,7 +169,7 @@ def _clip_box(x0, y0, x1, y1, W, H, min_px):
 
 def add_object_features(
     scene: Scene,
-    frames: Sequence[Frame],
+    frames: Iterable[Frame],
     encoder,
     *,
     text_embeddings: torch.Tensor | None = None,
@@ -180,7 +186,7 @@ def add_object_features(
     images, boxes, owners = [], [], []
     for oid, vs in views.items():
         for v in vs:
-            images.append(frames[v.frame].rgb)
+            images.append(v.image)
             boxes.append(v.box)
             owners.append(oid)
     K = len(scene.objects)

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from insitu.errors import ConfigError
+from insitu.fusion.fp16 import HALF_TO_FLOAT, float_bits_to_half, nonzero_rows, normalize_rows_
 from insitu.models.vocabulary import Vocabulary
 from insitu.scene import calibrate as cal
 from insitu.scene.geometry import surface_normals, up_direction, upright_box, voxel_edges
@@ -58,11 +59,19 @@ class SceneConfig:
 
 
 def build_scene(
-    volume, vocabulary: Vocabulary, *, encoder_name: str, config: SceneConfig | None = None
+    volume,
+    vocabulary: Vocabulary,
+    *,
+    encoder_name: str,
+    config: SceneConfig | None = None,
+    release_pooled: bool = False,
 ) -> Scene:
     """Mesh, surface voxels, objects and per-vertex arrays of a fused volume.
 
     The volume must have ``feature`` and ``semantic`` channels (see ``insitu.pipeline``).
+    ``release_pooled``: free the volume's feature and class rows (its largest arrays) as soon
+    as the surface's are read (:meth:`~insitu.fusion.Volume.release_pooled`), when nothing
+    will save or extend the volume afterwards.
     """
     cfg = config or SceneConfig()
     for ch in (FEATURE, SEMANTIC):
@@ -79,8 +88,9 @@ def build_scene(
     observed = volume.weight.reshape(-1) > 0
     flat = torch.nonzero(observed & (tsdf.abs() < band), as_tuple=True)[0]
     coords = volume.voxel_coords_of(flat).cpu().numpy().astype(np.int32)
-    feats, _ = volume.channels[FEATURE].mean(flat)
-    feats /= feats.norm(dim=1, keepdim=True).clamp(min=1e-12)  # in place: the widest array
+    # Surface features stay fp16, as fused and as the scene keeps them: the widest arrays.
+    feats_np = volume.channels[FEATURE].mean(flat, dtype=torch.float16)[0].cpu().numpy()
+    normalize_rows_(feats_np.view(np.uint16), HALF_TO_FLOAT)
     probs, pw = volume.channels[SEMANTIC].mean(flat)
     probs /= probs.sum(1, keepdim=True).clamp(min=1e-12)
     if "color" in volume.channels:
@@ -90,9 +100,11 @@ def build_scene(
         voxel_color = np.full((len(flat), 3), 200, np.uint8)
     probs_np = probs.cpu().numpy()
     probs_np[(pw <= 0).cpu().numpy()] = 0
+    del probs
+    if release_pooled:
+        volume.release_pooled()
     if cfg.calibrate:
         probs_np = cal.calibrate(probs_np, cal.class_prior(probs_np))
-    feats_np = feats.cpu().numpy()
     points = coords.astype(np.float64) * vs
     normals = surface_normals(volume, coords)
     has_views = bool(volume.view_down_sum.any())  # volumes written before the sums: none
@@ -124,14 +136,8 @@ def build_scene(
     has = vertex_index >= 0
     vertex_class = np.where(has, voxel_class[np.maximum(vertex_index, 0)], -1).astype(np.int16)
     vertex_object = np.where(has, voxel_object[np.maximum(vertex_index, 0)], 0).astype(np.int32)
-    # Blended a slice at a time into the fp16 the scene keeps (no full fp32 copy).
     vertex_features = np.empty((mesh.n_vertices, feats_np.shape[1]), dtype=np.float16)
-    for i in range(0, mesh.n_vertices, _BLEND_SLICE):
-        part = np.empty((min(_BLEND_SLICE, mesh.n_vertices - i), feats_np.shape[1]), np.float32)
-        _blend_rows(
-            corner_idx[i : i + _BLEND_SLICE], corner_w[i : i + _BLEND_SLICE], feats_np, part
-        )
-        vertex_features[i : i + len(part)] = part
+    _blend_rows(corner_idx, corner_w, feats_np.view(np.uint16), HALF_TO_FLOAT, vertex_features.view(np.uint16))
     face_object = _face_objects(mesh.faces, vertex_object)
     voxel_object, vertex_object, face_object, objects = _drop_small_meshes(
         voxel_object, vertex_object, face_object, objects, cfg.min_object_faces
@@ -141,7 +147,7 @@ def build_scene(
         mesh=mesh,
         voxel_size_m=vs,
         voxel_coords=coords,
-        voxel_features=feats_np.astype(np.float16),
+        voxel_features=feats_np,
         voxel_probs=probs_np.astype(np.float16),
         up=up,
         voxel_class=voxel_class,
@@ -168,7 +174,7 @@ def _vertex_sources(p: np.ndarray, coords: np.ndarray, feats: np.ndarray):
     from scipy.spatial import cKDTree
 
     idx, w, dist = _corner_table(p, coords)
-    has_feature = np.abs(feats).sum(1) > 0
+    has_feature = nonzero_rows(feats.view(np.uint16))
     idx = np.where((idx >= 0) & has_feature[np.maximum(idx, 0)], idx, -1)
     # A vertex on a corner without a feature has zero weight on every valid corner: those
     # then count equally.
@@ -189,8 +195,6 @@ def _vertex_sources(p: np.ndarray, coords: np.ndarray, feats: np.ndarray):
     return idx, w, dist
 
 
-_BLEND_SLICE = 32768
-"""Vertices whose features are blended at a time."""
 _REACH_VOXELS = 2.0
 """A vertex farther than this (in voxels) from every surface voxel with a feature gets none."""
 
@@ -235,25 +239,27 @@ def _nearest_corner(idx: np.ndarray, dist: np.ndarray) -> np.ndarray:
 
 
 @nb.njit(parallel=True, cache=True)
-def _blend_rows(idx, w, F, out):
+def _blend_rows(idx, w, F_bits, half_to_float, out_bits):
     """out[v] = normalize(sum_k w[v, k] * F[idx[v, k]]) over corners with idx >= 0 and a
-    non-zero feature."""
+    non-zero feature; F and out are fp16, as bits (float32 arithmetic, rounded once)."""
     V, K = idx.shape
-    D = F.shape[1]
+    D = F_bits.shape[1]
     for v in nb.prange(V):
         acc = np.zeros(D, dtype=np.float32)
+        acc_bits = acc.view(np.uint32)
         for k in range(K):
             j = idx[v, k]
             if j < 0 or w[v, k] <= 0:
                 continue
             for d in range(D):
-                acc[d] += w[v, k] * F[j, d]
-        n = 0.0
+                acc[d] += w[v, k] * half_to_float[F_bits[j, d]]
+        n = np.float32(0.0)
         for d in range(D):
             n += acc[d] * acc[d]
-        n = np.sqrt(n)
+        inv = np.float32(1.0) / np.float32(np.sqrt(n)) if n > 0 else np.float32(0.0)
         for d in range(D):
-            out[v, d] = acc[d] / n if n > 0 else 0.0
+            acc[d] *= inv
+            out_bits[v, d] = float_bits_to_half(acc_bits[d])
 
 
 def _face_objects(faces: np.ndarray, vertex_object: np.ndarray) -> np.ndarray:

@@ -20,31 +20,49 @@ from __future__ import annotations
 import numpy as np
 
 
+_ROWS = 8192
+"""Rows computed at a time: float64 temporaries of a scene's (N, C) probabilities would be
+several times the probabilities themselves (hundreds of MB at 2 cm)."""
+
+
 def class_prior(probs: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """(C,) mean class probability over rows (weighted), the classifier's effective prior."""
-    p = np.asarray(probs, dtype=np.float64)
-    w = np.ones(len(p)) if weights is None else np.asarray(weights, dtype=np.float64)
-    has = p.sum(1) > 0
-    if not has.any():
-        return np.full(p.shape[1], 1.0 / p.shape[1])
-    prior = (p[has] * w[has, None]).sum(0) / max(w[has].sum(), 1e-12)
-    return np.maximum(prior, 1e-6)
+    probs = np.asarray(probs)
+    total, w_total, seen = np.zeros(probs.shape[1]), 0.0, False
+    for i in range(0, len(probs), _ROWS):
+        p = probs[i : i + _ROWS].astype(np.float64)
+        w = np.ones(len(p)) if weights is None else np.asarray(weights[i : i + _ROWS], np.float64)
+        has = p.sum(1) > 0
+        seen |= bool(has.any())
+        total += (p[has] * w[has, None]).sum(0)
+        w_total += w[has].sum()
+    if not seen:
+        return np.full(probs.shape[1], 1.0 / probs.shape[1])
+    return np.maximum(total / max(w_total, 1e-12), 1e-6)
 
 
 def calibrate(probs: np.ndarray, prior: np.ndarray) -> np.ndarray:
     """(N, C) float32 probabilities with ``prior`` divided out and rows renormalised (rows
     that were all zero stay zero)."""
-    q = np.asarray(probs, dtype=np.float64) / prior[None, :]
-    s = q.sum(1, keepdims=True)
-    return np.where(s > 0, q / np.maximum(s, 1e-30), 0.0).astype(np.float32)
+    probs = np.asarray(probs)
+    out = np.empty(probs.shape, dtype=np.float32)
+    for i in range(0, len(probs), _ROWS):
+        q = probs[i : i + _ROWS].astype(np.float64) / prior[None, :]
+        s = q.sum(1, keepdims=True)
+        out[i : i + _ROWS] = np.where(s > 0, q / np.maximum(s, 1e-30), 0.0)
+    return out
 
 
 def confident_class(q: np.ndarray, *, min_ratio: float, allowed: np.ndarray | None = None):
     """(N,) int64 argmax class of calibrated rows, -1 where the best allowed class is not at
     least ``min_ratio`` times the uniform level ``1 / C`` (evidence too weak to name)."""
-    q = np.asarray(q, dtype=np.float64)
-    if allowed is not None:
-        q = np.where(allowed[None, :], q, -1.0)
-    best = q.argmax(1)
-    top = q[np.arange(len(q)), best]
-    return np.where(top >= min_ratio / q.shape[1], best, -1).astype(np.int64)
+    q = np.asarray(q)
+    out = np.empty(len(q), dtype=np.int64)
+    for i in range(0, len(q), _ROWS):
+        part = q[i : i + _ROWS].astype(np.float64)
+        if allowed is not None:
+            part = np.where(allowed[None, :], part, -1.0)
+        best = part.argmax(1)
+        top = part[np.arange(len(part)), best]
+        out[i : i + _ROWS] = np.where(top >= min_ratio / q.shape[1], best, -1)
+    return out

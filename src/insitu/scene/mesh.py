@@ -8,12 +8,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh
 
 from insitu.errors import InsituError
 from insitu.scene.marching import EDGES, TABLE, march_blocks, neighbour_rows
+
+if TYPE_CHECKING:  # trimesh (and networkx with it) loads only to export: tens of MB
+    import trimesh
 
 GLB_UP = (0.0, 1.0, 0.0)
 """Where up points in exported GLB (glTF's convention)."""
@@ -48,6 +51,8 @@ class Mesh:
     def to_trimesh(self, colors: np.ndarray | None = None) -> trimesh.Trimesh:
         """A trimesh view (``colors`` overrides the vertex colours, RGB or RGBA uint8); the
         one-value-per-vertex :attr:`attributes` become its ``vertex_attributes``."""
+        import trimesh
+
         c = self.colors if colors is None else colors
         tm = trimesh.Trimesh(self.vertices, self.faces, vertex_colors=c, process=False)
         for name, values in self.attributes.items():
@@ -78,6 +83,8 @@ class Mesh:
             tm = self.to_trimesh(colors)
             for name, values in tm.vertex_attributes.items():
                 tm.vertex_attributes[name] = np.asarray(values, dtype=np.float32)
+            import trimesh
+
             scene = trimesh.Scene()
             scene.add_geometry(tm, node_name="mesh", geom_name="mesh", transform=T)
             return scene.export(file_type="glb")

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
+from insitu.fusion.fp16 import HALF_TO_FLOAT
+
 
 @dataclass(frozen=True)
 class SegmentConfig:
@@ -49,7 +51,11 @@ def edge_weights(
     w_color = np.linalg.norm(ci - cj, axis=1) / (255.0 * np.sqrt(3.0))
     w_feature = np.zeros(len(edges), np.float32)
     if features is not None and config.feature_weight > 0:
-        w_feature = 0.5 * (1.0 - _rowdot(features, i, j))
+        if features.dtype == np.float16:  # numba has no fp16 on the CPU: read its bits
+            dots = _rowdot_half(features.view(np.uint16), HALF_TO_FLOAT, i, j)
+        else:
+            dots = _rowdot(features, i, j)
+        w_feature = 0.5 * (1.0 - dots)
     return (w_normal + config.color_weight * w_color + config.feature_weight * w_feature).astype(
         np.float32
     )
@@ -62,6 +68,17 @@ def _rowdot(F, i, j):
         s = np.float32(0.0)
         for d in range(F.shape[1]):
             s += np.float32(F[i[e], d]) * np.float32(F[j[e], d])
+        out[e] = s
+    return out
+
+
+@nb.njit(cache=True)
+def _rowdot_half(F_bits, half_to_float, i, j):
+    out = np.empty(len(i), dtype=np.float32)
+    for e in range(len(i)):
+        s = np.float32(0.0)
+        for d in range(F_bits.shape[1]):
+            s += half_to_float[F_bits[i[e], d]] * half_to_float[F_bits[j[e], d]]
         out[e] = s
     return out
 

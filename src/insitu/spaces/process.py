@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from functools import lru_cache
 from pathlib import Path
 
@@ -13,6 +13,7 @@ import numpy as np
 
 from insitu import __version__
 from insitu.capture import open_capture
+from insitu.capture.frame import Frame
 from insitu.errors import CaptureError, NotFound
 from insitu.execution import FuseBackend, LocalBackend
 from insitu.execution.base import FusedCapture
@@ -112,7 +113,7 @@ def store_fused(
     vocab: Vocabulary,
     *,
     encoder,
-    view_frames: Callable[[], list],
+    view_frames: Callable[[], Iterable[Frame]],
     capture_name: str,
     capture_path: str,
     spec: str | None,
@@ -135,6 +136,7 @@ def store_fused(
         config=opts.scene,
         timings=timings,
         on_progress=on_progress,
+        release_pooled=not opts.keep_volume,
     )
     if scene.mesh.n_faces == 0:
         raise CaptureError(
@@ -191,10 +193,11 @@ def store_fused(
     return draft.version
 
 
-def _view_frames(capture: str | Path, opts: ProcessOptions) -> list:
-    """The frames object views are chosen from: an even sample of the selected frames."""
+def _view_frames(capture: str | Path, opts: ProcessOptions) -> Iterator[Frame]:
+    """The frames object views are chosen from: an even sample of the selected frames, read
+    one at a time (views keep only the colour images they need)."""
     reader = open_capture(capture, opts.capture)
-    return [f for f in (reader.frame(k) for k in view_sample(len(reader))) if f is not None]
+    return (f for f in (reader.frame(k) for k in view_sample(len(reader))) if f is not None)
 
 
 def view_sample(n: int) -> list[int]:
