@@ -20,7 +20,6 @@ import torch
 from insitu.fusion import kernels_numba as kn
 from insitu.fusion import kernels_torch as kt
 from insitu.fusion.config import ChannelSpec
-from insitu.fusion.fp16 import HALF_TO_FLOAT
 
 POOLED_RTOL = 2e-3
 """How close a pooled channel's fp16 running means stay to exact float32 averages (relative
@@ -230,7 +229,7 @@ class Channel:
             assert n >= 0, "pooled channel rows were reserved for the whole band"
             self.n_rows = n
             kn.accumulate_channel_means(
-                *sampling, slots, self.means.numpy().view(np.uint16), self.w.numpy(), HALF_TO_FLOAT
+                *sampling, slots, self.means.numpy().view(np.uint16), self.w.numpy()
             )
             return
         flat, uv, wv, sdf = band

@@ -17,7 +17,7 @@ import numba as nb
 import numpy as np
 
 from insitu.fusion.blockindex import hash_find, hash_insert, pack_key
-from insitu.fusion.fp16 import float_bits_to_half
+from insitu.fusion.fp16 import from_half, to_half
 
 # Status codes of allocate_blocks.
 OK, NEED_BLOCKS, NEED_TABLE = 0, 1, 2
@@ -338,21 +338,18 @@ def accumulate_channel_means(
     slots,
     mean_bits,
     ch_w,
-    half_to_float,
 ):
     """The same samples as :func:`accumulate_channel`, folded into a pooled channel's fp16
     running means: ``m += w / (W + w) * (sample - m)`` in float32, stored rounded to fp16.
 
     ``slots`` maps flat voxel -> row (every sampled band voxel has one); ``mean_bits`` are the
-    means' fp16 bit patterns (rows, C) uint16, ``half_to_float`` their decoding table
-    (:mod:`insitu.fusion.fp16`). A frame's band lists each voxel once, so rows never race.
+    means' fp16 bit patterns (rows, C) uint16 (:mod:`insitu.fusion.fp16`). A frame's band
+    lists each voxel once, so rows never race.
     """
     C = values.shape[2]
     sx = _uniform_step(gx)
     sy = _uniform_step(gy)
     for t in nb.prange(band_count.shape[0]):
-        new = np.empty(C, dtype=np.float32)  # one row's updated means, as float32 bits below
-        new_bits = new.view(np.uint32)
         for k in range(band_count[t]):
             e = t * nvox + k
             ok, i0, i1, j0, j1, w00, w01, w10, w11 = _corners(
@@ -373,10 +370,8 @@ def accumulate_channel_means(
                     + w10 * values[i1, j0, c]
                     + w11 * values[i1, j1, c]
                 )
-                m = half_to_float[mean_bits[row, c]]
-                new[c] = m + a * (np.float32(s) - m)
-            for c in range(C):
-                mean_bits[row, c] = float_bits_to_half(new_bits[c])
+                m = from_half(mean_bits[row, c])
+                mean_bits[row, c] = to_half(m + a * (np.float32(s) - m))
 
 
 @nb.njit(inline="always", cache=True)

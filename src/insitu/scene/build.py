@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from insitu.errors import ConfigError
-from insitu.fusion.fp16 import HALF_TO_FLOAT, float_bits_to_half, nonzero_rows, normalize_rows_
+from insitu.fusion.fp16 import from_half, nonzero_rows, normalize_rows_, to_half
 from insitu.models.vocabulary import Vocabulary
 from insitu.scene import calibrate as cal
 from insitu.scene.geometry import surface_normals, up_direction, upright_box, voxel_edges
@@ -90,7 +90,7 @@ def build_scene(
     coords = volume.voxel_coords_of(flat).cpu().numpy().astype(np.int32)
     # Surface features stay fp16, as fused and as the scene keeps them: the widest arrays.
     feats_np = volume.channels[FEATURE].mean(flat, dtype=torch.float16)[0].cpu().numpy()
-    normalize_rows_(feats_np.view(np.uint16), HALF_TO_FLOAT)
+    normalize_rows_(feats_np.view(np.uint16))
     probs, pw = volume.channels[SEMANTIC].mean(flat)
     probs /= probs.sum(1, keepdim=True).clamp(min=1e-12)
     if "color" in volume.channels:
@@ -137,7 +137,7 @@ def build_scene(
     vertex_class = np.where(has, voxel_class[np.maximum(vertex_index, 0)], -1).astype(np.int16)
     vertex_object = np.where(has, voxel_object[np.maximum(vertex_index, 0)], 0).astype(np.int32)
     vertex_features = np.empty((mesh.n_vertices, feats_np.shape[1]), dtype=np.float16)
-    _blend_rows(corner_idx, corner_w, feats_np.view(np.uint16), HALF_TO_FLOAT, vertex_features.view(np.uint16))
+    _blend_rows(corner_idx, corner_w, feats_np.view(np.uint16), vertex_features.view(np.uint16))
     face_object = _face_objects(mesh.faces, vertex_object)
     voxel_object, vertex_object, face_object, objects = _drop_small_meshes(
         voxel_object, vertex_object, face_object, objects, cfg.min_object_faces
@@ -239,27 +239,25 @@ def _nearest_corner(idx: np.ndarray, dist: np.ndarray) -> np.ndarray:
 
 
 @nb.njit(parallel=True, cache=True)
-def _blend_rows(idx, w, F_bits, half_to_float, out_bits):
+def _blend_rows(idx, w, F_bits, out_bits):
     """out[v] = normalize(sum_k w[v, k] * F[idx[v, k]]) over corners with idx >= 0 and a
     non-zero feature; F and out are fp16, as bits (float32 arithmetic, rounded once)."""
     V, K = idx.shape
     D = F_bits.shape[1]
     for v in nb.prange(V):
         acc = np.zeros(D, dtype=np.float32)
-        acc_bits = acc.view(np.uint32)
         for k in range(K):
             j = idx[v, k]
             if j < 0 or w[v, k] <= 0:
                 continue
             for d in range(D):
-                acc[d] += w[v, k] * half_to_float[F_bits[j, d]]
+                acc[d] += w[v, k] * from_half(F_bits[j, d])
         n = np.float32(0.0)
         for d in range(D):
             n += acc[d] * acc[d]
         inv = np.float32(1.0) / np.float32(np.sqrt(n)) if n > 0 else np.float32(0.0)
         for d in range(D):
-            acc[d] *= inv
-            out_bits[v, d] = float_bits_to_half(acc_bits[d])
+            out_bits[v, d] = to_half(acc[d] * inv)
 
 
 def _face_objects(faces: np.ndarray, vertex_object: np.ndarray) -> np.ndarray:

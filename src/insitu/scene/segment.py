@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from insitu.fusion.fp16 import HALF_TO_FLOAT
+from insitu.fusion.fp16 import from_half
 
 
 @dataclass(frozen=True)
@@ -52,7 +52,7 @@ def edge_weights(
     w_feature = np.zeros(len(edges), np.float32)
     if features is not None and config.feature_weight > 0:
         if features.dtype == np.float16:  # numba has no fp16 on the CPU: read its bits
-            dots = _rowdot_half(features.view(np.uint16), HALF_TO_FLOAT, i, j)
+            dots = _rowdot_half(features.view(np.uint16), i, j)
         else:
             dots = _rowdot(features, i, j)
         w_feature = 0.5 * (1.0 - dots)
@@ -73,12 +73,12 @@ def _rowdot(F, i, j):
 
 
 @nb.njit(cache=True)
-def _rowdot_half(F_bits, half_to_float, i, j):
+def _rowdot_half(F_bits, i, j):
     out = np.empty(len(i), dtype=np.float32)
     for e in range(len(i)):
         s = np.float32(0.0)
         for d in range(F_bits.shape[1]):
-            s += half_to_float[F_bits[i[e], d]] * half_to_float[F_bits[j[e], d]]
+            s += from_half(F_bits[i[e], d]) * from_half(F_bits[j[e], d])
         out[e] = s
     return out
 
