@@ -183,7 +183,9 @@ class TestChannels:
         mean, w = vol.channels["feat"].mean(torch.arange(vol.n_voxels))
         sampled = mean[w > 0].double().numpy()
         assert len(sampled) > 50
-        np.testing.assert_allclose(sampled, np.broadcast_to(total / 400, sampled.shape), atol=POOLED_RTOL)
+        np.testing.assert_allclose(
+            sampled, np.broadcast_to(total / 400, sampled.shape), atol=POOLED_RTOL
+        )
         assert vol.channels["feat"].means.dtype == torch.float16
 
     def test_map_width_is_checked(self):

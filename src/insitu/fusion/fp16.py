@@ -101,7 +101,7 @@ def _native_links() -> bool:
     out = np.empty(3, np.float32)
     try:
         probe(x, out)
-    except Exception:  # noqa: BLE001 - any JIT or linker failure means: use the portable one
+    except Exception:  # any JIT or linker failure means: use the portable one
         return False
     return bool(np.array_equal(out, x.astype(np.float16).astype(np.float32)))
 

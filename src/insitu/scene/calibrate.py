@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import numpy as np
 
-
 _ROWS = 8192
 """Rows computed at a time: float64 temporaries of a scene's (N, C) probabilities would be
 several times the probabilities themselves (hundreds of MB at 2 cm)."""
