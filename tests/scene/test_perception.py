@@ -185,3 +185,26 @@ def test_frame_sample_is_even_and_bounded():
     gaps = np.diff(kept)
     assert kept[0] == 0 and gaps.min() == gaps.max()  # evenly spread
     assert kept[-1] >= 1000 - gaps[0]  # reaches the end of the stream
+
+
+def test_releasing_the_feature_rows_builds_the_same_scene(oracle_scene):
+    # What processing does when the volume is not kept: the scene reads the surface's
+    # features and classes, frees the volume's rows, and is the same scene.
+    from insitu.errors import InsituError
+    from insitu.scene.build import build_scene
+
+    vol = oracle_scene["volume"].to("cpu")  # a copy: the fixture's volume stays whole
+    vocab = oracle_scene["segmenter"].vocabulary
+    kept = build_scene(vol, vocab, encoder_name="oracle")
+    released = build_scene(vol, vocab, encoder_name="oracle", release_pooled=True)
+    for name in (
+        "voxel_coords",
+        "voxel_features",
+        "voxel_probs",
+        "vertex_features",
+        "voxel_object",
+    ):
+        np.testing.assert_array_equal(getattr(released, name), getattr(kept, name), err_msg=name)
+    assert vol.channels["feature"].n_rows == 0 and vol.channels["semantic"].n_rows == 0
+    with pytest.raises(InsituError, match="released"):
+        vol.to_arrays()

@@ -149,13 +149,14 @@ class Volume:
         own = sum(t.numel() * t.element_size() for t in (self.tsdf_sum, self.weight))
         return own + sum(c.nbytes(self.n_blocks) for c in self.channels.values())
 
-    def release_pooled(self) -> None:
-        """Free the pooled channels' rows (features, class probabilities: most of a semantic
+    def release_pooled(self, *names: str) -> None:
+        """Free pooled channels' rows (features, class probabilities: most of a semantic
         volume's memory) once nothing will read them again, e.g. when the scene has read its
-        surface's and the volume is not kept. Geometry and colour stay (meshing works); the
-        volume can no longer be integrated into, merged or saved."""
-        for ch in self.channels.values():
-            if ch.spec.pooled:
+        surface's and the volume is not kept: the channels ``names``, or every pooled one.
+        Geometry and colour stay (meshing works); the volume can no longer be integrated
+        into, merged or saved."""
+        for name, ch in self.channels.items():
+            if ch.spec.pooled and (not names or name in names):
                 ch.release()
         self._released = True
 

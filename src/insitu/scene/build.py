@@ -91,6 +91,8 @@ def build_scene(
     # Surface features stay fp16, as fused and as the scene keeps them: the widest arrays.
     feats_np = volume.channels[FEATURE].mean(flat, dtype=torch.float16)[0].cpu().numpy()
     normalize_rows_(feats_np.view(np.uint16))
+    if release_pooled:
+        volume.release_pooled(FEATURE)
     probs, pw = volume.channels[SEMANTIC].mean(flat)
     probs /= probs.sum(1, keepdim=True).clamp(min=1e-12)
     if "color" in volume.channels:
@@ -102,7 +104,7 @@ def build_scene(
     probs_np[(pw <= 0).cpu().numpy()] = 0
     del probs
     if release_pooled:
-        volume.release_pooled()
+        volume.release_pooled(SEMANTIC)
     if cfg.calibrate:
         probs_np = cal.calibrate(probs_np, cal.class_prior(probs_np))
     points = coords.astype(np.float64) * vs
