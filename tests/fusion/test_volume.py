@@ -235,6 +235,16 @@ class TestBackends:
         assert np.mean(np.abs(a - b) > 1e-3) < 0.002  # float32 vs float64 rounding at pixel edges
         mn, mt = extract_mesh(vn), extract_mesh(vt)
         assert abs(mn.n_faces - mt.n_faces) < 0.01 * mn.n_faces
+        # Colour: fused inside the numba TSDF kernel, by the channel in the torch path.
+        coords = vn.voxel_coords().reshape(-1, 3)
+        flat_t = vt.flat_index(coords)
+        mean_n, w_n = vn.channels["color"].mean(torch.arange(vn.n_voxels))
+        both = (w_n > 0) & (flat_t >= 0)
+        mean_t, w_t = vt.channels["color"].mean(flat_t[both])
+        seen = w_t > 0
+        assert int(seen.sum()) > 0.99 * int(both.sum())
+        diff = (mean_n[both][seen] - mean_t[seen]).abs()
+        assert float((diff > 1.0).float().mean()) < 0.002  # rounding at pixel edges only
 
     @pytest.mark.gpu
     def test_cuda_matches_cpu(self, redkitchen):

@@ -130,20 +130,30 @@ def integrate_tsdf(
     view_w,
     tsdf_sum,
     weight,
+    rgb,
+    color_sum,
+    color_w,
+    band_max_sdf,
     band_flat,
     band_uv,
     band_w,
     band_count,
     band_sdf,
 ):
-    """Running-average TSDF update of every voxel of the touched blocks.
+    """Running-average TSDF update of every voxel of the touched blocks, and of their colour.
 
     ``view_w`` is an (h, w) per-pixel weight image, or empty for weight 1 everywhere.
 
-    Voxels whose signed distance lies within the truncation band are also listed, per touched
-    block ``t``, in ``band_*[t * B^3 : t * B^3 + band_count[t]]`` (flat voxel index,
-    colour-camera pixel position and depth (u, v, z), view weight, signed distance in metres),
-    which the channel kernels then consume.
+    Colour: every voxel within the truncation band adds the bilinear sample of ``rgb`` (H, W, 3)
+    uint8 at its colour-camera projection to the dense channel ``color_sum`` (flat voxel, 3) /
+    ``color_w`` (what :func:`accumulate_channel` would add from the band; ``rgb`` empty: no
+    colour channel).
+
+    Band: voxels within ``band_max_sdf`` metres of this frame's surface (what the map channels
+    sample; 0: none) are listed, per touched block ``t``, in
+    ``band_*[t * B^3 : t * B^3 + band_count[t]]`` (flat voxel index, colour-camera pixel
+    position and depth (u, v, z), view weight, signed distance in metres), which the channel
+    kernels then consume.
     """
     h, w = depth.shape
     nvox = bdim * bdim * bdim
@@ -151,6 +161,8 @@ def integrate_tsdf(
     fxc, fyc, cxc, cyc = K_color[0, 0], K_color[1, 1], K_color[0, 2], K_color[1, 2]
     R, C = T_cam_world, T_color_depth
     weighted = view_w.shape[0] > 0
+    has_color = rgb.shape[0] > 0
+    H, W = rgb.shape[0], rgb.shape[1]
     for t in nb.prange(n_touched):
         b = touched[t]
         base = t * nvox
@@ -195,15 +207,60 @@ def integrate_tsdf(
                         continue
                     xc = C[0, 0] * x + C[0, 1] * y + C[0, 2] * z + C[0, 3]
                     yc = C[1, 0] * x + C[1, 1] * y + C[1, 2] * z + C[1, 3]
+                    # float32, as the band stores them (the same samples either way)
+                    uc = np.float32(fxc * xc / zc + cxc)
+                    vc = np.float32(fyc * yc / zc + cyc)
+                    f = np.int64(b) * nvox + i
+                    if has_color:
+                        _add_color(rgb, uc, vc, W, H, wv, color_sum, color_w, f)
+                    if abs(sdf) >= band_max_sdf:
+                        continue
                     e = base + cnt
-                    band_flat[e] = np.int64(b) * nvox + i
-                    band_uv[e, 0] = fxc * xc / zc + cxc
-                    band_uv[e, 1] = fyc * yc / zc + cyc
+                    band_flat[e] = f
+                    band_uv[e, 0] = uc
+                    band_uv[e, 1] = vc
                     band_uv[e, 2] = zc
                     band_w[e] = wv
                     band_sdf[e] = sdf
                     cnt += 1
         band_count[t] = cnt
+
+
+@nb.njit(inline="always", cache=True)
+def _add_color(rgb, u, v, W, H, wv, color_sum, color_w, f):
+    """Bilinear colour at pixel position (u, v), weighted by ``wv``, into flat voxel ``f``
+    (the arithmetic of :func:`accumulate_channel` on a map whose cells are the pixels)."""
+    if u < -0.5 or v < -0.5 or u > W - 0.5 or v > H - 0.5:
+        return
+    i0, fy = _pixel_pos(H, v)
+    j0, fx = _pixel_pos(W, u)
+    i1 = min(i0 + 1, H - 1)
+    j1 = min(j0 + 1, W - 1)
+    w00 = (1 - fy) * (1 - fx)
+    w01 = (1 - fy) * fx
+    w10 = fy * (1 - fx)
+    w11 = fy * fx
+    for c in range(3):
+        s = (
+            w00 * rgb[i0, j0, c]
+            + w01 * rgb[i0, j1, c]
+            + w10 * rgb[i1, j0, c]
+            + w11 * rgb[i1, j1, c]
+        )
+        color_sum[f, c] += wv * s
+    color_w[f] += wv
+
+
+@nb.njit(inline="always", cache=True)
+def _pixel_pos(n, p):
+    """:func:`_grid_pos` on the grid of pixel centres 0, 1, ..., n - 1."""
+    if n == 1 or p <= 0.0:
+        return 0, 0.0
+    if p >= n - 1:
+        return n - 2, 1.0
+    q = np.float64(p)
+    i = min(int(q), n - 2)
+    return i, q - i
 
 
 @nb.njit(inline="always", cache=True)

@@ -238,10 +238,16 @@ class Volume:
             depth, frame.K_depth, mode=self.config.weight_mode, confidence=frame.confidence
         )
         if self.backend == "numba":
-            rows, band = self._integrate_numba(frame, depth, T_world_cam, T_cam_world, view_w)
+            # Colour is fused inside the TSDF kernel; the band lists only what maps sample.
+            band_m = self.config.channel_band_m if maps else 0.0
+            rows, band = self._integrate_numba(
+                frame, depth, T_world_cam, T_cam_world, view_w, band_m
+            )
         else:
             rows, band = self._integrate_torch(frame, depth, T_world_cam, T_cam_world, view_w)
         for name, ch in self.channels.items():
+            if name == COLOR.name and self.backend == "numba":
+                continue
             if name == COLOR.name:
                 h, w = frame.color_hw
                 ch.accumulate(
@@ -277,7 +283,7 @@ class Volume:
         self.view_origin_sum += T_world_cam[:3, 3]
         return len(rows)
 
-    def _integrate_numba(self, frame, depth, T_world_cam, T_cam_world, view_w):
+    def _integrate_numba(self, frame, depth, T_world_cam, T_cam_world, view_w, band_m):
         cfg = self.config
         K = frame.K_depth.astype(np.float64)
         stride = cfg.pixel_stride(depth.shape[1])
@@ -334,6 +340,8 @@ class Volume:
             view_w,
             self._tsdf_sum.numpy(),
             self._weight.numpy(),
+            *self._color_arrays(frame),
+            band_m,
             band_flat,
             band_uv,
             band_w,
@@ -341,6 +349,18 @@ class Volume:
             band_sdf,
         )
         return touched[:n_touched], (band_flat, band_uv, band_w, band_count, band_sdf)
+
+    def _color_arrays(self, frame: Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What the numba TSDF kernel adds colour from and to: the frame's RGB and the colour
+        channel's sums and weights (all empty without a colour channel)."""
+        ch = self.channels.get(COLOR.name)
+        if ch is None:
+            return (
+                np.zeros((0, 0, 3), np.uint8),
+                np.zeros((0, 3), np.float32),
+                np.zeros(0, np.float32),
+            )
+        return np.ascontiguousarray(frame.rgb, np.uint8), ch.sum.numpy(), ch.w.numpy()
 
     def _band_buffers(self, n_touched: int) -> tuple[np.ndarray, ...]:
         """The numba kernels' per-frame band arrays for ``n_touched`` blocks (``B^3`` entries
