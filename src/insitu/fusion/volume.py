@@ -2,8 +2,10 @@
 
 Storage is sparse in blocks of ``B^3`` voxels, allocated only where the truncation band of
 observed depth reaches, so no bounds are needed in advance and frames can be added at any time.
-Every running average is kept as (weighted sum, weight): two volumes fused from disjoint frame
-sets merge by addition into the volume fused from all frames (up to float rounding).
+Every running average is kept as (weighted sum, weight), and the wide pooled channels as
+(fp16 mean, weight): two volumes fused from disjoint frame sets merge into the volume fused
+from all frames (up to float rounding; pooled means to fp16 precision, see
+:mod:`insitu.fusion.channels`).
 
 On CPU the per-frame work runs in numba kernels; on CUDA (or with ``backend="torch"``) in
 torch ops that compute the same thing.
