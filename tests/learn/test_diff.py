@@ -160,3 +160,32 @@ def test_a_state_with_nothing_to_count_has_no_f1():
     pooled = pooled_prf(rooms)
     assert pooled["moved"]["f1"] is None
     assert pooled["missing"]["f1"] == prf(1, 1, 0)["f1"] == 2 / 3
+
+
+def test_a_moved_object_the_encoder_sees_differently_is_moved(diff, days, trained):
+    """At its new place an object's features can change (another context, other light):
+    the encoder's cues then say "another object", but its old place is vacated and it stands
+    where space was free, so it is moved, not missing plus a new object."""
+    from insitu.learn.diff import DiffConfig
+
+    truth = {c.instance_id: c for c in days["changes"]}
+    moved = next(
+        o for o in diff.by_state("moved") if truth[days["tracked"][o.key]].state == "moved"
+    )
+    scene = days["scene2"]
+    feats = np.array(scene.voxel_features, dtype=np.float32)
+    ids = [scene.object(k).object_id for k in [moved.matched, *moved.parts]]
+    m = np.isin(scene.voxel_object, ids)
+    v = np.random.default_rng(1).standard_normal(feats.shape[1])
+    feats[m] = v / np.linalg.norm(v)
+    changed = dataclasses.replace(scene, voxel_features=feats.astype(np.float16))
+    d = diff_versions(days["taught"], changed, trained.model, days["pers"])
+    again = d.object(moved.key)
+    assert again.state == "moved" and again.matched in [moved.matched, *moved.parts]
+    assert not {moved.matched, *moved.parts} & {k for n in d.new for k in [n.key, *n.parts]}
+    np.testing.assert_allclose(again.displacement_m, moved.displacement_m, atol=0.03)
+    # Without the vacated-place evidence the same pair is too far apart to match.
+    d0 = diff_versions(
+        days["taught"], changed, trained.model, days["pers"], config=DiffConfig(match_relocated=0)
+    )
+    assert d0.object(moved.key).state == "missing"

@@ -24,6 +24,7 @@ from insitu.learn.matching import (
     Match,
     Matcher,
     Placement,
+    candidates,
     new_groups,
     object_adjacency,
     occupied_fractions,
@@ -61,6 +62,10 @@ class DiffConfig:
     a moved object within 0.26 of itself, the nearest object to a missing one no closer
     than 0.41. The distances are scaled by the scan's own object differences (see
     :mod:`insitu.learn.evidence`), so the bars do not depend on the encoder."""
+    match_relocated: float = 0.7
+    """Largest combined distance of a remembered object found nowhere whose old place is
+    vacated and an object in space that was free (one that would be new), mutually nearest:
+    the object moved there (see :meth:`insitu.learn.matching.Matcher.relocate`)."""
     max_old_surface_fraction: float = 0.5
     """An unmatched object is new only if at most this fraction of it lies on old surfaces
     (a new object takes space that was free; see docs/diff.md)."""
@@ -275,7 +280,7 @@ def diff_versions(
     reg = registration or register_scenes(old, new, seed=cfg.seed)
     vs = old.voxel_size_m
     thr = max(cfg.move_threshold_voxels * vs, 2.0 * reg.residual_m)
-    things = [o.key for o in new.objects if not o.stuff]  # walls and floors are not candidates
+    things = candidates(new)
     ids, class_dist = identify_with_distances(
         model,
         new,
@@ -313,11 +318,33 @@ def diff_versions(
     claimed: set[str] = set()
     r = cfg.surface_voxels * vs
     adjacency = object_adjacency(new, things)
+    matcher = None
+    up = up_axis(old)
+
+    def found(matches: dict[int, Match]) -> None:
+        """Place each match (unchanged or moved, fragments) into ``results``."""
+        for i in sorted(matches):
+            j = trained[i][0]
+            match, placement = settle(
+                matches[i],
+                old_shapes[i].points,
+                new_pts,
+                claimed=claimed,
+                centroid_old=results[j].centroid_old,
+                move_threshold_m=thr,
+                up=up,
+                voxel_size_m=vs,
+                radius_m=r,
+                fragment_fraction=cfg.in_place_fraction,
+            )
+            claimed.update(match.parts)
+            results[j] = _found(results[j], match, placement)
+
     if trained and new_shapes:
         refs = describe(
             old,
             old_mem,
-            [o.key for o in old.objects if not o.stuff and o.key not in personalization.tracked],
+            [k for k in candidates(old) if k not in personalization.tracked],
         )
         matcher = Matcher(
             old_shapes,
@@ -335,39 +362,46 @@ def diff_versions(
         )
         matches = matcher.match()
         claimed = matcher.claimed
-        up = up_axis(old)
-        for i in sorted(matches):
-            j = trained[i][0]
-            match, placement = settle(
-                matches[i],
-                old_shapes[i].points,
-                new_pts,
-                claimed=claimed,
-                centroid_old=results[j].centroid_old,
-                move_threshold_m=thr,
-                up=up,
-                voxel_size_m=vs,
-                radius_m=r,
-                fragment_fraction=cfg.in_place_fraction,
-            )
-            claimed.update(match.parts)
-            results[j] = _found(results[j], match, placement)
-    missing = {od.key: old_pts[od.key] for od in results if od.state == "missing"}
-    if missing:
-        occupied = occupied_fractions(
-            missing,
-            reg.apply(np.asarray(new.voxel_coords) * new.voxel_size_m),
-            radius_m=cfg.surface_voxels * old.voxel_size_m,
-        )
-        results = [
-            dataclasses.replace(od, occupied_fraction=occupied[od.key])
-            if od.key in occupied
-            else od
-            for od in results
-        ]
+        found(matches)
+    new_surface = reg.apply(np.asarray(new.voxel_coords) * new.voxel_size_m)
+    occupied = occupied_fractions(
+        {od.key: old_pts[od.key] for od in results if od.state == "missing"},
+        new_surface,
+        radius_m=r,
+    )
     # Surfaces the old version still has: all but those of remembered objects now gone.
     gone = [old.object(od.key).object_id for od in results if od.state in ("missing", "moved")]
-    still = np.asarray(old.voxel_coords)[~np.isin(old.voxel_object, gone)] * vs
+    still = cKDTree(np.asarray(old.voxel_coords)[~np.isin(old.voxel_object, gone)] * vs)
+
+    def groups_now():
+        return new_groups(
+            new,
+            [k for k in things if k not in claimed],
+            adjacency=adjacency,
+            new_points=new_pts,
+            old_surface=still,
+            radius_m=r,
+            min_voxels=cfg.min_new_voxels,
+            max_old_surface_fraction=cfg.max_old_surface_fraction,
+        )
+
+    groups = groups_now()
+    if matcher is not None and groups:
+        # An object found nowhere whose place is vacated, and an object where space was free:
+        # moved, when the two look alike (docs/diff.md, "Matching").
+        left = [
+            i
+            for i, (j, _) in enumerate(trained)
+            if results[j].state == "missing" and occupied[results[j].key] < cfg.in_place_fraction
+        ]
+        relocated = matcher.relocate(left, [g.keys for g in groups], bar=cfg.match_relocated)
+        if relocated:
+            found(relocated)
+            groups = groups_now()
+    results = [
+        dataclasses.replace(od, occupied_fraction=occupied[od.key]) if od.state == "missing" else od
+        for od in results
+    ]
     labels_of = {e.index: e.label for e in model.labels.entries}
     tracked_index = {c for _, c in trained}
     look = {
@@ -375,16 +409,6 @@ def diff_versions(
         for k in things
         if k not in claimed and by_key[k].index in tracked_index
     }
-    groups = new_groups(
-        new,
-        [o.key for o in new.objects if not o.stuff and o.key not in claimed and o.key in by_key],
-        adjacency=adjacency,
-        new_points=new_pts,
-        old_surface=cKDTree(still),
-        radius_m=cfg.surface_voxels * new.voxel_size_m,
-        min_voxels=cfg.min_new_voxels,
-        max_old_surface_fraction=cfg.max_old_surface_fraction,
-    )
     new_list = [
         NewObject(
             g.keys[0],
@@ -420,6 +444,7 @@ def _found(od: ObjectDiff, match: Match, placement: Placement) -> ObjectDiff:
         motion=placement.motion,
         displacement_m=placement.displacement_m,
         rotation_deg=placement.rotation_deg,
+        occupied_fraction=None,
     )
 
 

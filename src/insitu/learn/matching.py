@@ -21,6 +21,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from insitu.learn.evidence import (
+    CUES,
     Evidence,
     ObjectShape,
     evidence_scales,
@@ -30,6 +31,21 @@ from insitu.learn.evidence import (
 from insitu.learn.register import object_motion, rotation_angle, transform_points
 from insitu.scene.geometry import voxel_edges
 from insitu.scene.scene import Scene
+from insitu.scene.structure import ROLES
+
+
+def candidates(scene: Scene) -> list[str]:
+    """Keys of the objects of ``scene`` a remembered object can be found as: all but the
+    room's structure (floor, walls, ceiling: stuff objects of a class named by the role
+    word, as :mod:`insitu.scene.objects` assigns them). An object-sized stuff object (an
+    encoder that names a couch's cushion "fruit" or a chair's seat "platform") is a
+    candidate: how a piece was named does not change what it is."""
+    roles = set(ROLES.values())
+    return [
+        o.key
+        for o in scene.objects
+        if not (o.stuff and o.class_name.lower().split("-")[0].split(" ")[0] in roles)
+    ]
 
 
 @dataclass(frozen=True)
@@ -126,7 +142,7 @@ class Matcher:
         self.adjacency, self.radius_m = adjacency, radius_m
         self.in_place_fraction = in_place_fraction
         self.bars = (match_in_place, match_elsewhere)
-        self.scales = evidence_scales(self.old, list(refs), model_scale)
+        self.scales = evidence_scales(self.old, [*self.old, *refs], model_scale)
         self.col = {x.key: j for j, x in enumerate(self.new)}
         self.claimed: set[str] = set()
         """New keys taken by a match (matched or a part)."""
@@ -145,6 +161,30 @@ class Matcher:
         if rows and groups:
             matches.update(self._take(rows, groups))
         return matches
+
+    def relocate(self, rows: list[int], groups: list[list[str]], *, bar: float) -> dict[int, Match]:
+        """Matches between remembered objects ``rows`` that left their place (found nowhere,
+        their old surface vacated) and ``groups`` of new keys in space that was free (what
+        would be reported new), judged on the object's own appearance: its colours and its
+        extents, each within ``bar``, one to one and mutually nearest among them.
+
+        The two spatial facts are evidence of a move that owes nothing to the encoder, whose
+        cues are the weak ones here: in another context an object's features change (the
+        model's and the features' cues then call it another object), and they are the
+        same for a look-alike of its class that was added while it was removed. Mutual
+        nearness keeps a removed object from taking an added one that falls within the bar
+        while another fits better. docs/diff.md ("Matching") gives the measurements."""
+        if not rows or not groups or bar <= 0:
+            return {}
+        ev, _ = self.evidence(rows, groups, place=False)
+        own = ev.cues[[CUES.index("color"), CUES.index("shape")]].max(0)
+        out = {}
+        for a, b in assign(own, np.zeros(own.shape, bool), match_in_place=bar, match_elsewhere=bar):
+            if own[a].argmin() != b or own[:, b].argmin() != a:
+                continue
+            out[rows[a]] = Match(groups[b][0], list(groups[b][1:]), False, ev.explain(a, b))
+            self.claimed.update(groups[b])
+        return out
 
     def evidence(
         self, rows: list[int], groups: list[list[str]], *, place: bool = True
