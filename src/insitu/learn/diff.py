@@ -56,16 +56,22 @@ class DiffConfig:
     match_elsewhere: float = 0.33
     """Largest combined distance of a pair that is not in place (a moved object).
 
-    Both bars are calibrated on eight synthetic day-1 / day-2 rooms (four with the oracle
-    encoder, four with ``bridge:lite0``; ``benchmarks/insitu_learning.py``): the same
-    object where it was came within 0.39, anything else in its place no closer than 0.60;
-    a moved object within 0.26 of itself, the nearest object to a missing one no closer
-    than 0.41. The distances are scaled by the scan's own object differences (see
-    :mod:`insitu.learn.evidence`), so the bars do not depend on the encoder."""
+    Both bars hold on five synthetic day-1 / day-2 rooms (seeds 21 and 7 of
+    ``benchmarks/insitu_learning.py`` with the oracle encoder and with ``bridge:lite0``, and
+    the demo room at 4 cm with sensor effects), the user played from the ground truth: the
+    same object where it was came within 0.22 of itself, a moved object matched here within
+    0.26, and the nearest object to a removed one was no closer than 0.43. The distances
+    are scaled by the scan's own object differences (see :mod:`insitu.learn.evidence`), so
+    the bars do not depend on the encoder. Objects moved far that the encoder sees
+    differently (0.61 with ``bridge:lite0``) are found by ``match_relocated``."""
     match_relocated: float = 0.7
-    """Largest combined distance of a remembered object found nowhere whose old place is
-    vacated and an object in space that was free (one that would be new), mutually nearest:
-    the object moved there (see :meth:`insitu.learn.matching.Matcher.relocate`)."""
+    """Largest scaled colour and extents distances between a remembered object found
+    nowhere whose old place is vacated and an object standing where space was free (one
+    that would be new), mutually nearest: the object moved there (see
+    :meth:`insitu.learn.matching.Matcher.relocate`). On the same five rooms the objects
+    moved were within 0.49 of themselves on both cues, every other such pair (a removed
+    object and an added one, often of its class) at 1.00 or more on one of them; 0.7 is
+    about their geometric mean."""
     max_old_surface_fraction: float = 0.5
     """An unmatched object is new only if at most this fraction of it lies on old surfaces
     (a new object takes space that was free; see docs/diff.md)."""

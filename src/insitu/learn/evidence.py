@@ -133,7 +133,8 @@ def evidence_scales(
 ) -> np.ndarray:
     """(len(CUES),) what each cue's distance is divided by: ``model_scale`` for the model,
     and for the others the median distance between the ``old`` objects and the other
-    thing objects of their version (``references``)."""
+    objects of their version in ``references`` (which may hold ``old`` themselves: an
+    object is not compared with itself)."""
     scales = np.ones(len(CUES))
     scales[0] = model_scale
     if old and references:
@@ -159,7 +160,7 @@ def gather_evidence(
 
     Args:
         old: the remembered objects (old version); new: candidate objects (new version).
-        references: the other thing objects of the old version (they set the scales).
+        references: objects of the old version (they set the scales; ``old`` among them).
         model_distance: (n_old, n_new) the model's distance of each new object to each
             old object's class.
         model_scale: the model's distance between different training objects.

@@ -107,11 +107,11 @@ class NewGroup:
 
 
 class Matcher:
-    """Pairs remembered objects (``old``) with thing objects of the new version (``new``).
+    """Pairs remembered objects (``old``) with candidates of the new version (``new``).
 
-    The cue scales are computed once, from all remembered objects (``refs`` add the old
-    version's other thing objects), so every comparison (single objects, grown matches,
-    unions) is on one scale.
+    The cue scales are computed once, from the remembered objects against each other and
+    against ``refs`` (the old version's other candidates), so every comparison (single
+    objects, grown matches, unions, relocations) is on one scale.
 
     Args:
         old, new: the shapes compared (new ones with their points in the old frame).
