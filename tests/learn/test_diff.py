@@ -189,3 +189,36 @@ def test_a_moved_object_the_encoder_sees_differently_is_moved(diff, days, traine
         days["taught"], changed, trained.model, days["pers"], config=DiffConfig(match_relocated=0)
     )
     assert d0.object(moved.key).state == "missing"
+
+
+def test_carried_merges_leave_stuff_pieces_out(diff, days):
+    """A piece named by a stuff class can be found as part of an object, but stuff cannot be
+    merged: the carried-over actions replay on the new version."""
+    from insitu.learn.actions import replay
+
+    scene = days["scene2"]
+    found = next(o for o in diff.objects if o.matched)
+    floor = next(o.key for o in scene.objects if o.stuff)
+    other = next(
+        o.key
+        for o in scene.objects
+        if not o.stuff
+        and o.key not in {found.matched, *found.parts}
+        and o.key not in {k for d in diff.objects if d.matched for k in [d.matched, *d.parts]}
+    )
+    objects = [
+        dataclasses.replace(o, parts=[*o.parts, floor, other]) if o.key == found.key else o
+        for o in diff.objects
+    ]
+    d = dataclasses.replace(diff, objects=objects, stuff=frozenset([floor]))
+    actions = d.carry_forward(base="v000")
+    merges = [a for a in actions if a["action"] == "merge"]
+    mine = next(a for a in merges if a["keys"][0] == found.matched)
+    assert floor not in mine["keys"] and other in mine["keys"]
+    _, pers = replay(scene, actions)
+    assert found.matched in pers.tracked
+    # A match that is itself a stuff piece is remembered, not merged into.
+    d2 = dataclasses.replace(diff, objects=objects, stuff=frozenset([found.matched]))
+    assert not [
+        a for a in d2.carry_forward() if a["action"] == "merge" and a["keys"][0] == found.matched
+    ]

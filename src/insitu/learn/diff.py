@@ -202,6 +202,10 @@ class Diff:
     lookalikes: list[NewObject] = field(default_factory=list)
     """Objects (of at least ``min_new_voxels``) the model takes for a remembered object that
     was found elsewhere; those that pass the space check are in :attr:`new` too."""
+    stuff: frozenset[str] = frozenset()
+    """Keys of the new version's stuff objects among the matches (pieces named by a stuff
+    class can be found, but a stuff object cannot be merged: :meth:`carry_forward` leaves
+    them out of the merges it writes)."""
 
     def by_state(self, state: str) -> list[ObjectDiff]:
         return [o for o in self.objects if o.state == state]
@@ -221,7 +225,8 @@ class Diff:
         self, taught: Personalization | None = None, *, base: str | None = None
     ) -> list[dict]:
         """Actions for the new version that keep what the user taught, for every remembered
-        object found there: its fragments merged into it, the object remembered under its
+        object found there: its fragments merged into it (but pieces named by a stuff class,
+        which cannot be merged), the object remembered under its
         old label, and its personal name. Each action says where it comes from
         (``"carried_from": {"version": base, "key": old key}``). Logged on the new version,
         they also let fine-tuning there draw the found objects as their labels, not as null
@@ -239,8 +244,9 @@ class Diff:
             if o.matched is None or o.matched in taught.tracked or o.label in labels_there:
                 continue
             src = {"carried_from": {"version": base, "key": o.key}}
-            if o.parts:
-                out.append({"action": "merge", "keys": [o.matched, *o.parts], **src})
+            parts = [k for k in o.parts if k not in self.stuff]
+            if parts and o.matched not in self.stuff:
+                out.append({"action": "merge", "keys": [o.matched, *parts], **src})
             out.append({"action": "remember", "key": o.matched, "label": o.label, **src})
             if o.name:
                 out.append({"action": "rename", "key": o.matched, "name": o.name, **src})
@@ -433,7 +439,10 @@ def diff_versions(
         for o in new.objects
         if o.key in look and o.n_voxels >= cfg.min_new_voxels
     ]
-    return Diff(results, new_list, reg, thr, ids, lookalikes)
+    stuff = frozenset(
+        k for od in results if od.matched for k in [od.matched, *od.parts] if new.object(k).stuff
+    )
+    return Diff(results, new_list, reg, thr, ids, lookalikes, stuff)
 
 
 def _found(od: ObjectDiff, match: Match, placement: Placement) -> ObjectDiff:
