@@ -7,6 +7,7 @@ from __future__ import annotations
 import base64
 import json
 import threading
+import time
 
 import httpx
 import numpy as np
@@ -105,18 +106,31 @@ def _server_heat(api: str, space: str, text: str) -> dict[str, tuple[int, list[i
     }
 
 
-def _wait_painted(page, fused: int) -> None:
-    """Until the page has painted every live chunk it draws with a heat answer for the mesh
-    it has, made from a scene of ``fused`` frames."""
+def _meshed_seq(api: str, space: str, fused: int) -> int:
+    """The server's mesh sequence number once the surface of all ``fused`` frames is meshed
+    (the mesh trails fusion by up to one mesh interval, longer on a busy machine)."""
+    deadline = time.monotonic() + 60
+    while True:
+        status = httpx.get(f"{api}/spaces/{space}/live", headers=AUTH).json()
+        if status["meshed"] >= fused:
+            return status["mesh_seq"]
+        assert time.monotonic() < deadline, f"the mesh never caught up with {fused} frames"
+        time.sleep(0.1)
+
+
+def _wait_painted(page, api: str, space: str, fused: int) -> None:
+    """Until the page draws the mesh of all ``fused`` frames and has painted every chunk of
+    it with a heat answer made from a scene of those frames."""
+    seq = _meshed_seq(api, space, fused)
     page.wait_for_function(
-        """([n]) => {
+        """([n, want]) => {
           const l = window.insitu.live, s = window.insitu.state.search;
           const [seq, counts] = (document.body.dataset.liveHeat || '').split(':');
           const [painted, total] = (counts || '').split('/').map(Number);
-          return s?.live && s.fused === n && l.status?.fused === n && Number(seq) === l.seq
-            && total > 0 && painted === total;
+          return s?.live && s.fused === n && l.status?.fused === n && l.seq >= want
+            && Number(seq) === l.seq && total > 0 && painted === total;
         }""",
-        arg=[fused],
+        arg=[fused, seq],
         timeout=30_000,
     )
 
@@ -140,7 +154,7 @@ def test_search_while_scanning_paints_the_growing_live_mesh(page, live_viewer, d
     page.wait_for_function("() => (document.body.dataset.live || '').split(':')[2] > 0")
     page.fill("#search-text", target)
     page.click("#search-go")
-    _wait_painted(page, 5)
+    _wait_painted(page, api, "scan", 5)
     assert page.locator("#results li .tag").first.inner_text() == target
     assert page.locator("#heat-legend").is_visible()
     drawn, served = _drawn_chunks(page), _server_heat(api, "scan", target)
@@ -157,7 +171,7 @@ def test_search_while_scanning_paints_the_growing_live_mesh(page, live_viewer, d
             ws.send(encode_frame(f, color_format="png"))
             while json.loads(ws.recv())["type"] not in ("fused", "dropped", "error"):
                 pass
-    _wait_painted(page, len(frames))
+    _wait_painted(page, api, "scan", len(frames))
     later, served = _drawn_chunks(page), _server_heat(api, "scan", target)
     assert set(later) - set(drawn), "the later frames added chunks"
     for key, (revision, _, colors) in later.items():

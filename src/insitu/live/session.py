@@ -147,6 +147,8 @@ class LiveSession:
         self._seen: set[int] = {e.index for e in replay}
         self._fused: list[int] = []
         self._unmeshed: list[float] = []
+        self._meshed = 0
+        """Frames fused before the mesh's last update began (their surface is in the mesh)."""
         self._cv = threading.Condition()
         self._busy = bool(replay)  # until the recorded frames are fused again
         self._accepting = True
@@ -418,7 +420,10 @@ class LiveSession:
         ``mesh_interval_s``); returns the mesh sequence number."""
         with self._cv:
             arrivals, self._unmeshed = self._unmeshed, []
+            fused = self.counts.fused
         seq = self.mesh.update()
+        with self._cv:
+            self._meshed = max(self._meshed, fused)
         now = time.perf_counter()
         self.mesh_latency_s.extend(now - a for a in arrivals)
         return seq
@@ -428,6 +433,7 @@ class LiveSession:
         with self._cv:
             c = dataclasses.asdict(self.counts)
             queue = len(self._queue)
+            meshed = self._meshed
         lat = sorted(self.mesh_latency_s)
         return {
             "type": "stats",
@@ -436,6 +442,7 @@ class LiveSession:
             "queue_frames": self.config.queue_frames,
             "feature_stride": self._stride,
             "mesh_seq": self.mesh.seq,
+            "meshed": meshed,
             "mesh_latency_p50_ms": round(1000 * lat[len(lat) // 2], 1) if lat else None,
         }
 
