@@ -77,10 +77,11 @@ def _process(capture: Path, data: Path, args) -> Path:
         fusion=FusionConfig(voxel_size_m=args.voxel),
         vocabulary_file=str(vocab),
         cache_dir=args.cache,
-        save_volume=False,
+        keep_volume=args.keep is not None,
     )
     t0 = time.perf_counter()
-    version = process_capture(Store(data / "store"), "scannet0000", capture, opts, progress=True)
+    store = Store((args.keep or data) / "store")
+    version = process_capture(store, "scannet0000", capture, opts, progress=True)
     t = version.manifest["timings"]
     print(
         f"processed in {time.perf_counter() - t0:.1f} s (encode {t['encode_ms_per_frame']:.0f} "
@@ -147,6 +148,9 @@ def main() -> int:
     ap.add_argument("--voxel", type=float, default=0.04, help="voxel size in metres")
     ap.add_argument("--cache", default=None, help="feature cache folder (default: the user's)")
     ap.add_argument("--version-dir", type=Path, help="rebuild and score this processed version")
+    ap.add_argument(
+        "--keep", type=Path, help="keep the processed version and its volume in DIR/store"
+    )
     ap.add_argument(
         "--python",
         default=str(SNET / "venv" / "bin" / "python"),

@@ -176,7 +176,8 @@ def add_object_features(
     config: AppearanceConfig | None = None,
 ) -> int:
     """Encode each thing object's best views into ``scene.object_features`` and name the
-    objects from crop and fused evidence together; returns the number of objects viewed.
+    objects from their pooled surface feature and their views together; returns the number
+    of objects viewed.
 
     ``text_embeddings``: (C, D) prompts of the scene's vocabulary in the encoder's space (for
     naming); without them, names stay as they are.
@@ -197,42 +198,76 @@ def add_object_features(
         norm = np.linalg.norm(feats, axis=1, keepdims=True)
         feats = np.where(norm > 0, feats / np.maximum(norm, 1e-12), 0).astype(np.float32)
     scene.object_features = feats.astype(np.float16)
-    if text_embeddings is not None and views:
-        _rename(scene, feats, text_embeddings, list(views), cfg)
+    if text_embeddings is not None:
+        temperature = float(getattr(encoder, "zero_shot_temperature", 0.01))
+        name_objects(scene, text_embeddings, temperature=temperature, config=cfg)
     return len(views)
 
 
-def _rename(scene: Scene, feats, text_embeddings, viewed: list[int], cfg) -> None:
-    """Name viewed thing objects by the product of crop and fused class evidence."""
+def _softmax(logits: np.ndarray) -> np.ndarray:
+    p = np.exp(logits - logits.max(1, keepdims=True))
+    return p / p.sum(1, keepdims=True)
+
+
+def name_objects(
+    scene: Scene,
+    text_embeddings: torch.Tensor,
+    *,
+    temperature: float,
+    config: AppearanceConfig | None = None,
+) -> None:
+    """Name every thing object by its pooled evidence: the mean feature of its surface
+    voxels classified against the vocabulary's prompts as one object (as OpenScene and
+    ConceptGraphs classify fused 3D features), plus its views' evidence where it was viewed
+    (log-probabilities added with ``evidence_weight``). Both are calibrated over the scene's
+    thing objects weighted by their size (:mod:`insitu.scene.calibrate`), so a prompt that is
+    close to every object (a hub) does not name them all.
+
+    Pooling the features first averages out the noise of single cells before the softmax;
+    the mean of per-voxel probabilities (what the segments are named by) lets a few
+    confident cells of a hub class outvote the object's consistent but weaker evidence."""
+    cfg = config or AppearanceConfig()
     vocab = scene.vocabulary
     things = ~np.asarray(vocab.stuff)
+    objs = [o for o in scene.objects if not o.stuff]
+    if not objs or not things.any():
+        return
     T = text_embeddings.float().numpy()
-    temperature = 0.05  # cosine similarities of unit vectors, spread to probabilities
-    logits = feats[viewed] @ T.T / temperature
-    logits[:, ~things] = -np.inf
-    p = np.exp(logits - logits.max(1, keepdims=True))
-    p /= p.sum(1, keepdims=True)
-    q_crop = cal.calibrate(p, cal.class_prior(p))
-    vo = np.asarray(scene.voxel_object)
-    sums = torch.zeros((len(scene.objects) + 1, len(vocab)), dtype=torch.float64)
+    vo = np.asarray(scene.voxel_object, dtype=np.int64)
+    K = len(scene.objects) + 1
+    sums = torch.zeros((K, T.shape[1]), dtype=torch.float32)
     sums.index_add_(
-        0,
-        torch.from_numpy(vo.astype(np.int64)),
-        torch.from_numpy(np.asarray(scene.voxel_probs, dtype=np.float64)),
+        0, torch.from_numpy(vo), torch.from_numpy(np.asarray(scene.voxel_features, np.float32))
     )
-    fused_all = (
-        sums / torch.from_numpy(np.bincount(vo, minlength=len(sums))).clamp(min=1)[:, None]
-    ).numpy()
-    for row, oid in enumerate(viewed):
-        o = scene.objects[oid - 1]
-        fused = fused_all[oid]
-        score = np.log(np.maximum(fused, 1e-9)) + cfg.evidence_weight * np.log(
-            np.maximum(q_crop[row], 1e-9)
-        )
-        score[~things] = -np.inf
-        cls = int(np.argmax(score))
+    sums = sums.numpy().astype(np.float64)
+    size = np.bincount(vo, minlength=K).astype(np.float64)
+    ids = np.array([o.object_id for o in objs])
+    pooled = sums[ids] / np.maximum(np.linalg.norm(sums[ids], axis=1, keepdims=True), 1e-12)
+    weight = size[ids]
+
+    def calibrated(f: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        logits = f @ T.T / temperature
+        logits[:, ~things] = -np.inf
+        p = _softmax(logits)
+        prior = cal.class_prior(p[rows], weight[rows])
+        return cal.calibrate(p, prior)
+
+    score = np.log(np.maximum(calibrated(pooled, np.ones(len(ids), bool)), 1e-9))
+    views = np.asarray(scene.object_features, dtype=np.float32)[ids] if (
+        scene.object_features is not None
+    ) else np.zeros((len(ids), T.shape[1]), np.float32)
+    viewed = np.abs(views).sum(1) > 0
+    q_crop = None
+    if viewed.any() and cfg.evidence_weight > 0:
+        q_crop = calibrated(views, viewed)
+        score[viewed] += cfg.evidence_weight * np.log(np.maximum(q_crop[viewed], 1e-9))
+    score[:, ~things] = -np.inf
+    best = score.argmax(1)
+    for row, o in enumerate(objs):
+        cls = int(best[row])
         o.class_index, o.class_name = cls, vocab.names[cls]
-        o.score = float(q_crop[row, cls])
+        if q_crop is not None and viewed[row]:
+            o.score = float(q_crop[row, cls])
     assign_keys(scene.objects)  # keys follow the new names
     cls_of = np.array([-1] + [o.class_index for o in scene.objects], dtype=np.int16)
     scene.voxel_class = np.where(vo > 0, cls_of[vo], scene.voxel_class).astype(np.int16)
