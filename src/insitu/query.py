@@ -43,7 +43,9 @@ class QueryConfig:
     top_k: int = 10
     """Objects returned."""
     include_stuff: bool = False
-    """Rank background objects (walls, floor) too."""
+    """Rank the room's structure (the floor, wall and ceiling classes) too. Other stuff
+    objects (a surface segment named "rug" or "curtain") always rank like things: they are
+    pieces of the room a query can be about."""
     prior_vertices: int = 20
     """An object's score is shrunk towards the scene's mean as if it had this many more
     vertices at that mean: a 7-vertex fragment needs far stronger evidence than a 700-vertex
@@ -52,6 +54,12 @@ class QueryConfig:
     """Share of a vertex's similarity taken from its object's pooled feature."""
     full_z: float = 3.0
     """Standardised similarity drawn at full relevance (1)."""
+    label_blend: float = 0.5
+    """Share of the standardised relevance taken from the scene's labels: each vertex's class
+    (what the objects were named by pooled evidence, or the floor and walls found by
+    geometry) scored by how close the query's text is to that class's prompt. A query that
+    names a class then finds what the scene labelled so; a free text ("where can I sit")
+    spreads over the classes near it."""
 
     def __post_init__(self) -> None:
         if "{}" not in self.template:
@@ -176,6 +184,9 @@ class SceneSearch:
         """Prompt embeddings by text; shareable by searchers of one encoder and template (a
         live session's scene is built again as frames arrive, its texts stay embedded)."""
         self.negatives = list(scene.vocabulary.names)
+        self.vertex_class = np.asarray(scene.vertex_class, dtype=np.int64)
+        # The encoder's similarity scale, for spreading text-to-class similarities.
+        self.text_temperature = float(getattr(encoder, "zero_shot_temperature", 0.01))
 
     def embed(self, texts: list[str]) -> torch.Tensor:
         """(N, D) prompt embeddings, cached per text."""
@@ -208,10 +219,30 @@ class SceneSearch:
         sim = np.where(ok, sim, np.nan).astype(np.float32)
         mu = float(np.nanmean(sim)) if ok.any() else 0.0
         sd = float(np.nanstd(sim)) if ok.any() else 1.0
-        z = ((sim - mu) / max(sd, 1e-12)).astype(np.float32)
+        z = (sim - mu) / max(sd, 1e-12)
+        if self.config.label_blend > 0:
+            z = self._with_labels(z, text, ok)
+        z = z.astype(np.float32)
         relevance = np.where(ok, np.clip(z / self.config.full_z, 0, 1), 0).astype(np.float32)
         objects = self._rank(z, relevance)
         return QueryResult(text, relevance, z, objects, negatives, 1.0 / self.config.full_z)
+
+    def _with_labels(self, z: np.ndarray, text: str, ok: np.ndarray) -> np.ndarray:
+        """``z`` blended with the standardised label evidence, standardised again."""
+        names = list(self.scene.vocabulary.names)
+        T = self.embed([text, *names])
+        affinity = torch.softmax((T[1:] @ T[0]) / self.text_temperature, dim=0).numpy()
+        labelled = ok & (self.vertex_class >= 0)
+        if not labelled.any():
+            return z
+        lab = np.where(labelled, affinity[np.maximum(self.vertex_class, 0)], 0.0)
+        sd = float(lab[ok].std())
+        if sd <= 1e-12:
+            return z
+        b = self.config.label_blend
+        out = (1 - b) * z + b * (lab - float(lab[ok].mean())) / sd
+        out_sd = float(np.nanstd(out[ok]))
+        return (out - float(np.nanmean(out[ok]))) / max(out_sd, 1e-12)
 
     def _rank(self, sim: np.ndarray, relevance: np.ndarray) -> list[RankedObject]:
         ok = np.isfinite(sim)
@@ -222,9 +253,10 @@ class SceneSearch:
         m = self.config.prior_vertices
         mu, mu_r = 0.0, float(relevance[ok].mean()) if ok.any() else 0.0
         ranked = []
+        structure = set() if self.config.include_stuff else _structure_classes(self.scene)
         for o in self.scene.objects:
             n = counts[o.object_id]
-            if n == 0 or (o.stuff and not self.config.include_stuff):
+            if n == 0 or (o.stuff and o.class_index in structure):
                 continue
             ranked.append(
                 RankedObject(
@@ -237,6 +269,14 @@ class SceneSearch:
             )
         ranked.sort(key=lambda r: r.score, reverse=True)
         return ranked[: self.config.top_k]
+
+
+def _structure_classes(scene: Scene) -> set[int]:
+    """Vocabulary indices of the room's structure classes (floor, wall, ceiling and their
+    COCO variants such as "wall-brick")."""
+    from insitu.scene.objects import role_classes
+
+    return {int(i) for classes in role_classes(scene.vocabulary).values() for i in classes}
 
 
 def _object_features(scene: Scene) -> torch.Tensor:

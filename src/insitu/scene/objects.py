@@ -61,7 +61,7 @@ def segment_objects(
     role = structure.role.copy()
     voxel_class = np.full(n, -1, np.int64)
     group = np.zeros(n, np.int64)
-    role_class = _role_classes(vocab)
+    role_class = role_classes(vocab)
     # Over-segment what is not structure; segments lying on a structure plane and touching
     # its voxels are structure too (corners, clutter-occluded strips, noisy normals).
     free = role == NONE
@@ -238,7 +238,7 @@ def _join_fragments(comp, voxel_class, points, free, *, gap_m: float, small_voxe
     return target[comp]
 
 
-def _role_classes(vocab: Vocabulary) -> dict[int, np.ndarray]:
+def role_classes(vocab: Vocabulary) -> dict[int, np.ndarray]:
     """Vocabulary classes per structure role: names that are the role word or start with it
     (COCO's "floor-wood", "wall-brick", "ceiling-merged")."""
     out = {}
