@@ -37,9 +37,7 @@ def _rebuild(version_dir: Path, capture: Path, encoder_spec: str) -> Path:
     scene = scene_from_volume(volume, old.vocabulary, encoder_name=old.encoder_name)
     t1 = time.perf_counter()
     describe_objects(scene, _view_frames(capture, ProcessOptions()), load_encoder(encoder_spec))
-    print(
-        f"scene rebuilt in {t1 - t0:.2f} s, object views in {time.perf_counter() - t1:.2f} s"
-    )
+    print(f"scene rebuilt in {t1 - t0:.2f} s, object views in {time.perf_counter() - t1:.2f} s")
     del old
     save_scene(scene, version_dir)
     return version_dir

@@ -253,9 +253,11 @@ def name_objects(
         return cal.calibrate(p, prior)
 
     score = np.log(np.maximum(calibrated(pooled, np.ones(len(ids), bool)), 1e-9))
-    views = np.asarray(scene.object_features, dtype=np.float32)[ids] if (
-        scene.object_features is not None
-    ) else np.zeros((len(ids), T.shape[1]), np.float32)
+    views = (
+        np.asarray(scene.object_features, dtype=np.float32)[ids]
+        if (scene.object_features is not None)
+        else np.zeros((len(ids), T.shape[1]), np.float32)
+    )
     viewed = np.abs(views).sum(1) > 0
     q_crop = None
     if viewed.any() and cfg.evidence_weight > 0:

@@ -1,0 +1,75 @@
+"""Object naming by pooled evidence and label-aware search, on the oracle room."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+
+from insitu.evaluation.segmentation import voxel_instances
+from insitu.query import QueryConfig, SceneSearch
+from insitu.scene.appearance import name_objects
+
+
+def _gt_class_of_objects(scene, room) -> dict[int, str]:
+    inst = voxel_instances(scene, room)
+    cls = {o.instance_id: o.class_name for o in room.objects}
+    out = {}
+    for o in scene.objects:
+        if o.stuff:
+            continue
+        members = [cls.get(int(i), "") for i in inst[np.asarray(scene.voxel_object) == o.object_id]]
+        out[o.object_id] = max(set(members), key=members.count)
+    return out
+
+
+def test_objects_are_named_by_their_pooled_feature_despite_a_hub_prompt(oracle_scene):
+    scene = copy.deepcopy(oracle_scene["scene"])
+    names = list(scene.vocabulary.names)
+    text = oracle_scene["encoder"].encode_text([f"a photo of {n}" for n in names]).float()
+    # A "hub": one thing class's prompt made the mean of every surface feature, so it is
+    # closer than any other to most cells; calibration over the objects must divide it out.
+    hub = next(i for i, o in enumerate(names) if not scene.vocabulary.stuff[i])
+    mean = torch.from_numpy(np.asarray(scene.voxel_features, np.float32).mean(0))
+    text[hub] = 0.2 * text[hub] + mean / mean.norm()
+    text[hub] /= text[hub].norm()
+    name_objects(scene, text, temperature=0.01)
+    truth = _gt_class_of_objects(scene, oracle_scene["room"])
+    named = {o.object_id: o.class_name for o in scene.objects if not o.stuff}
+    right = [named[k] == truth[k] for k in named if truth[k]]
+    assert len(right) >= 6 and np.mean(right) >= 0.8, (named, truth)
+    assert sum(n == names[hub] for n in named.values()) <= 2
+    # Vertices and voxels follow their objects' names.
+    cls_of = {o.object_id: o.class_index for o in scene.objects}
+    vo = np.asarray(scene.vertex_object)
+    some = np.flatnonzero(vo > 0)[::50]
+    assert all(scene.vertex_class[v] == cls_of[vo[v]] for v in some)
+
+
+def test_a_query_naming_a_class_finds_what_the_scene_labelled_so(oracle_scene):
+    scene = oracle_scene["scene"]
+    labels_only = SceneSearch(scene, oracle_scene["encoder"], QueryConfig(label_blend=1.0))
+    vc = np.asarray(scene.vertex_class)
+    for cls in sorted({o.class_name for o in scene.objects if not o.stuff}):
+        res = labels_only(cls)
+        k = int((vc == scene.vocabulary.index(cls)).sum())
+        top = np.argsort(-np.nan_to_num(res.z, nan=-np.inf))[:k]
+        assert np.mean(vc[top] == scene.vocabulary.index(cls)) >= 0.95, cls
+    # The floor is found by its label too, though it is never ranked as an object.
+    floor = labels_only("floor")
+    on_floor = vc == scene.vocabulary.index("floor")
+    assert np.nanmean(floor.z[on_floor]) > np.nanmean(floor.z[~on_floor]) + 1.0
+    assert all(o.class_name != "floor" for o in floor.objects)
+
+
+def test_stuff_objects_other_than_structure_are_ranked(oracle_scene):
+    scene = copy.deepcopy(oracle_scene["scene"])
+    thing = max((o for o in scene.objects if not o.stuff), key=lambda o: o.n_voxels)
+    thing.stuff = True  # e.g. a segment named by a stuff class such as "rug"
+    res = SceneSearch(scene, oracle_scene["encoder"])(thing.class_name)
+    assert res.objects[0].key == thing.key
+    structure = {"floor", "wall", "ceiling"}
+    assert all(o.class_name not in structure for o in res.objects)
+    with_structure = SceneSearch(scene, oracle_scene["encoder"], QueryConfig(include_stuff=True))
+    assert any(o.class_name in structure for o in with_structure("wall").objects)
