@@ -121,7 +121,7 @@ def build_scene(
         voxel_object, voxel_class, objects = segment_objects(
             coords, points, normals, voxel_color, feats_np, probs_np, structure,
             voxel_edges(coords), vocabulary, vs,
-            min_voxels=min_voxels, min_ratio=cfg.min_class_ratio, config=cfg.segment,
+            min_voxels=min_voxels, min_ratio=cfg.min_class_ratio, config=cfg.segment, up=up,
         )  # fmt: skip
     else:
         voxel_class = cal.confident_class(

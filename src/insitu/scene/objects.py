@@ -48,14 +48,16 @@ def flood_objects(
 
 def segment_objects(
     coords, points, normals, colors, features, q, structure: Structure, edges, vocab: Vocabulary, vs: float,
-    *, min_voxels: int, min_ratio: float, config: SegmentConfig,
+    *, min_voxels: int, min_ratio: float, config: SegmentConfig, up: np.ndarray | None = None,
 ):  # fmt: skip
     """Geometry-first objects (see the module docstring).
 
     Args:
         q: (N, C) calibrated class probabilities; structure: the room's planes and roles;
         edges: (E, 2) 26-adjacent voxel pairs; min_ratio: see
-        :func:`~insitu.scene.calibrate.confident_class`.
+        :func:`~insitu.scene.calibrate.confident_class`; up: (3,) unit vector against
+        gravity (small segments resting on an up-facing support then stay objects of their
+        own, see :func:`_resting_segments`).
     """
     n = len(coords)
     role = structure.role.copy()
@@ -89,10 +91,16 @@ def segment_objects(
     voxel_class[free] = seg_class[seg[free]]
     # Join adjacent segments of one class, then same-class pieces a gap apart (an object cut
     # in two by occlusion or by the structure between its parts).
-    comp = _same_class_components(n, e, seg, seg_class)
-    comp = _join_fragments(
-        comp, voxel_class, points, free, gap_m=max(2 * vs, 0.15), small_voxels=small_voxels
+    resting, cut = (
+        _resting_segments(seg, points, normals, up, free, e, small, tol=structure.tolerance_m)
+        if up is not None
+        else (np.zeros(n_seg, bool), np.zeros(len(e), bool))
     )
+    comp = _same_class_components(n, e[~cut], seg, seg_class)
+    comp = _join_fragments(
+        comp, voxel_class, points, free, gap_m=max(2 * vs, 0.15), small_voxels=small_voxels,
+        anchored=free & resting[seg],
+    )  # fmt: skip
     # A joined object is named by the evidence pooled over all of it.
     named = free & (voxel_class >= 0)
     pooled, _ = _pooled(q, comp, named, int(comp.max()) + 1 if n else 0)
@@ -208,11 +216,48 @@ def _smooth_small_segments(
     return seg_class
 
 
-def _join_fragments(comp, voxel_class, points, free, *, gap_m: float, small_voxels: int):
+def _resting_segments(seg, points, normals, up, free, edges, small, *, tol: float):
+    """Small segments resting on a support: adjacent to a larger segment that faces up (a
+    table top, a shelf), protruding above it by more than ``tol`` and reaching nowhere below
+    it (a cup, a bowl, a book; not the table's own edge or legs, which reach below its top).
+    Such a segment is an object on the support even when its fused evidence is the
+    support's (a stride-32 cell sees the cup and the table as one patch).
+
+    Returns ``(resting (n_seg,) bool, cut (E,) bool)``: the resting segments, and the edges
+    between them and any segment that is not resting (never joined by name)."""
+    n_seg = len(small)
+    f = np.flatnonzero(free)
+    s_of = seg[f]
+    h = points[f] @ up
+    size = np.maximum(np.bincount(s_of, minlength=n_seg), 1)
+    facing = np.bincount(s_of, weights=normals[f] @ up, minlength=n_seg) / size
+    level = np.bincount(s_of, weights=h, minlength=n_seg) / size
+    lo, hi = np.full(n_seg, np.inf), np.full(n_seg, -np.inf)
+    np.minimum.at(lo, s_of, h)
+    np.maximum.at(hi, s_of, h)
+    support = ~small & (facing > np.cos(np.radians(25.0)))
+    a, b = seg[edges[:, 0]], seg[edges[:, 1]]
+
+    def rests_on(x, y):
+        return small[x] & support[y] & (lo[x] >= level[y] - tol) & (hi[x] > level[y] + tol)
+
+    on = (a != b) & (rests_on(a, b) | rests_on(b, a))
+    resting = np.zeros(n_seg, bool)
+    resting[a[on & rests_on(a, b)]] = True
+    resting[b[on & rests_on(b, a)]] = True
+    # A resting object joins only other resting pieces (a cup's rim and its inside), not the
+    # support's small scraps around it, through which two cups would become one.
+    return resting, resting[a] != resting[b]
+
+
+def _join_fragments(
+    comp, voxel_class, points, free, *, gap_m: float, small_voxels: int, anchored=None
+):
     """Each small component (fewer than ``small_voxels``: a leg cut off where the seat's
     underside was never seen, a strip behind an occluder) joins the largest component of its
     class that comes within ``gap_m``; large components never join by proximity, so two
-    chairs side by side stay two."""
+    chairs side by side stay two, and neither do components holding an ``anchored`` voxel
+    (an object resting on a support)."""
     from scipy.spatial import cKDTree
 
     idx = np.flatnonzero(free & (voxel_class >= 0))
@@ -220,6 +265,8 @@ def _join_fragments(comp, voxel_class, points, free, *, gap_m: float, small_voxe
         return comp
     n_comp = int(comp.max()) + 1
     size = np.bincount(comp[idx], minlength=n_comp)
+    if anchored is not None:
+        size[np.unique(comp[anchored])] = small_voxels  # never a fragment
     tree = cKDTree(points[idx])
     order = np.argsort(comp[idx], kind="stable")
     bounds = np.searchsorted(comp[idx][order], np.arange(n_comp + 1))
