@@ -36,10 +36,19 @@ def _case():
 def test_a_cup_on_a_table_rests_on_it_and_the_legs_and_scraps_do_not():
     pts, nrm, seg, edges = _case()
     small = np.bincount(seg) < 31
-    resting, cut = _resting_segments(
-        seg, pts, nrm, np.array([0, 0, 1.0]), np.ones(len(seg), bool), edges, small, tol=0.03
-    )
+    colors = np.where((seg == 1)[:, None], [200, 40, 40], [120, 90, 60]).astype(np.uint8)
+    up, free = np.array([0, 0, 1.0]), np.ones(len(seg), bool)
+    resting, cut = _resting_segments(seg, pts, nrm, colors, up, free, edges, small, tol=0.03)
     assert resting.tolist() == [False, True, False, False]
     a, b = seg[edges[:, 0]], seg[edges[:, 1]]
     cup_edges = (a == 1) ^ (b == 1)
     assert cup_edges.any() and np.array_equal(cut, cup_edges)
+
+
+def test_a_piece_coloured_like_its_support_is_part_of_it():
+    pts, nrm, seg, edges = _case()
+    small = np.bincount(seg) < 31
+    colors = np.full((len(seg), 3), 120, np.uint8)  # the "cup" is the table's colour: a knob
+    up, free = np.array([0, 0, 1.0]), np.ones(len(seg), bool)
+    resting, cut = _resting_segments(seg, pts, nrm, colors, up, free, edges, small, tol=0.03)
+    assert not resting.any() and not cut.any()

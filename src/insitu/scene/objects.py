@@ -92,7 +92,9 @@ def segment_objects(
     # Join adjacent segments of one class, then same-class pieces a gap apart (an object cut
     # in two by occlusion or by the structure between its parts).
     resting, cut = (
-        _resting_segments(seg, points, normals, up, free, e, small, tol=structure.tolerance_m)
+        _resting_segments(
+            seg, points, normals, colors, up, free, e, small, tol=structure.tolerance_m
+        )
         if up is not None
         else (np.zeros(n_seg, bool), np.zeros(len(e), bool))
     )
@@ -216,12 +218,20 @@ def _smooth_small_segments(
     return seg_class
 
 
-def _resting_segments(seg, points, normals, up, free, edges, small, *, tol: float):
+RESTING_MIN_COLOR = 0.1
+"""A piece resting on a support must differ from it in mean colour by at least this share of
+the colour cube's diagonal (the unit of :func:`~insitu.scene.segment.edge_weights`) to be an
+object on it: a chair's backrest on its seat has the seat's colour, a cup on a table rarely
+has the table's."""
+
+
+def _resting_segments(seg, points, normals, colors, up, free, edges, small, *, tol: float):
     """Small segments resting on a support: adjacent to a larger segment that faces up (a
-    table top, a shelf), protruding above it by more than ``tol`` and reaching nowhere below
-    it (a cup, a bowl, a book; not the table's own edge or legs, which reach below its top).
-    Such a segment is an object on the support even when its fused evidence is the
-    support's (a stride-32 cell sees the cup and the table as one patch).
+    table top, a shelf), protruding above it by more than ``tol``, reaching nowhere below it
+    (a cup, a bowl, a book; not the table's own edge or legs, which reach below its top), and
+    unlike in colour every support they rest on (:data:`RESTING_MIN_COLOR`). Such a segment
+    is an object on the support even when its fused evidence is the support's (a stride-32
+    cell sees the cup and the table as one patch).
 
     Returns ``(resting (n_seg,) bool, cut (E,) bool)``: the resting segments, and the edges
     between them and any segment that is not resting (never joined by name)."""
@@ -232,19 +242,25 @@ def _resting_segments(seg, points, normals, up, free, edges, small, *, tol: floa
     size = np.maximum(np.bincount(s_of, minlength=n_seg), 1)
     facing = np.bincount(s_of, weights=normals[f] @ up, minlength=n_seg) / size
     level = np.bincount(s_of, weights=h, minlength=n_seg) / size
+    colour = np.stack(
+        [np.bincount(s_of, weights=colors[f, c].astype(np.float64), minlength=n_seg) for c in range(3)],
+        axis=1,
+    ) / size[:, None]  # fmt: skip
     lo, hi = np.full(n_seg, np.inf), np.full(n_seg, -np.inf)
     np.minimum.at(lo, s_of, h)
     np.maximum.at(hi, s_of, h)
     support = ~small & (facing > np.cos(np.radians(25.0)))
     a, b = seg[edges[:, 0]], seg[edges[:, 1]]
-
-    def rests_on(x, y):
-        return small[x] & support[y] & (lo[x] >= level[y] - tol) & (hi[x] > level[y] + tol)
-
-    on = (a != b) & (rests_on(a, b) | rests_on(b, a))
+    pairs = np.unique(np.concatenate([np.stack([a, b], 1), np.stack([b, a], 1)]), axis=0)
+    x, y = pairs[:, 0], pairs[:, 1]
+    rests = (x != y) & small[x] & support[y] & (lo[x] >= level[y] - tol) & (hi[x] > level[y] + tol)
+    x, y = x[rests], y[rests]
+    alike = (
+        np.linalg.norm(colour[x] - colour[y], axis=1) / (255.0 * np.sqrt(3.0)) < RESTING_MIN_COLOR
+    )
     resting = np.zeros(n_seg, bool)
-    resting[a[on & rests_on(a, b)]] = True
-    resting[b[on & rests_on(b, a)]] = True
+    resting[x] = True
+    resting[x[alike]] = False  # part of a support it rests on
     # A resting object joins only other resting pieces (a cup's rim and its inside), not the
     # support's small scraps around it, through which two cups would become one.
     return resting, resting[a] != resting[b]
