@@ -251,9 +251,12 @@ def _resting_segments(seg, points, normals, colors, up, free, edges, small, *, t
     np.maximum.at(hi, s_of, h)
     support = ~small & (facing > np.cos(np.radians(25.0)))
     a, b = seg[edges[:, 0]], seg[edges[:, 1]]
-    pairs = np.unique(np.concatenate([np.stack([a, b], 1), np.stack([b, a], 1)]), axis=0)
-    x, y = pairs[:, 0], pairs[:, 1]
-    rests = (x != y) & small[x] & support[y] & (lo[x] >= level[y] - tol) & (hi[x] > level[y] + tol)
+    # (small, support) segment pairs across an edge, each once.
+    both = np.concatenate([np.stack([a, b], 1), np.stack([b, a], 1)])
+    both = both[small[both[:, 0]] & support[both[:, 1]]]
+    pairs = np.unique(both[:, 0] * n_seg + both[:, 1])
+    x, y = pairs // n_seg, pairs % n_seg
+    rests = (x != y) & (lo[x] >= level[y] - tol) & (hi[x] > level[y] + tol)
     x, y = x[rests], y[rests]
     alike = (
         np.linalg.norm(colour[x] - colour[y], axis=1) / (255.0 * np.sqrt(3.0)) < RESTING_MIN_COLOR
