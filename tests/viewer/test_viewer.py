@@ -140,6 +140,14 @@ def test_rename_and_remember_persist(page, live_viewer):
     with httpx.Client(base_url=live_viewer.url, headers=AUTH) as c:
         obj = c.get(f"/spaces/demo/versions/v001/objects/{key}").json()
     assert obj["name"] is None and obj["remembered"]
+    # Undo the remember too: v001 is left untaught, as the diff test below expects (what a
+    # user taught on the later version itself is never overwritten by a carry-over).
+    page.locator(".msg", has_text="Undid").wait_for(state="detached")
+    page.click("#undo")
+    page.locator(".msg", has_text="Undid").wait_for()
+    with httpx.Client(base_url=live_viewer.url, headers=AUTH) as c:
+        obj = c.get(f"/spaces/demo/versions/v001/objects/{key}").json()
+    assert obj["name"] is None and not obj["remembered"]
     assert not page.errors, page.errors
 
 
