@@ -114,7 +114,9 @@ def _meshed_seq(api: str, space: str, fused: int) -> int:
         status = httpx.get(f"{api}/spaces/{space}/live", headers=AUTH).json()
         if status["meshed"] >= fused:
             return status["mesh_seq"]
-        assert time.monotonic() < deadline, f"the mesh never caught up with {fused} frames"
+        assert time.monotonic() < deadline, (
+            f"the mesh never caught up with {fused} frames: {status}"
+        )
         time.sleep(0.1)
 
 
@@ -154,7 +156,11 @@ def test_search_while_scanning_paints_the_growing_live_mesh(page, live_viewer, d
     page.wait_for_function("() => (document.body.dataset.live || '').split(':')[2] > 0")
     page.fill("#search-text", target)
     page.click("#search-go")
-    _wait_painted(page, api, "scan", 5)
+    # fps=0 may outrun the server's queue: a dropped frame is a normal answer, so the
+    # counts below are the frames the server fused, not the frames sent
+    fused = first.fused
+    assert fused > 0
+    _wait_painted(page, api, "scan", fused)
     assert page.locator("#results li .tag").first.inner_text() == target
     assert page.locator("#heat-legend").is_visible()
     drawn, served = _drawn_chunks(page), _server_heat(api, "scan", target)
@@ -169,9 +175,10 @@ def test_search_while_scanning_paints_the_growing_live_mesh(page, live_viewer, d
         assert json.loads(ws.recv())["resumed"]
         for f in frames[5:]:
             ws.send(encode_frame(f, color_format="png"))
-            while json.loads(ws.recv())["type"] not in ("fused", "dropped", "error"):
+            while (kind := json.loads(ws.recv())["type"]) not in ("fused", "dropped", "error"):
                 pass
-    _wait_painted(page, api, "scan", len(frames))
+            fused += kind == "fused"
+    _wait_painted(page, api, "scan", fused)
     later, served = _drawn_chunks(page), _server_heat(api, "scan", target)
     assert set(later) - set(drawn), "the later frames added chunks"
     for key, (revision, _, colors) in later.items():
