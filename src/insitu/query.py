@@ -187,6 +187,11 @@ class SceneSearch:
         self.vertex_class = np.asarray(scene.vertex_class, dtype=np.int64)
         # The encoder's similarity scale, for spreading text-to-class similarities.
         self.text_temperature = float(getattr(encoder, "zero_shot_temperature", 0.01))
+        self._class_prompts: torch.Tensor | None = None
+        """(C, D) the vocabulary's prompt embeddings, stacked on the first search that
+        blends labels (the same every query)."""
+        self._unranked = set() if self.config.include_stuff else _structure_classes(scene)
+        """Classes whose stuff objects are not ranked (the room's structure)."""
 
     def embed(self, texts: list[str]) -> torch.Tensor:
         """(N, D) prompt embeddings, cached per text."""
@@ -221,17 +226,18 @@ class SceneSearch:
         sd = float(np.nanstd(sim)) if ok.any() else 1.0
         z = (sim - mu) / max(sd, 1e-12)
         if self.config.label_blend > 0:
-            z = self._with_labels(z, text, ok)
+            z = self._with_labels(z, T[0], ok)
         z = z.astype(np.float32)
         relevance = np.where(ok, np.clip(z / self.config.full_z, 0, 1), 0).astype(np.float32)
         objects = self._rank(z, relevance)
         return QueryResult(text, relevance, z, objects, negatives, 1.0 / self.config.full_z)
 
-    def _with_labels(self, z: np.ndarray, text: str, ok: np.ndarray) -> np.ndarray:
+    def _with_labels(self, z: np.ndarray, text_emb: torch.Tensor, ok: np.ndarray) -> np.ndarray:
         """``z`` blended with the standardised label evidence, standardised again."""
-        names = list(self.scene.vocabulary.names)
-        T = self.embed([text, *names])
-        affinity = torch.softmax((T[1:] @ T[0]) / self.text_temperature, dim=0).numpy()
+        if self._class_prompts is None:
+            self._class_prompts = self.embed(list(self.scene.vocabulary.names))
+        affinity = torch.softmax((self._class_prompts @ text_emb) / self.text_temperature, dim=0)
+        affinity = affinity.numpy()
         labelled = ok & (self.vertex_class >= 0)
         if not labelled.any():
             return z
@@ -253,10 +259,9 @@ class SceneSearch:
         m = self.config.prior_vertices
         mu, mu_r = 0.0, float(relevance[ok].mean()) if ok.any() else 0.0
         ranked = []
-        structure = set() if self.config.include_stuff else _structure_classes(self.scene)
         for o in self.scene.objects:
             n = counts[o.object_id]
-            if n == 0 or (o.stuff and o.class_index in structure):
+            if n == 0 or (o.stuff and o.class_index in self._unranked):
                 continue
             ranked.append(
                 RankedObject(
