@@ -124,7 +124,8 @@ class TestChannels:
     @pytest.mark.parametrize("pooled", [False, True])
     def test_extra_channel_running_average(self, pooled):
         spec = ChannelSpec("feat", 5, pooled=pooled)
-        vol = Volume(FusionConfig(voxel_size_m=0.02), channels=(spec,), device="cpu")
+        cfg = FusionConfig(voxel_size_m=0.02, channel_cell_m=0)  # a row per voxel
+        vol = Volume(cfg, channels=(spec,), device="cpu")
         for value in (1.0, 3.0):
             fmap = FeatureMap.regular(torch.full((6, 8, 5), value), (48, 64))
             vol.integrate(plane_frame(1.0), maps={"feat": fmap})
@@ -148,7 +149,8 @@ class TestChannels:
         # rows run out in the middle of a frame (each frame sees a new strip of the plane, so
         # new rows are needed every frame).
         specs = (ChannelSpec("pooled", 2, pooled=True), ChannelSpec("dense", 2))
-        vol = Volume(FusionConfig(voxel_size_m=0.005), channels=specs, device="cpu")
+        cfg = FusionConfig(voxel_size_m=0.005, channel_cell_m=0)  # a row per voxel
+        vol = Volume(cfg, channels=specs, device="cpu")
         rng = np.random.default_rng(0)
         for i in range(8):
             values = torch.from_numpy(rng.random((6, 8, 2), dtype=np.float32))
@@ -163,6 +165,72 @@ class TestChannels:
         dense_mean, dense_w = vol.channels["dense"].mean(flat)
         torch.testing.assert_close(pooled_w, dense_w)
         torch.testing.assert_close(pooled_mean, dense_mean, rtol=0, atol=POOLED_RTOL)
+
+    @pytest.mark.parametrize("backend", ["numba", "torch"])
+    def test_pooled_cells_hold_the_average_of_their_voxels(self, backend):
+        # At 2 cm a pooled channel keeps one row per 2^3-voxel cell (4 cm, what the encoders
+        # resolve): every voxel of a cell reads the cell's mean, which is the weighted average
+        # of all samples its voxels received (a dense channel's sums added over the cell).
+        cfg = FusionConfig(voxel_size_m=0.02)
+        assert cfg.channel_cell_voxels == 2
+        specs = (ChannelSpec("pooled", 2, pooled=True), ChannelSpec("dense", 2))
+        vol = Volume(cfg, channels=specs, device="cpu", backend=backend)
+        rng = np.random.default_rng(3)
+        for i in range(4):
+            values = torch.from_numpy(rng.random((6, 8, 2), dtype=np.float32))
+            fmap = FeatureMap.regular(values, (48, 64))
+            vol.integrate(
+                plane_frame(1.0 + 0.01 * i, T=translated(0.05 * i), index=i),
+                maps={"pooled": fmap, "dense": fmap},
+            )
+        coords = vol.voxel_coords().reshape(-1, 3)
+        cell = torch.div(coords, 2, rounding_mode="floor")
+        _, cell_id = torch.unique(cell, dim=0, return_inverse=True)
+        dense = vol.channels["dense"]
+        n_cells = int(cell_id.max()) + 1
+        w_cell = torch.zeros(n_cells).index_add_(0, cell_id, dense.w[: vol.n_voxels])
+        s_cell = torch.zeros(n_cells, 2).index_add_(0, cell_id, dense.sum[: vol.n_voxels])
+        mean, w = vol.channels["pooled"].mean(torch.arange(vol.n_voxels))
+        sampled = w > 0
+        assert int(sampled.sum()) > 100
+        torch.testing.assert_close(w[sampled], w_cell[cell_id][sampled])
+        expected = s_cell[cell_id][sampled] / w_cell[cell_id][sampled, None]
+        torch.testing.assert_close(mean[sampled], expected, rtol=0, atol=POOLED_RTOL)
+        # A row per cell: about an eighth of the rows a voxel each would take.
+        per_voxel = Volume(FusionConfig(voxel_size_m=0.02, channel_cell_m=0), channels=specs[:1])
+        for i in range(4):
+            fmap = FeatureMap.regular(torch.ones(6, 8, 2), (48, 64))
+            per_voxel.integrate(
+                plane_frame(1.0 + 0.01 * i, T=translated(0.05 * i), index=i),
+                maps={"pooled": fmap},
+            )
+        assert vol.channels["pooled"].n_rows < per_voxel.channels["pooled"].n_rows / 3
+
+    @pytest.mark.parametrize(
+        ("voxel", "block", "cell_m", "expected"),
+        [(0.04, 8, 0.04, 1), (0.03, 8, 0.04, 1), (0.02, 8, 0.04, 2), (0.01, 8, 0.04, 4),
+         (0.005, 8, 0.04, 8), (0.005, 4, 0.04, 4), (0.02, 8, 0.0, 1)],
+    )  # fmt: skip
+    def test_cell_size_follows_the_voxel(self, voxel, block, cell_m, expected):
+        cfg = FusionConfig(voxel_size_m=voxel, block_voxels=block, channel_cell_m=cell_m)
+        assert cfg.channel_cell_voxels == expected
+
+    def test_volumes_saved_before_cells_keep_a_row_per_voxel(self):
+        spec = ChannelSpec("feat", 3, pooled=True)
+        vol = Volume(FusionConfig(voxel_size_m=0.02, channel_cell_m=0), channels=(spec,))
+        vol.integrate(
+            plane_frame(1.0), maps={"feat": FeatureMap.regular(torch.rand(6, 8, 3), (48, 64))}
+        )
+        header, arrays = vol.to_arrays()
+        del header["config"]["channel_cell_m"]  # as written by earlier versions
+        back = Volume.from_arrays(header, arrays)
+        assert back.config.channel_cell_voxels == 1
+        flat = torch.arange(vol.n_voxels)
+        torch.testing.assert_close(
+            back.channels["feat"].mean(flat), vol.channels["feat"].mean(flat)
+        )
+        with pytest.raises(ConfigError, match="cells of 2 and 1 voxels"):
+            Volume(FusionConfig(voxel_size_m=0.02), channels=(spec,)).merge_arrays_(header, arrays)
 
     @pytest.mark.parametrize("backend", ["numba", "torch"])
     def test_pooled_fp16_means_stay_near_the_float32_average(self, backend):

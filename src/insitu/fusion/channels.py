@@ -28,10 +28,24 @@ to the values' scale): what tests of merged or re-fused volumes allow. fp16 alon
 
 
 class Channel:
-    def __init__(self, spec: ChannelSpec, nvox: int, device: torch.device) -> None:
+    def __init__(
+        self,
+        spec: ChannelSpec,
+        nvox: int,
+        device: torch.device,
+        *,
+        block_voxels: int | None = None,
+        cell_voxels: int = 1,
+    ) -> None:
         self.spec = spec
         self.nvox = nvox
         self.device = device
+        self.block = block_voxels or round(nvox ** (1 / 3))
+        # Pooled only: voxels per edge of the cell that shares one row (FusionConfig.
+        # channel_cell_m); every voxel of a cell maps to its row, so readers need not know.
+        self.cell = cell_voxels if spec.pooled else 1
+        if self.block % self.cell:
+            raise ValueError(f"cell of {self.cell} voxels does not divide blocks of {self.block}")
         # Dense: float32 weighted sums, a row per voxel (N * B^3, C). Pooled: fp16 running
         # means, a row per sampled voxel (rows, C). Both: float32 summed weights per row.
         self.sum = torch.zeros((0, spec.width), dtype=torch.float32, device=device)
@@ -110,6 +124,8 @@ class Channel:
             return {"sum": self.sum[:n].cpu().numpy(), "weight": self.w[:n].cpu().numpy()}
         slots = self.slots[: n_blocks * self.nvox].cpu().numpy()
         voxels = np.flatnonzero(slots >= 0)
+        if self.cell > 1:  # a row per cell, listed at the cell's first voxel
+            voxels = voxels[self._is_cell_origin(voxels)]
         rows = slots[voxels]
         w = self.w[: self.n_rows].cpu().numpy()[rows]
         mean = self.means[: self.n_rows].cpu().numpy()[rows]
@@ -127,10 +143,10 @@ class Channel:
             self.sum[:n] = torch.as_tensor(arrays["sum"], device=self.device)
             self.w[:n] = w
             return
-        voxels = torch.as_tensor(arrays["voxels"], device=self.device)
+        voxels = torch.as_tensor(arrays["voxels"], device=self.device).to(torch.int64)
         n = len(voxels)
         self._reserve_rows(n)
-        self.slots[voxels] = torch.arange(n, dtype=torch.int32, device=self.device)
+        self._set_cells(voxels, torch.arange(n, dtype=torch.int32, device=self.device))
         self.w[:n] = w
         if "mean" in arrays:
             self.means[:n] = torch.as_tensor(arrays["mean"], device=self.device)
@@ -224,8 +240,9 @@ class Channel:
             new = kn.count_new_slots(flat, count, sdf, max_sdf_m, self.nvox, slots)
             self._reserve_rows(self.n_rows + new)
             n = kn.assign_slots(
-                flat, count, sdf, max_sdf_m, self.nvox, slots, self.n_rows, self.means.shape[0]
-            )
+                flat, count, sdf, max_sdf_m, self.nvox, slots, self.n_rows,
+                self.means.shape[0], self.block, self.cell,
+            )  # fmt: skip
             assert n >= 0, "pooled channel rows were reserved for the whole band"
             self.n_rows = n
             kn.accumulate_channel_means(
@@ -261,12 +278,38 @@ class Channel:
     def _assign_torch(self, flat: torch.Tensor) -> None:
         new = flat[self.slots[flat] < 0]
         if len(new):
-            new = torch.unique(new)
+            new = torch.unique(self._cell_origin(new.to(torch.int64)))
             self._reserve_rows(self.n_rows + len(new))
-            self.slots[new] = torch.arange(
-                self.n_rows, self.n_rows + len(new), dtype=torch.int32, device=self.device
+            self._set_cells(
+                new,
+                torch.arange(
+                    self.n_rows, self.n_rows + len(new), dtype=torch.int32, device=self.device
+                ),
             )
             self.n_rows += len(new)
+
+    # --------------------------------------------------------------------------- cells
+    def _cell_origin(self, flat):
+        """The first voxel of each flat voxel's cell (numpy or torch int64 arrays)."""
+        if self.cell == 1:
+            return flat
+        B, m = self.block, ~(self.cell - 1)
+        local = flat % self.nvox
+        x, y, z = (local // (B * B)) & m, ((local // B) % B) & m, (local % B) & m
+        return flat - local + (x * B + y) * B + z
+
+    def _is_cell_origin(self, flat: np.ndarray) -> np.ndarray:
+        return self._cell_origin(flat) == flat
+
+    def _set_cells(self, origins: torch.Tensor, rows: torch.Tensor) -> None:
+        """Point every voxel of the cells starting at ``origins`` at ``rows``."""
+        if self.cell == 1:
+            self.slots[origins] = rows
+            return
+        B, c = self.block, self.cell
+        d = torch.arange(c, device=self.device)
+        offsets = ((d[:, None, None] * B + d[None, :, None]) * B + d[None, None, :]).reshape(-1)
+        self.slots[(origins[:, None] + offsets).reshape(-1)] = rows.repeat_interleave(c**3)
 
     def add_arrays(self, arrays: dict[str, np.ndarray], rows: torch.Tensor) -> None:
         """Add another volume's channel (its :meth:`to_arrays`, sums or means); ``rows[i]``
@@ -281,9 +324,9 @@ class Channel:
             self.w.index_add_(0, target, w.to(self.w.dtype))
             return
         voxels = torch.as_tensor(arrays["voxels"], device=self.device).to(torch.int64)
-        flat = rows[voxels // nv] * nv + voxels % nv
+        flat = rows[voxels // nv] * nv + voxels % nv  # cells' first voxels: one row each
         self._assign_torch(flat)
-        target = self.slots[flat].to(torch.int64)  # one row per voxel: no two alike
+        target = self.slots[flat].to(torch.int64)  # one row per voxel (cell): no two alike
         theirs = torch.as_tensor(arrays["mean" if "mean" in arrays else "sum"], device=self.device)
         for sl in _slices(len(target), self.spec.width):
             t, w_other = target[sl], w[sl].to(torch.float32)

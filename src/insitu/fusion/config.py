@@ -31,6 +31,13 @@ class FusionConfig:
     one), not the whole truncation band: the rows of pooled channels, most of a semantic
     volume's memory, follow this band's thickness. Colour samples the whole band (the mesh
     interpolates it across the surface)."""
+    channel_cell_m: float = 0.04
+    """Pooled channels (features, class probabilities) keep one row per cell of ``p^3``
+    voxels, ``p`` the largest power of two with ``p * voxel_size_m <= channel_cell_m`` that
+    divides ``block_voxels``: 1 at 4 cm and above, 2 at 2 cm, 4 at 1 cm. What the encoders
+    see resolves no finer (one cell of a dense feature map spans 14 pixels or more, 4 cm at
+    1.5 m from a 640-pixel camera), so finer rows would only repeat it, at 4-8 times the
+    memory of a semantic volume. 0: a row per voxel."""
     alloc_pixel_stride: int | None = None
     """Depth pixels sampled for block allocation (every N-th per axis). None: about 160
     samples across the image width; the claimed region grows to cover the gaps."""
@@ -53,6 +60,8 @@ class FusionConfig:
                 f"channel_band_voxels must be in (0, trunc_voxels = {self.trunc_voxels}], "
                 f"got {self.channel_band_voxels}"
             )
+        if not 0 <= self.channel_cell_m <= 1.0:
+            raise ConfigError(f"channel_cell_m must be in [0, 1] m, got {self.channel_cell_m}")
         if self.alloc_pixel_stride is not None and not 1 <= self.alloc_pixel_stride <= 16:
             raise ConfigError(
                 f"alloc_pixel_stride must be in [1, 16], got {self.alloc_pixel_stride}"
@@ -65,6 +74,16 @@ class FusionConfig:
     @property
     def channel_band_m(self) -> float:
         return self.voxel_size_m * self.channel_band_voxels
+
+    @property
+    def channel_cell_voxels(self) -> int:
+        """Voxels per edge of a pooled channel's cell (see ``channel_cell_m``)."""
+        p = 1
+        while 2 * p <= self.block_voxels and 2 * p * self.voxel_size_m <= self.channel_cell_m * (
+            1 + 1e-6
+        ):
+            p *= 2
+        return p
 
     @property
     def block_m(self) -> float:

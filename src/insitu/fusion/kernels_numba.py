@@ -296,9 +296,12 @@ def count_new_slots(band_flat, band_count, band_sdf, max_sdf, nvox, slots):
 
 
 @nb.njit(cache=True)
-def assign_slots(band_flat, band_count, band_sdf, max_sdf, nvox, slots, n_rows, row_cap):
+def assign_slots(
+    band_flat, band_count, band_sdf, max_sdf, nvox, slots, n_rows, row_cap, block, cell
+):
     """Give every band voxel within ``max_sdf`` of the surface without a row of a pooled
-    channel the next free row.
+    channel the next free row: one row per cell of ``cell^3`` voxels (aligned within the
+    block of ``block^3``), given to every voxel of the cell at once.
 
     Returns the new row count, or -1 when more than ``row_cap`` rows would be needed.
     """
@@ -311,9 +314,27 @@ def assign_slots(band_flat, band_count, band_sdf, max_sdf, nvox, slots, n_rows, 
             if slots[f] < 0:
                 if n_rows >= row_cap:
                     return -1
-                slots[f] = n_rows
+                if cell == 1:
+                    slots[f] = n_rows
+                else:
+                    _fill_cell(slots, f, nvox, block, cell, n_rows)
                 n_rows += 1
     return n_rows
+
+
+@nb.njit(inline="always", cache=True)
+def _fill_cell(slots, f, nvox, block, cell, row):
+    """Point every voxel of flat voxel ``f``'s cell at ``row``."""
+    base = f - f % nvox
+    local = f % nvox
+    mask = ~(cell - 1)
+    x = (local // (block * block)) & mask
+    y = ((local // block) % block) & mask
+    z = (local % block) & mask
+    for dx in range(cell):
+        for dy in range(cell):
+            for dz in range(cell):
+                slots[base + ((x + dx) * block + y + dy) * block + z + dz] = row
 
 
 @nb.njit(parallel=True, cache=True, error_model="numpy")
@@ -400,8 +421,8 @@ def accumulate_channel_means(
     running means: ``m += w / (W + w) * (sample - m)`` in float32, stored rounded to fp16.
 
     ``slots`` maps flat voxel -> row (every sampled band voxel has one); ``mean_bits`` are the
-    means' fp16 bit patterns (rows, C) uint16 (:mod:`insitu.fusion.fp16`). A frame's band
-    lists each voxel once, so rows never race.
+    means' fp16 bit patterns (rows, C) uint16 (:mod:`insitu.fusion.fp16`). Rows never race:
+    a row belongs to one cell, a cell lies within one block, and one thread runs a block.
     """
     C = values.shape[2]
     sx = _uniform_step(gx)

@@ -183,9 +183,20 @@ def accumulate_channel_means(
     ch_w: torch.Tensor,
 ) -> None:
     """Fold :func:`bilinear_samples` into a pooled channel's fp16 running means, in place
-    (as ``kernels_numba.accumulate_channel_means``; each voxel at most once per call)."""
+    (as ``kernels_numba.accumulate_channel_means``). Voxels of one cell share a row: their
+    samples are summed per row first, then folded in as one weighted mean."""
     rows = slots[flat].to(torch.int64)
-    total = ch_w[rows] + wv
+    rows, inverse = torch.unique(rows, return_inverse=True)
+    w_add = torch.zeros(len(rows), dtype=torch.float32, device=rows.device).index_add_(
+        0, inverse, wv.to(torch.float32)
+    )
+    s_add = torch.zeros(
+        (len(rows), samples.shape[1]), dtype=torch.float32, device=rows.device
+    ).index_add_(0, inverse, samples.to(torch.float32) * wv[:, None])
+    total = ch_w[rows] + w_add
     ch_w[rows] = total
     m = ch_mean[rows].to(torch.float32)
-    ch_mean[rows] = (m + (wv / total)[:, None] * (samples - m)).to(ch_mean.dtype)
+    mean_add = s_add / w_add.clamp(min=1e-12)[:, None]
+    ch_mean[rows] = (m + (w_add / total.clamp(min=1e-12))[:, None] * (mean_add - m)).to(
+        ch_mean.dtype
+    )

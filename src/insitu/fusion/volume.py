@@ -89,7 +89,14 @@ class Volume:
         self._stamp = np.zeros(0, dtype=np.int64)
         self._frame_id = 0
         self.channels: dict[str, Channel] = {
-            c.name: Channel(c, self.nvox, self.device) for c in channels
+            c.name: Channel(
+                c,
+                self.nvox,
+                self.device,
+                block_voxels=self.config.block_voxels,
+                cell_voxels=self.config.channel_cell_voxels,
+            )
+            for c in channels
         }
         self._index: HashBlockIndex | None = None
         self._sorted: tuple[torch.Tensor, torch.Tensor] | None = None
@@ -438,6 +445,14 @@ class Volume:
         specs = [ChannelSpec(**c) for c in header["channels"]]
         if [c.spec for c in self.channels.values()] != specs:
             raise ConfigError("cannot merge volumes with different channels")
+        theirs_cell = FusionConfig(**({"channel_cell_m": 0.0} | header["config"]))
+        if any(c.spec.pooled for c in self.channels.values()) and (
+            theirs_cell.channel_cell_voxels != self.config.channel_cell_voxels
+        ):
+            raise ConfigError(
+                f"cannot merge volumes whose pooled channels have cells of "
+                f"{self.config.channel_cell_voxels} and {theirs_cell.channel_cell_voxels} voxels"
+            )
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
             coords = torch.as_tensor(arrays["block_coords"], device=self.device)
@@ -505,7 +520,9 @@ class Volume:
         they are copied). Raises KeyError for a missing array, InsituError for duplicate
         blocks."""
         specs = tuple(ChannelSpec(**c) for c in header["channels"])
-        vol = cls(FusionConfig(**header["config"]), channels=specs, device=device)
+        # Volumes written before pooled cells kept a row per voxel.
+        config = {"channel_cell_m": 0.0} | header["config"]
+        vol = cls(FusionConfig(**config), channels=specs, device=device)
         with warnings.catch_warnings():
             # Arrays from np.load or Ray's object store are read-only; they are only read
             # here (copied into the volume's own tensors), never written.

@@ -65,13 +65,20 @@ class View:
 
 
 def select_views(
-    scene: Scene, frames: Iterable[Frame], config: AppearanceConfig | None = None
+    scene: Scene,
+    frames: Iterable[Frame],
+    config: AppearanceConfig | None = None,
+    *,
+    crop: bool = False,
 ) -> dict[int, list[View]]:
     """Best views per thing object id (objects never seen well enough have none).
 
     ``frames`` are read once, in order (a generator reading them from disk will do): a
     view keeps its frame's colour image, and only the best views per object are kept, so
-    the frames' depth and the images no view needs are freed as the pass goes on."""
+    the frames' depth and the images no view needs are freed as the pass goes on.
+    ``crop``: a view keeps only its box of the image (``box`` then spans the whole crop),
+    for encoders that embed the crop alone: up to a hundred views' whole frames were the
+    largest arrays of the object views."""
     cfg = config or AppearanceConfig()
     rng = np.random.default_rng(0)
     vo = np.asarray(scene.voxel_object)
@@ -96,6 +103,10 @@ def select_views(
     for fi, frame in enumerate(frames):
         for oid, view in _frame_views(frame, points, owner, sampled, fi, cfg).items():
             view.image = frame.rgb
+            if crop:
+                x0, y0, x1, y1 = view.box
+                view.image = np.ascontiguousarray(frame.rgb[y0:y1, x0:x1])
+                view.box = (0, 0, x1 - x0, y1 - y0)
             views = best.setdefault(oid, [])
             views.append(view)
             views.sort(key=lambda v: -v.score)  # stable: the earlier frame wins a tie
@@ -183,7 +194,7 @@ def add_object_features(
     naming); without them, names stay as they are.
     """
     cfg = config or AppearanceConfig()
-    views = select_views(scene, frames, cfg)
+    views = select_views(scene, frames, cfg, crop=hasattr(encoder, "encode_images"))
     images, boxes, owners = [], [], []
     for oid, vs in views.items():
         for v in vs:
@@ -236,9 +247,10 @@ def name_objects(
     vo = np.asarray(scene.voxel_object, dtype=np.int64)
     K = len(scene.objects) + 1
     sums = torch.zeros((K, T.shape[1]), dtype=torch.float32)
-    sums.index_add_(
-        0, torch.from_numpy(vo), torch.from_numpy(np.asarray(scene.voxel_features, np.float32))
-    )
+    feats = scene.voxel_features
+    for i in range(0, len(vo), 16384):  # fp16 rows as float32 a slice at a time
+        part = torch.from_numpy(np.asarray(feats[i : i + 16384], np.float32))
+        sums.index_add_(0, torch.from_numpy(vo[i : i + 16384]), part)
     sums = sums.numpy().astype(np.float64)
     size = np.bincount(vo, minlength=K).astype(np.float64)
     ids = np.array([o.object_id for o in objs])

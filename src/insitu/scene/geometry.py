@@ -91,7 +91,15 @@ def up_direction(normals: np.ndarray, view_down_sum: np.ndarray | None) -> np.nd
     if len(n) >= 50:
         dirs = _sphere_points(600)
         sample = n[:: max(1, len(n) // 20000)]  # an even subsample bounds the memory
-        counts = np.bincount(np.argmax(sample @ dirs.T, axis=1), minlength=len(dirs))
+        # The nearest direction of each normal, a slice at a time (20,000 x 600 float64
+        # dot products at once were a 96 MB temporary).
+        nearest = np.concatenate(
+            [
+                np.argmax(part @ dirs.T, axis=1)
+                for part in np.array_split(sample, 1 + len(sample) // 2048)
+            ]
+        )
+        counts = np.bincount(nearest, minlength=len(dirs))
         near = dirs @ dirs.T > np.cos(np.radians(10))
         density = near.astype(np.float64) @ counts
         density[dirs @ up < np.cos(np.radians(45))] = -1

@@ -126,7 +126,12 @@ def _pooled(q, labels, mask, n_labels):
     member = csr_matrix(
         (np.ones(len(rows)), (rows, np.arange(len(rows)))), shape=(n_labels, len(rows))
     )
-    sums = member @ np.asarray(q[mask], dtype=np.float64)
+    # float64 sums a slice of columns at a time: a float64 copy of all rows at once was the
+    # largest temporary of a 2 cm scene's build.
+    cols = np.flatnonzero(mask)
+    sums = np.empty((n_labels, q.shape[1]), np.float64)
+    for c in range(0, q.shape[1], 16):
+        sums[:, c : c + 16] = member @ np.asarray(q[cols, c : c + 16], dtype=np.float64)
     size = np.bincount(rows, minlength=n_labels)
     return sums / np.maximum(size, 1)[:, None], size
 
