@@ -23,6 +23,8 @@ from __future__ import annotations
 import math
 import os
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from insitu.errors import ConfigError
@@ -103,13 +105,19 @@ def set_thread_environment(threads: int, *, override: bool) -> None:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
+_APPLIED: int | None = None
+"""The budget :func:`apply_thread_budget` last applied."""
+
+
 def apply_thread_budget(threads: int | None = None) -> int:
     """Size torch's, numba's and the BLAS pools to :func:`thread_budget` (``threads``), for the
     libraries already loaded and, through the environment, for those that load later.
 
     Returns the budget.
     """
+    global _APPLIED
     n = thread_budget(threads)
+    _APPLIED = n
     set_thread_environment(n, override=True)
     # numba first: launching its OpenMP pool resets the OpenMP thread count torch uses to
     # numba's own (NUMBA_NUM_THREADS, set above for pools that launch later).
@@ -136,3 +144,34 @@ def default_thread_environment() -> None:
     except ConfigError:
         return
     set_thread_environment(n, override=THREADS_ENV in os.environ)
+
+
+@contextmanager
+def single_thread_torch() -> Iterator[None]:
+    """Torch ops of the calling thread on one CPU thread, for work too small to split: a
+    search text's embedding is a few 8 x 384 matrix products, whose OpenMP barrier waits for
+    every thread of the pool, so on a busy machine a descheduled thread multiplies its
+    latency (measured: 52 ms on two threads, 13 ms on one, at load 4.9). OpenMP thread
+    counts are per thread, so other threads (a processing job beside a server's searches)
+    keep theirs. A thread whose very first torch op falls within the window starts with one
+    thread (torch sizes a thread's pool from the last count set): long-lived workers call
+    :func:`own_torch_threads` first."""
+    import torch
+
+    before = torch.get_num_threads()
+    if before == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def own_torch_threads() -> None:
+    """Give the calling thread the process's torch thread budget (a worker thread that does
+    heavy work, e.g. a server's processing job, whatever the searches beside it set)."""
+    import torch
+
+    torch.set_num_threads(_APPLIED or thread_budget())

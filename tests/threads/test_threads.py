@@ -115,3 +115,38 @@ def test_the_cli_flag_applies_to_libraries_loaded_before_and_after(tmp_path):
 def test_apply_resizes_pools_already_loaded():
     got = _probe("import torch, numba, numpy; import insitu.threads as t; t.apply_thread_budget(1)")
     assert (got["torch"], got["numba"], got["blas"]) == (1, 1, [1])
+
+
+def test_single_thread_torch_is_scoped_to_the_calling_thread():
+    # A search's text embedding runs on one thread; a processing job's thread beside it,
+    # and the calling thread afterwards, keep their pool.
+    import threading
+
+    import torch
+
+    from insitu.threads import own_torch_threads, single_thread_torch
+
+    threads.apply_thread_budget(2)
+    inside, other = [], []
+    entered, release = threading.Event(), threading.Event()
+
+    def search():
+        with single_thread_torch():
+            inside.append(torch.get_num_threads())
+            entered.set()
+            release.wait(5)
+
+    def job():
+        entered.wait(5)
+        own_torch_threads()  # what a server's job worker does first
+        other.append(torch.get_num_threads())
+        release.set()
+
+    workers = [threading.Thread(target=search), threading.Thread(target=job)]
+    for t in workers:
+        t.start()
+    for t in workers:
+        t.join()
+    assert inside == [1]
+    assert other == [2]
+    assert torch.get_num_threads() == 2

@@ -21,6 +21,7 @@ from typing import Any
 from insitu.errors import Conflict, InsituError, NotFound
 from insitu.server.errors import Unavailable, without_server_paths
 from insitu.store import Job, Store
+from insitu.threads import own_torch_threads
 
 log = logging.getLogger("insitu.server")
 
@@ -101,6 +102,7 @@ class JobRunner:
             return len(self._futures)
 
     def _run(self, job_id: str, work: Work, cleanup, on_cancelled) -> None:
+        own_torch_threads()  # the full budget, whatever a search's text embedding set
         try:
             self._execute(job_id, work, on_cancelled)
         finally:
