@@ -174,9 +174,12 @@ class SceneSearch:
         self.scene = scene
         self.encoder = encoder
         self.config = config or QueryConfig()
-        self.features = torch.from_numpy(np.asarray(scene.vertex_features, dtype=np.float32))
-        self.has_feature = self.features.abs().sum(1) > 0
-        g = self.features[self.has_feature].mean(0)
+        # The vertex features stay fp16, as stored: a matrix-vector product reads half the
+        # bytes (faster, it is bound by memory) and a float32 copy was the searcher's largest
+        # array (0.9 GB for a 2 cm room of 615k vertices). Similarities differ from float32's
+        # by under 1e-4 (standardised: 0.004).
+        self.features = _fp16_rows(scene.vertex_features)
+        self.has_feature, g = _nonzero_and_sum(self.features)
         self.global_feature = g / g.norm().clamp(min=1e-12)
         self.vertex_object = np.asarray(scene.vertex_object)
         self.object_features = _object_features(scene)  # (K + 1, D), row 0: no object
@@ -215,7 +218,7 @@ class SceneSearch:
             direction = Tw[0] - Tw.mean(0)
         else:
             direction = T[0]
-        sim = (self.features @ direction).numpy()  # (V,)
+        sim = (self.features @ direction.half()).float().numpy()  # (V,)
         obj_sim = (self.object_features @ direction).numpy()  # (K + 1,)
         has_obj = self.vertex_object > 0
         a = self.config.object_blend
@@ -289,10 +292,11 @@ def _object_features(scene: Scene) -> torch.Tensor:
     mean feature of each object's surface voxels, averaged half and half with its
     object-centred views' feature where it has one (similarity is linear, so this is the
     mean of the two similarities)."""
-    F = torch.from_numpy(np.asarray(scene.voxel_features, dtype=np.float32))
+    F = np.asarray(scene.voxel_features)
     ids = torch.from_numpy(np.asarray(scene.voxel_object, dtype=np.int64))
     out = torch.zeros((len(scene.objects) + 1, F.shape[1]), dtype=torch.float32)
-    out.index_add_(0, ids, F)
+    for sl in _row_slices(len(F)):  # float32 a slice at a time, not a copy of all voxels
+        out.index_add_(0, ids[sl], torch.from_numpy(np.asarray(F[sl], dtype=np.float32)))
     out[0] = 0
     out = torch.nn.functional.normalize(out, dim=1)
     views = scene.object_features
@@ -316,3 +320,34 @@ def turbo(x: np.ndarray) -> np.ndarray:
         12.64194608 + x * (-60.58204836 + x * (110.36276771 + x * (-89.90310912 + x * 27.34824973)))
     )
     return np.clip(np.stack([r, g, b], axis=-1), 0, 1)
+
+
+_SLICE_ROWS = 16384
+
+
+def _row_slices(n: int) -> list[slice]:
+    return [slice(i, min(n, i + _SLICE_ROWS)) for i in range(0, n, _SLICE_ROWS)]
+
+
+def _fp16_rows(a) -> torch.Tensor:
+    """(V, D) fp16 tensor of a feature array (a read-only memory map is copied once, as
+    fp16; an fp16 array in memory is shared)."""
+    a = np.asarray(a)
+    if a.dtype != np.float16 or not a.flags.writeable:
+        a = np.array(a, dtype=np.float16)
+    return torch.from_numpy(a)
+
+
+def _nonzero_and_sum(F: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which rows of fp16 ``F`` are non-zero (V,) and the float32 sum of those rows (D,),
+    over row slices (no full-size temporaries)."""
+    has = torch.zeros(len(F), dtype=torch.bool)
+    total = torch.zeros(F.shape[1], dtype=torch.float32)
+    n = 0
+    for sl in _row_slices(len(F)):
+        part = F[sl].float()
+        nz = part.abs().sum(1) > 0
+        has[sl] = nz
+        total += part[nz].sum(0)
+        n += int(nz.sum())
+    return has, total / max(n, 1)
