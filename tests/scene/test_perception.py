@@ -93,6 +93,37 @@ def test_structure_of_the_synthetic_room(oracle_scene):
     assert not (s.role == CEILING).any() or (gt[s.role == CEILING] == "ceiling").mean() > 0.97
 
 
+def _sheet(x0, y_range, z_range, vs, normal, rng, noise=0.0):
+    """Points of a vertical sheet at x = x0 (plus ``noise`` in x) with a given normal."""
+    y, z = np.meshgrid(np.arange(*y_range, vs), np.arange(*z_range, vs), indexing="ij")
+    x = x0 + rng.normal(0, noise, y.size) if noise else np.full(y.size, x0)
+    pts = np.c_[x, y.ravel(), z.ravel()]
+    return pts, np.tile(normal, (len(pts), 1))
+
+
+def test_furniture_standing_against_a_wall_is_not_a_wall():
+    """A row of tall cabinet fronts 30 cm in front of a wall is a vertical plane as tall as
+    a wall; the room's walls are its outermost planes, so only the wall behind is wall. A
+    noisy wall fitted as several nearby planes stays wall."""
+    rng = np.random.default_rng(0)
+    vs, up, into_room = 0.04, np.array([0, 0, 1.0]), np.array([1.0, 0, 0])
+    wall, wn = _sheet(0.0, (0, 5), (0, 2.6), vs, into_room, rng, noise=0.01)
+    front, fn = _sheet(0.3, (1, 3.5), (0.1, 2.3), vs, into_room, rng)
+    other, on = _sheet(4.0, (0, 5), (0, 2.6), vs, -into_room, rng)  # the facing wall
+    fx, fy = np.meshgrid(np.arange(0, 4, vs), np.arange(0, 5, vs), indexing="ij")
+    floor = np.c_[fx.ravel(), fy.ravel(), np.zeros(fx.size)]
+    pts = np.concatenate([wall, front, other, floor])
+    nrm = np.concatenate([wn, fn, on, np.tile(up, (len(floor), 1))])
+    part = np.repeat([0, 1, 2, 3], [len(wall), len(front), len(other), len(floor)])
+    s = find_structure(pts, nrm, up, voxel_size_m=vs, camera_centre=np.array([2.0, 2.5, 1.5]))
+    assert (s.role[part == 1] == NONE).mean() > 0.95  # the fronts: furniture
+    assert (s.role[part == 0] == WALL).mean() > 0.9  # the wall behind them
+    assert (s.role[part == 2] == WALL).mean() > 0.9  # 4 m off: a wall, not a front
+    assert (s.role[part == 3] == FLOOR).mean() > 0.95
+    assert all(abs(p.offset) < 0.1 or abs(abs(p.offset) - 4.0) < 0.1
+               for p in s.planes if p.role == WALL)  # fmt: skip
+
+
 def test_segments_beat_the_flood_fill_on_fragments(oracle_scene):
     """The oracle's features are exact, but a per-voxel argmax near object boundaries still
     makes fragments; geometry-first objects are whole."""

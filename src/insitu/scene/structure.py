@@ -38,6 +38,11 @@ class StructureConfig:
     tall_wall_m: float = 1.8
     """A vertical plane spanning this much height is a wall whatever lies behind it (the
     other side of an inner wall is seen when a scan crosses rooms)."""
+    max_furniture_depth_m: float = 1.0
+    """A vertical plane parallel to a wall, overlapping it and standing in front of it (into
+    the room) by more than twice the tolerance and at most this much, is furniture against
+    the wall (a row of cabinet fronts, a bookshelf, a curtain), not a wall: a room's walls are
+    its outermost vertical planes. (An inner wall seen across a room is farther off.)"""
     floor_below_cameras_m: float = 0.6
     """The floor lies at least this far below the mean camera height (a table top is
     closer); the ceiling at least this far above it."""
@@ -57,6 +62,9 @@ class Plane:
     role: int
     normal: np.ndarray
     offset: float
+    extent: tuple[float, float] | None = None
+    """A wall's horizontal extent: the 2nd and 98th percentiles of its voxels along
+    ``cross(up, normal)``."""
 
 
 @dataclass
@@ -175,6 +183,7 @@ def _walls(points, normals, up, h, role, tol, cell_area, cfg: StructureConfig) -
     tb = np.floor((theta + np.pi) / ang_bin).astype(np.int64)
     rb = np.floor(rho / tol).astype(np.int64)
     free = np.ones(len(idx), bool)
+    held: list[np.ndarray] = []  # each plane's voxels
     for _ in range(64):
         if free.sum() * cell_area < cfg.min_wall_area_m2:
             break
@@ -205,5 +214,45 @@ def _walls(points, normals, up, h, role, tol, cell_area, cfg: StructureConfig) -
         if hi - lo < cfg.tall_wall_m and behind.sum() > cfg.max_behind_fraction * len(members):
             continue
         role[members] = WALL
-        planes.append(Plane(WALL, nrm, off))
-    return planes
+        planes.append(Plane(WALL, nrm, off, (float(u_lo), float(u_hi))))
+        held.append(members)
+    return _drop_fronts(planes, held, points, up, role, tol, cfg)
+
+
+def _in_front(pts: np.ndarray, wall: Plane, up: np.ndarray, tol: float, cfg) -> bool:
+    """Whether a vertical surface (its voxels ``pts``) stands in front of ``wall``, as
+    furniture against it does (:attr:`StructureConfig.max_furniture_depth_m`): its voxels'
+    signed distances to the wall's plane have a median beyond twice the tolerance (and no
+    farther than the depth) and a 10th percentile beyond the tolerance (two fits of one
+    slightly curved wall cross each other, and lie on both sides), and most of them fall
+    within the wall's horizontal extent. Only planes of the wall's orientation are fronts;
+    the caller checks that."""
+    d = pts @ wall.normal - wall.offset
+    med, p10 = np.median(d), np.percentile(d, 10)
+    if not (2 * tol < med <= cfg.max_furniture_depth_m and p10 > tol) or wall.extent is None:
+        return False
+    u = pts @ np.cross(up, wall.normal)
+    return bool(np.mean((u > wall.extent[0]) & (u < wall.extent[1])) >= 0.5)
+
+
+def _parallel(a: np.ndarray, b: np.ndarray) -> bool:
+    """Two walls' normals within 10 degrees (facing the same way)."""
+    return bool(a @ b > np.cos(np.radians(10.0)))
+
+
+def _drop_fronts(planes, held, points, up, role, tol, cfg: StructureConfig) -> list[Plane]:
+    """The wall planes without those standing in front of another wall plane of their
+    orientation (:func:`_in_front`); their voxels go back to ``NONE`` (in place): a room's
+    walls are its outermost vertical planes."""
+    front = [
+        any(
+            _in_front(points[ma], b, up, tol, cfg)
+            for j, b in enumerate(planes)
+            if j != i and _parallel(a.normal, b.normal)
+        )
+        for i, (a, ma) in enumerate(zip(planes, held, strict=True))
+    ]
+    for f, m in zip(front, held, strict=True):
+        if f:
+            role[m] = NONE
+    return [p for p, f in zip(planes, front, strict=True) if not f]
