@@ -47,6 +47,35 @@ def test_objects_are_named_by_their_pooled_feature_despite_a_hub_prompt(oracle_s
     assert all(scene.vertex_class[v] == cls_of[vo[v]] for v in some)
 
 
+def test_misleading_views_do_not_rename_objects_by_default(oracle_scene):
+    """Names come from the pooled surface feature; the object-centred views serve search
+    unless ``evidence_weight`` asks them to vote (an ImageNet classifier's reading of a whole
+    crop named a real room's objects worse than the fused features did)."""
+    from insitu.scene.appearance import AppearanceConfig
+
+    base = oracle_scene["scene"]
+    names = list(base.vocabulary.names)
+    text = oracle_scene["encoder"].encode_text([f"a photo of {n}" for n in names]).float()
+    truth = _gt_class_of_objects(base, oracle_scene["room"])
+    things = [o for o in base.objects if not o.stuff and truth[o.object_id]]
+    # Each object's views look exactly like the next object's class.
+    views = np.zeros((len(base.objects) + 1, text.shape[1]), np.float32)
+    for o, nxt in zip(things, things[1:] + things[:1], strict=True):
+        views[o.object_id] = text[names.index(truth[nxt.object_id])].numpy()
+
+    def named(config, object_features) -> dict[int, str]:
+        scene = copy.deepcopy(base)
+        scene.object_features = object_features.astype(np.float16)
+        name_objects(scene, text, temperature=0.05, config=config)  # the bridge's
+        return {o.object_id: o.class_name for o in scene.objects}
+
+    unseen = named(None, np.zeros_like(views))
+    assert np.mean([unseen[o.object_id] == truth[o.object_id] for o in things]) >= 0.8
+    assert named(None, views) == unseen
+    voted = named(AppearanceConfig(evidence_weight=2.0), views)  # asked to, they vote
+    assert np.mean([voted[o.object_id] == truth[o.object_id] for o in things]) < 0.5
+
+
 def test_a_query_naming_a_class_finds_what_the_scene_labelled_so(oracle_scene):
     scene = oracle_scene["scene"]
     labels_only = SceneSearch(scene, oracle_scene["encoder"], QueryConfig(label_blend=1.0))

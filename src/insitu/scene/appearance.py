@@ -48,9 +48,14 @@ class AppearanceConfig:
     """Crops are at least this many pixels wide and high."""
     depth_tolerance_m: float = 0.06
     """A voxel is visible where the depth image is no nearer than this in front of it."""
-    evidence_weight: float = 0.5
-    """Weight of the crop evidence against the fused per-voxel evidence when naming objects
-    (log-probabilities added with this factor)."""
+    evidence_weight: float = 0.0
+    """Weight of the crop evidence against the pooled surface feature when naming objects
+    (log-probabilities added with this factor); 0: objects are named by their pooled
+    surface feature alone, and the crops serve search (``Scene.object_features``). The
+    bridge's classification of whole crops named ScanNet's objects worse than their pooled
+    features (scene0000, scannet20 mIoU 0.11 against 0.19 on its own), and adding it at 0.5
+    lowered the pooled naming on every variant of the scene's segmentation measured (mean
+    0.183 to 0.163 over four); on the demo room search top-1 is 0.56 either way."""
 
 
 @dataclass
@@ -219,7 +224,7 @@ def name_objects(
     """Name every thing object by its pooled evidence: the mean feature of its surface
     voxels classified against the vocabulary's prompts as one object (as OpenScene and
     ConceptGraphs classify fused 3D features), plus its views' evidence where it was viewed
-    (log-probabilities added with ``evidence_weight``). Both are calibrated over the scene's
+    (log-probabilities added with ``evidence_weight``, 0 by default). Both are calibrated over the scene's
     thing objects weighted by their size (:mod:`insitu.scene.calibrate`), so a prompt that is
     close to every object (a hub) does not name them all.
 
@@ -259,6 +264,7 @@ def name_objects(
         else np.zeros((len(ids), T.shape[1]), np.float32)
     )
     viewed = np.abs(views).sum(1) > 0
+    q_pooled = np.exp(score)
     q_crop = None
     if viewed.any() and cfg.evidence_weight > 0:
         q_crop = calibrated(views, viewed)
@@ -268,8 +274,9 @@ def name_objects(
     for row, o in enumerate(objs):
         cls = int(best[row])
         o.class_index, o.class_name = cls, vocab.names[cls]
-        if q_crop is not None and viewed[row]:
-            o.score = float(q_crop[row, cls])
+        # The evidence the name came from: the views' where they count, else the pooled.
+        crop = q_crop is not None and viewed[row]
+        o.score = float(q_crop[row, cls] if crop else q_pooled[row, cls])
     assign_keys(scene.objects)  # keys follow the new names
     cls_of = np.array([-1] + [o.class_index for o in scene.objects], dtype=np.int16)
     scene.voxel_class = np.where(vo > 0, cls_of[vo], scene.voxel_class).astype(np.int16)
