@@ -17,8 +17,9 @@ forbids copying it into a repository, and no test needs it. When it is missing, 
 says how to create it.
 
 Usage: ``python benchmarks/semantic_scannet.py [--encoder bridge] [--voxel 0.04]
-[--version-dir DIR]`` (``--version-dir``: score a version already processed from this capture,
-its scene rebuilt from its saved volume with the current code, skipping the fusion).
+[--version-dir DIR]`` (``--version-dir``: score a version already processed from this capture with ``--keep``,
+its scene rebuilt from its saved volume with the current code and its object views encoded
+again, skipping the fusion: the quick loop when only post-processing changed).
 """
 
 from __future__ import annotations
@@ -90,17 +91,25 @@ def _process(capture: Path, data: Path, args) -> Path:
     return version.path
 
 
-def _rebuilt_scene(version_dir: Path):
-    """The version's scene rebuilt from its saved volume with the current code."""
+def _rebuilt_scene(version_dir: Path, capture: Path, encoder_spec: str):
+    """The version's scene rebuilt from its saved volume with the current code, its object
+    views chosen and encoded again from ``capture`` (as processing does)."""
     from insitu.fusion import load_volume
-    from insitu.pipeline import scene_from_volume
+    from insitu.models.registry import load_encoder
+    from insitu.pipeline import describe_objects, scene_from_volume
     from insitu.scene.io import load_scene
+    from insitu.spaces.process import ProcessOptions, _view_frames
 
     old = load_scene(version_dir)
     volume = load_volume(version_dir / "volume")
     t0 = time.perf_counter()
     scene = scene_from_volume(volume, old.vocabulary, encoder_name=old.encoder_name)
-    print(f"scene rebuilt from the saved volume in {time.perf_counter() - t0:.2f} s")
+    t1 = time.perf_counter()
+    describe_objects(scene, _view_frames(capture, ProcessOptions()), load_encoder(encoder_spec))
+    print(
+        f"scene rebuilt from the saved volume in {t1 - t0:.2f} s, object views in "
+        f"{time.perf_counter() - t1:.2f} s"
+    )
     return scene
 
 
@@ -169,12 +178,12 @@ def main() -> int:
     load = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="insitu-scannet-") as tmp_s:
         tmp = Path(tmp_s)
+        capture = _clean_capture(SNET / "capture", tmp / "capture")
         if args.version_dir is not None:
-            scene = _rebuilt_scene(args.version_dir)
+            scene = _rebuilt_scene(args.version_dir, capture, args.encoder)
         else:
             from insitu.scene.io import load_scene
 
-            capture = _clean_capture(SNET / "capture", tmp / "capture")
             scene = load_scene(_process(capture, tmp, args))
         things = [o for o in scene.objects if not o.stuff]
         print(
