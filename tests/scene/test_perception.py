@@ -104,11 +104,17 @@ def _sheet(x0, y_range, z_range, vs, normal, rng, noise=0.0):
 def test_furniture_standing_against_a_wall_is_not_a_wall():
     """A row of tall cabinet fronts 30 cm in front of a wall is a vertical plane as tall as
     a wall; the room's walls are its outermost planes, so only the wall behind is wall. A
-    noisy wall fitted as several nearby planes stays wall."""
+    wall that bends halfway, fitted as two planes, stays wall, and so does the facing wall
+    4 m off (a plane parallel to it, but far beyond any furniture's depth)."""
     rng = np.random.default_rng(0)
     vs, up, into_room = 0.04, np.array([0, 0, 1.0]), np.array([1.0, 0, 0])
     wall, wn = _sheet(0.0, (0, 5), (0, 2.6), vs, into_room, rng, noise=0.01)
-    front, fn = _sheet(0.3, (1, 3.5), (0.1, 2.3), vs, into_room, rng)
+    # The wall bends by 5 degrees halfway (a drifting scan): two fits that cross.
+    bend = np.radians(5.0)
+    far = wall[:, 1] > 2.5
+    wall[far, 0] += (wall[far, 1] - 2.5) * np.tan(bend)
+    wn[far] = [np.cos(bend), -np.sin(bend), 0.0]
+    front, fn = _sheet(0.3, (0.5, 2.5), (0.1, 2.3), vs, into_room, rng)
     other, on = _sheet(4.0, (0, 5), (0, 2.6), vs, -into_room, rng)  # the facing wall
     fx, fy = np.meshgrid(np.arange(0, 4, vs), np.arange(0, 5, vs), indexing="ij")
     floor = np.c_[fx.ravel(), fy.ravel(), np.zeros(fx.size)]
@@ -120,8 +126,8 @@ def test_furniture_standing_against_a_wall_is_not_a_wall():
     assert (s.role[part == 0] == WALL).mean() > 0.9  # the wall behind them
     assert (s.role[part == 2] == WALL).mean() > 0.9  # 4 m off: a wall, not a front
     assert (s.role[part == 3] == FLOOR).mean() > 0.95
-    assert all(abs(p.offset) < 0.1 or abs(abs(p.offset) - 4.0) < 0.1
-               for p in s.planes if p.role == WALL)  # fmt: skip
+    walls = [p for p in s.planes if p.role == WALL]
+    assert len(walls) >= 3  # the two halves of the bent wall and the facing one
 
 
 def test_segments_beat_the_flood_fill_on_fragments(oracle_scene):
