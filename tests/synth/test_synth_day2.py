@@ -11,7 +11,8 @@ from insitu.errors import ConfigError
 from insitu.synth import make_day2, make_room
 from insitu.synth.day2 import MIN_MOVE_M, MIN_TURN_DEG
 from insitu.synth.layout import overlap
-from insitu.synth.primitives import rot_z
+from insitu.synth.catalog import build
+from insitu.synth.primitives import rot_z, yaw_symmetric
 
 
 @pytest.fixture(scope="module")
@@ -62,10 +63,8 @@ class TestMakeDay2:
                 )
                 np.testing.assert_allclose(moved, n.centroid(), atol=1e-9)
                 np.testing.assert_allclose(c.centroid_after, n.centroid())
-                assert (
-                    np.linalg.norm(c.displacement_m) >= MIN_MOVE_M
-                    or abs(c.rotation_deg) >= MIN_TURN_DEG
-                )
+                turned = abs(c.rotation_deg) >= MIN_TURN_DEG and not yaw_symmetric(o.parts)
+                assert np.linalg.norm(c.displacement_m) >= MIN_MOVE_M or turned
 
     def test_nothing_overlaps_and_nothing_floats(self, day12):
         _, day2, _ = day12
@@ -89,3 +88,25 @@ class TestMakeDay2:
             make_day2(room, 0, n_moved=16, n_removed=1)
         with pytest.raises(ConfigError):
             make_day2(room, 0, n_moved=-1)
+
+
+def test_only_objects_that_look_turned_are_moved_by_a_turn():
+    rng = np.random.default_rng(0)
+    symmetric = {c for c in ("cup", "bottle", "bowl", "vase", "potted plant", "chair", "teddy bear",
+                             "cat", "tv", "book") if yaw_symmetric(build(c, rng).parts)}  # fmt: skip
+    assert symmetric == {"cup", "bottle", "bowl", "vase", "potted plant"}
+
+
+@pytest.mark.parametrize("seed", [7, 3, 21])
+def test_a_symmetric_object_picked_to_move_is_carried_elsewhere(seed):
+    """A bowl turned in place has the surface it had, so no scan can tell it moved: the demo's
+    room (seed 7) once turned its bowl by 36 degrees and shifted it 2.6 cm and called it moved."""
+    room = make_room(seed, n_objects=12)
+    seen = 0
+    for day in range(seed + 1, seed + 9):
+        _, changes = make_day2(room, day, n_moved=2, n_removed=1, n_added=1)
+        for c in changes:
+            if c.state == "moved" and yaw_symmetric(room.object(c.instance_id).parts):
+                seen += 1
+                assert np.linalg.norm(c.displacement_m) >= MIN_MOVE_M, (day, c)
+    assert seen

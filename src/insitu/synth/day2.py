@@ -18,12 +18,13 @@ from insitu.errors import ConfigError
 from insitu.synth.catalog import Template
 from insitu.synth.generate import place_new
 from insitu.synth.layout import find_spot
-from insitu.synth.primitives import Vec3
+from insitu.synth.primitives import Vec3, yaw_symmetric
 from insitu.synth.room import Room, SceneObject, yaw_delta_deg
 
 STATES = ("unchanged", "moved", "removed", "added")
 MIN_MOVE_M = 0.3
-"""A move displaces the object by at least this much, or turns it by MIN_TURN_DEG."""
+"""A move displaces the object by at least this much, or turns it by MIN_TURN_DEG (a turn counts
+only for an object that is not symmetric about its vertical axis)."""
 MIN_TURN_DEG = 30.0
 
 
@@ -90,11 +91,21 @@ def make_day2(
         )
     pick = rng.permutation(len(leaves))
     removed = {leaves[i].instance_id for i in pick[:n_removed]}
-    moving = [leaves[i].instance_id for i in pick[n_removed : n_removed + n_moved]]
     objects = [o for o in room.objects if o.instance_id not in removed]
-    for oid in moving:
-        k = next(i for i, o in enumerate(objects) if o.instance_id == oid)
-        objects[k] = _relocate(objects[k], objects[:k] + objects[k + 1 :], room, rng)
+    moving: list[int] = []
+    # In permutation order; an object with no free place far enough (a bowl on a crowded
+    # table, which a turn cannot move) leaves its turn to the next one.
+    for i in pick[n_removed:]:
+        if len(moving) == n_moved:
+            break
+        oid = leaves[i].instance_id
+        k = next(j for j, o in enumerate(objects) if o.instance_id == oid)
+        moved = _relocate(objects[k], objects[:k] + objects[k + 1 :], room, rng)
+        if moved is not None:
+            objects[k] = moved
+            moving.append(oid)
+    if len(moving) < n_moved:
+        raise ConfigError(f"found a free place for only {len(moving)} of {n_moved} moved objects")
     next_id = max([o.instance_id for o in room.all_objects()], default=0) + 1
     for _ in range(n_added):
         slot = "table" if rng.random() < 0.5 else "floor"
@@ -109,9 +120,13 @@ def make_day2(
 
 def _relocate(
     obj: SceneObject, others: list[SceneObject], room: Room, rng: np.random.Generator
-) -> SceneObject:
+) -> SceneObject | None:
+    """``obj`` at a new pose, or None when 20 tries found no free place far enough."""
     tpl = Template(obj.class_name, obj.parts, obj.top)
     tables = [o for o in others if o.top is not None]
+    # A bowl or a bottle turned in place has the surface it had: no scan can tell it moved, so
+    # for such an object only a displacement is a move.
+    turns = not yaw_symmetric(obj.parts)
     for _ in range(20):
         if obj.support_id == 0 or not tables:
             floor = [o.footprint() for o in others if o.support_id == 0]
@@ -137,9 +152,10 @@ def _relocate(
             continue
         (x, y, z), yaw = spot
         dist = math.dist((x, y, z), obj.position)
-        if dist >= MIN_MOVE_M or abs(yaw_delta_deg(obj.yaw_rad, yaw)) >= MIN_TURN_DEG:
+        turned = turns and abs(yaw_delta_deg(obj.yaw_rad, yaw)) >= MIN_TURN_DEG
+        if dist >= MIN_MOVE_M or turned:
             return obj.moved((x, y, z), yaw, support)
-    raise ConfigError(f"no free place to move object {obj.instance_id} ({obj.class_name}) to")
+    return None
 
 
 def _changes(day1: Room, day2: Room, removed: set[int], moved: set[int]):

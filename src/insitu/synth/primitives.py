@@ -186,5 +186,16 @@ class Rect:
 
 
 Primitive = Box | Cylinder | Sphere | Rect
+
+
+def yaw_symmetric(parts: tuple[Primitive, ...], tol_m: float = 1e-6) -> bool:
+    """Whether parts in an object's own frame form a surface of revolution about its vertical
+    axis (local z): every part a vertical cylinder or a sphere centred on it (a cup, a bowl, a
+    bottle, a vase, a potted plant). Turning such an object in place leaves its surface where
+    it was; only its texture turns."""
+    return bool(parts) and all(
+        isinstance(p, Cylinder | Sphere) and math.hypot(p.center[0], p.center[1]) <= tol_m
+        for p in parts
+    )
 PRIMITIVE_TYPES: dict[str, type] = {t.kind: t for t in (Box, Cylinder, Sphere, Rect)}
 """Primitive classes by their ``kind`` (the tag used in ground_truth.json)."""
