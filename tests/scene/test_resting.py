@@ -38,7 +38,7 @@ def test_a_cup_on_a_table_rests_on_it_and_the_legs_and_scraps_do_not():
     small = np.bincount(seg) < 31
     colors = np.where((seg == 1)[:, None], [200, 40, 40], [120, 90, 60]).astype(np.uint8)
     up, free = np.array([0, 0, 1.0]), np.ones(len(seg), bool)
-    resting, cut = _resting_segments(seg, pts, nrm, colors, up, free, edges, small, tol=0.03)
+    resting, cut = _resting_segments(seg, pts, nrm, colors, up, free, edges, small, tol=0.03, voxel_size_m=VS)
     assert resting.tolist() == [False, True, False, False]
     a, b = seg[edges[:, 0]], seg[edges[:, 1]]
     cup_edges = (a == 1) ^ (b == 1)
@@ -50,5 +50,56 @@ def test_a_piece_coloured_like_its_support_is_part_of_it():
     small = np.bincount(seg) < 31
     colors = np.full((len(seg), 3), 120, np.uint8)  # the "cup" is the table's colour: a knob
     up, free = np.array([0, 0, 1.0]), np.ones(len(seg), bool)
-    resting, cut = _resting_segments(seg, pts, nrm, colors, up, free, edges, small, tol=0.03)
+    resting, cut = _resting_segments(seg, pts, nrm, colors, up, free, edges, small, tol=0.03, voxel_size_m=VS)
     assert not resting.any() and not cut.any()
+
+
+def _table_with(pieces):
+    """A table top (segment 0, 12 x 12 voxels at 0.72 m) and ``pieces``: segment id -> voxel
+    cells (i, j, k) above it (k >= 1), each piece a resting object's surface or part of one."""
+    pts, seg = [], []
+    for i in range(12):
+        for j in range(12):
+            pts.append((i * VS, j * VS, 0.72))
+            seg.append(0)
+    for s, cells in pieces.items():
+        for i, j, k in cells:
+            pts.append((i * VS, j * VS, 0.72 + k * VS))
+            seg.append(s)
+    pts, seg = np.array(pts), np.array(seg)
+    nrm = np.where((seg == 0)[:, None], [0, 0, 1.0], [1.0, 0, 0])
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+    a, b = np.nonzero(np.triu(d <= VS * np.sqrt(3) + 1e-9, 1))
+    return pts, nrm, seg, np.stack([a, b], 1)
+
+
+def _cut_between(pieces, colours):
+    pts, nrm, seg, edges = _table_with(pieces)
+    colors = np.array([colours[s] for s in seg], np.uint8)
+    small = np.bincount(seg) < 31
+    up, free = np.array([0, 0, 1.0]), np.ones(len(seg), bool)
+    resting, cut = _resting_segments(
+        seg, pts, nrm, colors, up, free, edges, small, tol=0.03, voxel_size_m=VS
+    )
+    a, b = seg[edges[:, 0]], seg[edges[:, 1]]
+    between = ((a == 1) & (b == 2)) | ((a == 2) & (b == 1))
+    assert resting[1] and resting[2] and between.any()
+    return cut[between]
+
+
+def test_objects_side_by_side_on_a_table_stay_apart():
+    # A bottle beside a bowl, touching it: both rest on the table, and an encoder that names
+    # both "dining table" must not make them one object by name.
+    bowl = [(i, j, 1) for i in range(3, 6) for j in range(3, 6)]
+    bottle = [(6, j, k) for j in range(3, 5) for k in range(1, 5)]
+    cut = _cut_between({1: bowl, 2: bottle}, {0: (120, 90, 60), 1: (200, 200, 210), 2: (40, 90, 40)})
+    assert cut.all()
+
+
+def test_pieces_of_one_object_stacked_on_a_table_stay_together():
+    # A cup cut into two segments: its wall, and its inside within the wall's footprint.
+    ring = [(i, j, k) for i in range(3, 7) for j in range(3, 7) for k in range(1, 3)
+            if i in (3, 6) or j in (3, 6)]  # fmt: skip
+    inside = [(i, j, 1) for i in range(4, 6) for j in range(4, 6)]
+    cut = _cut_between({1: ring, 2: inside}, {0: (120, 90, 60), 1: (230, 230, 230), 2: (60, 30, 10)})
+    assert not cut.any()

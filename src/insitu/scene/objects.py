@@ -93,8 +93,9 @@ def segment_objects(
     # in two by occlusion or by the structure between its parts).
     resting, cut = (
         _resting_segments(
-            seg, points, normals, colors, up, free, e, small, tol=structure.tolerance_m
-        )
+            seg, points, normals, colors, up, free, e, small, tol=structure.tolerance_m,
+            voxel_size_m=vs,
+        )  # fmt: skip
         if up is not None
         else (np.zeros(n_seg, bool), np.zeros(len(e), bool))
     )
@@ -223,9 +224,16 @@ RESTING_MIN_COLOR = 0.1
 the colour cube's diagonal (the unit of :func:`~insitu.scene.segment.edge_weights`) to be an
 object on it: a chair's backrest on its seat has the seat's colour, a cup on a table rarely
 has the table's."""
+RESTING_MIN_STACKED = 0.5
+"""Two adjacent resting pieces are one object when the horizontal footprint of one overlaps
+this share of the other's (a cup's rim over its inside, a bottle's neck over its body, a
+laptop's lid over its base); pieces side by side are objects side by side (on the demo room's
+table a bottle and two bowls, each resting, met at footprint overlaps of 0 to 0.16)."""
 
 
-def _resting_segments(seg, points, normals, colors, up, free, edges, small, *, tol: float):
+def _resting_segments(
+    seg, points, normals, colors, up, free, edges, small, *, tol: float, voxel_size_m: float
+):
     """Small segments resting on a support: adjacent to a larger segment that faces up (a
     table top, a shelf), protruding above it by more than ``tol``, reaching nowhere below it
     (a cup, a bowl, a book; not the table's own edge or legs, which reach below its top), and
@@ -234,7 +242,8 @@ def _resting_segments(seg, points, normals, colors, up, free, edges, small, *, t
     cell sees the cup and the table as one patch).
 
     Returns ``(resting (n_seg,) bool, cut (E,) bool)``: the resting segments, and the edges
-    between them and any segment that is not resting (never joined by name)."""
+    between them and any segment that is not resting, or another resting one beside them
+    rather than over or under them (:data:`RESTING_MIN_STACKED`): never joined by name."""
     n_seg = len(small)
     f = np.flatnonzero(free)
     s_of = seg[f]
@@ -265,8 +274,33 @@ def _resting_segments(seg, points, normals, colors, up, free, edges, small, *, t
     resting[x] = True
     resting[x[alike]] = False  # part of a support it rests on
     # A resting object joins only other resting pieces (a cup's rim and its inside), not the
-    # support's small scraps around it, through which two cups would become one.
-    return resting, resting[a] != resting[b]
+    # support's small scraps around it, through which two cups would become one; and only
+    # those stacked with it: on a table objects stand side by side, each named "table" by
+    # an encoder that sees them in one patch with it, and would join each other by name.
+    cut = resting[a] != resting[b]
+    both = np.flatnonzero(resting[a] & resting[b] & (a != b))
+    if both.size:
+        cut[both] = ~_stacked(seg, points, up, free & resting[seg], a[both], b[both], voxel_size_m)
+    return resting, cut
+
+
+def _stacked(seg, points, up, mask, x, y, voxel_size_m: float) -> np.ndarray:
+    """(len(x),) bool: segments ``x[i]`` and ``y[i]`` overlap in their horizontal footprints
+    (bounding rectangles of their voxels in ``mask``, a voxel wide at least, in a frame about
+    ``up``) by :data:`RESTING_MIN_STACKED` of the smaller one."""
+    t = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    t /= np.linalg.norm(t)
+    plane = np.stack([t, np.cross(up, t)], axis=1)  # (3, 2)
+    f = np.flatnonzero(mask)
+    n_seg = int(seg.max()) + 1
+    h = points[f] @ plane
+    lo, hi = np.full((n_seg, 2), np.inf), np.full((n_seg, 2), -np.inf)
+    np.minimum.at(lo, seg[f], h)
+    np.maximum.at(hi, seg[f], h)
+    lo, hi = lo - voxel_size_m / 2, hi + voxel_size_m / 2
+    side = np.clip(np.minimum(hi[x], hi[y]) - np.maximum(lo[x], lo[y]), 0.0, None)
+    area = lambda s: np.prod(hi[s] - lo[s], axis=1)  # noqa: E731
+    return side.prod(1) >= RESTING_MIN_STACKED * np.minimum(area(x), area(y))
 
 
 def _join_fragments(
