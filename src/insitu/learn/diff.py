@@ -371,6 +371,7 @@ def diff_versions(
             in_place_fraction=cfg.in_place_fraction,
             match_in_place=cfg.match_in_place,
             match_elsewhere=cfg.match_elsewhere,
+            voxel_size_m=vs,
         )
         matches = matcher.match()
         claimed = matcher.claimed

@@ -32,6 +32,8 @@ class ObjectShape:
         color_hist: (COLOR_BINS**3,) normalised colour histogram.
         extents: (3,) principal extents in metres, largest first (4 standard deviations,
             about the full width of a uniform surface).
+        voxel_features, voxel_colors: (n, D) and (n, 3) per voxel, for :func:`crop` (None
+            when not kept).
     """
 
     key: str
@@ -39,6 +41,8 @@ class ObjectShape:
     feature: np.ndarray
     color_hist: np.ndarray
     extents: np.ndarray
+    voxel_features: np.ndarray | None = None
+    voxel_colors: np.ndarray | None = None
 
     @property
     def n_voxels(self) -> int:
@@ -55,21 +59,36 @@ def describe(scene: Scene, members: dict[int, np.ndarray], keys: list[str]) -> l
     for key in keys:
         rows = members[scene.object(key).object_id]
         p = coords[rows].astype(np.float64) * scene.voxel_size_m
-        f = feats[rows].astype(np.float32).sum(0)
-        f /= max(float(np.linalg.norm(f)), 1e-12)
-        q = (colors[rows].astype(np.int64) * COLOR_BINS) // 256
-        h = np.bincount(
-            (q[:, 0] * COLOR_BINS + q[:, 1]) * COLOR_BINS + q[:, 2], minlength=COLOR_BINS**3
-        ).astype(np.float64)
-        h /= max(h.sum(), 1.0)
-        if len(p) >= 3:
-            ev = np.linalg.eigvalsh(np.cov((p - p.mean(0)).T))[::-1]
-            ext = 4.0 * np.sqrt(np.clip(ev, 0.0, None))
-        else:
-            ext = np.zeros(3)
-        ext = np.maximum(ext, scene.voxel_size_m)  # a flat object is still a voxel thick
-        out.append(ObjectShape(key, p, f, h, ext))
+        out.append(_shape(key, p, feats[rows], colors[rows], scene.voxel_size_m))
     return out
+
+
+def _shape(key: str, p: np.ndarray, feats: np.ndarray, colors: np.ndarray, vs: float):
+    f = feats.astype(np.float32).sum(0)
+    f /= max(float(np.linalg.norm(f)), 1e-12)
+    q = (colors.astype(np.int64) * COLOR_BINS) // 256
+    h = np.bincount(
+        (q[:, 0] * COLOR_BINS + q[:, 1]) * COLOR_BINS + q[:, 2], minlength=COLOR_BINS**3
+    ).astype(np.float64)
+    h /= max(h.sum(), 1.0)
+    if len(p) >= 3:
+        ev = np.linalg.eigvalsh(np.cov((p - p.mean(0)).T))[::-1]
+        ext = 4.0 * np.sqrt(np.clip(ev, 0.0, None))
+    else:
+        ext = np.zeros(3)
+    ext = np.maximum(ext, vs)  # a flat object is still a voxel thick
+    return ObjectShape(key, p, f, h, ext, feats, colors)
+
+
+def crop(shape: ObjectShape, keep: np.ndarray, voxel_size_m: float) -> ObjectShape:
+    """The part ``keep`` ((n,) bool) of an object, described anew (needs its per-voxel
+    arrays)."""
+    if shape.voxel_features is None or shape.voxel_colors is None:
+        raise ValueError(f"{shape.key}: no per-voxel features and colours to crop")
+    return _shape(
+        shape.key, shape.points[keep], shape.voxel_features[keep], shape.voxel_colors[keep],
+        voxel_size_m,
+    )  # fmt: skip
 
 
 def merged_shape(parts: list[ObjectShape], key: str) -> ObjectShape:
@@ -83,7 +102,12 @@ def merged_shape(parts: list[ObjectShape], key: str) -> ObjectShape:
     ext = np.maximum(
         4.0 * np.sqrt(np.clip(ev, 0.0, None)), np.stack([x.extents for x in parts]).min()
     )
-    return ObjectShape(key, p, f.astype(np.float32), h, ext)
+    kept = all(x.voxel_features is not None and x.voxel_colors is not None for x in parts)
+    return ObjectShape(
+        key, p, f.astype(np.float32), h, ext,
+        np.concatenate([x.voxel_features for x in parts]) if kept else None,
+        np.concatenate([x.voxel_colors for x in parts]) if kept else None,
+    )  # fmt: skip
 
 
 def cue_distances(a: list[ObjectShape], b: list[ObjectShape]) -> np.ndarray:
@@ -178,6 +202,7 @@ __all__ = [
     "CUES",
     "Evidence",
     "ObjectShape",
+    "crop",
     "cue_distances",
     "describe",
     "evidence_scales",

@@ -24,6 +24,8 @@ from insitu.learn.evidence import (
     CUES,
     Evidence,
     ObjectShape,
+    crop,
+    cue_distances,
     evidence_scales,
     gather_evidence,
     merged_shape,
@@ -122,6 +124,7 @@ class Matcher:
         radius_m: a point within this distance of a surface lies on it.
         in_place_fraction: share of a pair on each other's surface that makes it in place.
         match_in_place, match_elsewhere: largest combined distance of a pair in place / not.
+        voxel_size_m: the scenes' voxel size (a cropped object is a voxel thick at least).
     """
 
     def __init__(
@@ -137,8 +140,10 @@ class Matcher:
         in_place_fraction: float,
         match_in_place: float,
         match_elsewhere: float,
+        voxel_size_m: float,
     ):
         self.old, self.new, self.model_distance = list(old), list(new), model_distance
+        self.voxel_size_m = voxel_size_m
         self.adjacency, self.radius_m = adjacency, radius_m
         self.in_place_fraction = in_place_fraction
         self.bars = (match_in_place, match_elsewhere)
@@ -210,7 +215,38 @@ class Matcher:
         ev = gather_evidence(olds, shapes, [], md, 0.0, scales=self.scales)
         if not place:
             return ev, None
-        return ev, in_place(olds, shapes, radius_m=self.radius_m, fraction=self.in_place_fraction)
+        near = in_place(olds, shapes, radius_m=self.radius_m, fraction=self.in_place_fraction)
+        return self._where_it_was(ev, olds, shapes, near), near
+
+    def _where_it_was(
+        self, ev: Evidence, olds: list[ObjectShape], shapes: list[ObjectShape], near: np.ndarray
+    ) -> Evidence:
+        """``ev`` with each in-place pair also weighed on the part of the new object that
+        lies on the old object's surface, the nearer of the two kept.
+
+        On another day an object where it was can be one segment with something beside it,
+        or the user remembered only the part of it the segmentation gave (a potted plant's
+        pot, its leaves a piece named by a stuff class, which cannot be merged): the whole
+        new object then differs in extents and colours from the remembered one, while its
+        part where the old one was is that object. The model's cue stays the whole
+        object's (its embedding is of the whole)."""
+        pairs = np.argwhere(near)
+        if not len(pairs):
+            return ev
+        cues = ev.cues.copy()
+        for a, b in pairs:
+            o, x = olds[a], shapes[b]
+            if x.voxel_features is None or x.voxel_colors is None:
+                continue
+            d, _ = cKDTree(o.points).query(x.points, k=1, distance_upper_bound=self.radius_m)
+            keep = np.isfinite(d)
+            if keep.all() or keep.sum() < 3:
+                continue
+            raw = cue_distances([o], [crop(x, keep, self.voxel_size_m)])[:, 0, 0]
+            part = np.concatenate([cues[:1, a, b], raw / self.scales[1:]])
+            if np.median(part) < np.median(cues[:, a, b]):
+                cues[:, a, b] = part
+        return dataclasses.replace(ev, cues=cues)
 
     def _take(self, rows: list[int], groups: list[list[str]]) -> dict[int, Match]:
         """The one-to-one matches of old objects ``rows`` among candidate ``groups``."""
@@ -341,14 +377,38 @@ def assign(
     match_in_place: float,
     match_elsewhere: float,
 ) -> list[tuple[int, int]]:
-    """One-to-one pairs (old row, new column) of least total scaled distance, each within its
-    bar (``match_in_place`` for an ``in_place_pairs`` pair, else ``match_elsewhere``)."""
+    """One-to-one pairs (old row, new column), each within its bar (``match_in_place`` for an
+    ``in_place_pairs`` pair, else ``match_elsewhere``): first among the in-place pairs, then
+    the rows and columns left over all pairs; each time as many pairs as fit their bars, of
+    least total scaled distance.
+
+    In place first: an object found where it was, looking like itself within the bar, is
+    that object. Weighed together, a look-alike could take its place because the cues of two
+    objects of one kind are close: on a day 2 of the demo room one bowl moved and another
+    stayed, and the encoder's and the extents' cues cannot tell two bowls apart, so the
+    least total paired the one that stayed with the moved one's new place and the moved
+    one with the place of the one that stayed (two moves for one)."""
     if combined.size == 0:
         return []
-    cost = combined / np.where(in_place_pairs, match_in_place, match_elsewhere)
-    cost = np.where(np.isfinite(cost), cost, 1e6)
-    rows, cols = linear_sum_assignment(cost)
-    return [(int(i), int(j)) for i, j in zip(rows, cols, strict=True) if cost[i, j] <= 1.0]
+    bar = np.where(in_place_pairs, match_in_place, match_elsewhere)
+    cost = np.where(bar > 0, combined / np.where(bar > 0, bar, 1.0), np.inf)
+    first = _within(np.where(in_place_pairs, cost, np.inf))
+    rows = np.setdiff1d(np.arange(cost.shape[0]), [i for i, _ in first])
+    cols = np.setdiff1d(np.arange(cost.shape[1]), [j for _, j in first])
+    rest = _within(cost[np.ix_(rows, cols)]) if rows.size and cols.size else []
+    return first + [(int(rows[i]), int(cols[j])) for i, j in rest]
+
+
+def _within(cost: np.ndarray) -> list[tuple[int, int]]:
+    """The most pairs of cost <= 1, one to one, of least total cost among those."""
+    ok = np.isfinite(cost) & (cost <= 1.0)
+    if not ok.any():
+        return []
+    # A pair over its bar costs more than any set of pairs within: the assignment takes as
+    # many pairs within as there can be before it lowers their total.
+    big = 2.0 * min(cost.shape) + 1.0
+    rows, cols = linear_sum_assignment(np.where(ok, cost, big))
+    return [(int(i), int(j)) for i, j in zip(rows, cols, strict=True) if ok[i, j]]
 
 
 def object_adjacency(scene: Scene, keys: list[str]) -> dict[str, set[str]]:
