@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from insitu.learn.evidence import _shape
-from insitu.learn.matching import Matcher, assign
+from insitu.learn.matching import Matcher, assign, match_rounds
 
 VS = 0.04
 
@@ -57,8 +57,9 @@ def test_an_object_where_it_was_in_one_segment_with_its_neighbour_is_found():
         match_in_place=0.5, match_elsewhere=0.33, voxel_size_m=VS,
     )  # fmt: skip
     ev, near = m.evidence([0], [[x.key] for x in new])
-    assert near[0, 0] and ev.combined[0, 0] < 0.5
-    assert m.match()[0].matched == "plant"
+    assert near[0, 0] and ev.combined[0, 0] > 0.5  # the whole plant is not the pot
+    found = m.match()[0]
+    assert found.matched == "plant" and found.in_place and found.evidence["combined"] < 0.5
 
 
 def test_in_place_pairs_are_taken_first():
@@ -68,8 +69,19 @@ def test_in_place_pairs_are_taken_first():
     # Columns: 0 = the object where A was, 1 = the object where B went.
     combined = np.array([[0.20, 0.13], [0.09, 0.21]])
     near = np.array([[True, False], [False, False]])
-    pairs = assign(combined, near, match_in_place=0.5, match_elsewhere=0.33)
-    assert sorted(pairs) == [(0, 0), (1, 1)]
+    # Weighed together, as one assignment, they swap.
+    assert sorted(assign(combined, near, match_in_place=0.5, match_elsewhere=0.33)) == [(0, 1), (1, 0)]
+    pairs = match_rounds(combined, combined, near, 0.5, 0.33)
+    assert sorted(pairs) == [(0, 0, False), (1, 1, False)]
+
+
+def test_an_object_in_the_segment_of_another_where_both_were_shares_it():
+    """A book that is one segment with the table it lies on: the table takes the segment
+    whole, the book is found in it by the part on its old surface (shared)."""
+    whole = np.array([[0.05, 0.60], [0.80, 0.90]])  # rows: table, book; columns: segments
+    part = np.array([[0.05, 0.60], [0.30, 0.90]])
+    near = np.array([[True, False], [True, False]])
+    assert match_rounds(whole, part, near, 0.5, 0.33) == [(0, 0, False), (1, 0, True)]
 
 
 def test_assignment_takes_as_many_pairs_within_their_bars_as_fit():

@@ -103,6 +103,8 @@ class ObjectDiff:
         identification: the model's output for the matched object.
         evidence: the scaled cue distances of the match (see :mod:`insitu.learn.evidence`).
         in_place: the match was found where the object was (see docs/diff.md).
+        shared: found as the part of ``matched`` on its old surface, a new object that is
+            another remembered object's match too (one segment on the new version).
         occupied_fraction: for a missing object, the fraction of its old voxels that have a
             surface of the new version within ``surface_voxels``: high means something
             is still where it was that the model does not recognise (a different object,
@@ -126,6 +128,7 @@ class ObjectDiff:
     occupied_fraction: float | None = None
     evidence: dict | None = None
     in_place: bool = False
+    shared: bool = False
 
     def to_dict(self) -> dict:
         r = lambda a: None if a is None else [round(float(v), 5) for v in np.ravel(a)]  # noqa: E731
@@ -154,6 +157,7 @@ class ObjectDiff:
             else self.identification.to_dict(),
             "evidence": self.evidence,
             "in_place": self.in_place,
+            "shared": self.shared,
         }
 
 
@@ -242,6 +246,8 @@ class Diff:
         out = []
         for o in self.objects:
             if o.matched is None or o.matched in taught.tracked or o.label in labels_there:
+                continue
+            if o.shared:  # its key is another remembered object's: it cannot carry two labels
                 continue
             src = {"carried_from": {"version": base, "key": o.key}}
             parts = [k for k in o.parts if k not in self.stuff]
@@ -454,6 +460,7 @@ def _found(od: ObjectDiff, match: Match, placement: Placement) -> ObjectDiff:
         matched=match.matched,
         parts=list(match.parts),
         in_place=match.in_place,
+        shared=match.shared,
         evidence=match.evidence,
         centroid_new=placement.centroid_new,
         surface_distance_m=placement.surface_distance_m,

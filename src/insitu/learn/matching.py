@@ -58,12 +58,16 @@ class Match:
         matched: the new-version key it was matched to; parts: further keys, its fragments.
         in_place: the match was found where the object was.
         evidence: the scaled cue distances of the match (:meth:`Evidence.explain`).
+        shared: the object was found as the part of ``matched`` on its old surface, a new
+            object that is also another remembered object's match (the two are one segment
+            on the new version; see :meth:`Matcher.match`).
     """
 
     matched: str
     parts: list[str]
     in_place: bool
     evidence: dict
+    shared: bool = False
 
     @property
     def keys(self) -> list[str]:
@@ -158,7 +162,8 @@ class Matcher:
         against unions of adjacent unmatched pieces."""
         matches = self._take(list(range(len(self.old))), [[x.key] for x in self.new])
         for i in sorted(matches):
-            matches[i] = self._grow(i, matches[i])
+            if not matches[i].shared:
+                matches[i] = self._grow(i, matches[i])
         rows = [i for i in range(len(self.old)) if i not in matches]
         size = {x.key: x.n_voxels for x in self.new}
         free = [x.key for x in self.new if x.key not in self.claimed]
@@ -215,14 +220,19 @@ class Matcher:
         ev = gather_evidence(olds, shapes, [], md, 0.0, scales=self.scales)
         if not place:
             return ev, None
-        near = in_place(olds, shapes, radius_m=self.radius_m, fraction=self.in_place_fraction)
-        return self._where_it_was(ev, olds, shapes, near), near
+        return ev, in_place(olds, shapes, radius_m=self.radius_m, fraction=self.in_place_fraction)
 
     def _where_it_was(
-        self, ev: Evidence, olds: list[ObjectShape], shapes: list[ObjectShape], near: np.ndarray
+        self,
+        ev: Evidence,
+        rows: np.ndarray,
+        olds: list[ObjectShape],
+        shapes: list[ObjectShape],
+        near: np.ndarray,
     ) -> Evidence:
-        """``ev`` with each in-place pair also weighed on the part of the new object that
-        lies on the old object's surface, the nearer of the two kept.
+        """``ev`` with each in-place pair of the rows ``rows`` (``olds``: their shapes) also
+        weighed on the part of the new object that lies on the old object's surface, the
+        nearer of the two kept.
 
         On another day an object where it was can be one segment with something beside it,
         or the user remembered only the part of it the segmentation gave (a potted plant's
@@ -230,36 +240,59 @@ class Matcher:
         new object then differs in extents and colours from the remembered one, while its
         part where the old one was is that object. The model's cue stays the whole
         object's (its embedding is of the whole)."""
-        pairs = np.argwhere(near)
-        if not len(pairs):
-            return ev
         cues = ev.cues.copy()
-        for a, b in pairs:
-            o, x = olds[a], shapes[b]
-            if x.voxel_features is None or x.voxel_colors is None:
-                continue
-            d, _ = cKDTree(o.points).query(x.points, k=1, distance_upper_bound=self.radius_m)
-            keep = np.isfinite(d)
-            if keep.all() or keep.sum() < 3:
-                continue
-            raw = cue_distances([o], [crop(x, keep, self.voxel_size_m)])[:, 0, 0]
-            part = np.concatenate([cues[:1, a, b], raw / self.scales[1:]])
-            if np.median(part) < np.median(cues[:, a, b]):
-                cues[:, a, b] = part
+        for r, o in zip(rows, olds, strict=True):
+            for b in np.flatnonzero(near[r]):
+                self._nearer_part(cues, int(r), int(b), o, shapes[b])
         return dataclasses.replace(ev, cues=cues)
 
+    def _nearer_part(self, cues: np.ndarray, a: int, b: int, o: ObjectShape, x: ObjectShape):
+        """Replace ``cues[:, a, b]`` by the cues of the part of ``x`` on ``o``'s surface when
+        their median is smaller."""
+        if x.voxel_features is None or x.voxel_colors is None:
+            return
+        d, _ = cKDTree(o.points).query(x.points, k=1, distance_upper_bound=self.radius_m)
+        keep = np.isfinite(d)
+        if keep.all() or keep.sum() < 3:
+            return
+        raw = cue_distances([o], [crop(x, keep, self.voxel_size_m)])[:, 0, 0]
+        part = np.concatenate([cues[:1, a, b], raw / self.scales[1:]])
+        if np.median(part) < np.median(cues[:, a, b]):
+            cues[:, a, b] = part
+
     def _take(self, rows: list[int], groups: list[list[str]]) -> dict[int, Match]:
-        """The one-to-one matches of old objects ``rows`` among candidate ``groups``."""
+        """The matches of old objects ``rows`` among candidate ``groups``, in three rounds:
+
+        1. pairs in place, one to one, within ``match_in_place``: an object found where it
+           was, looking like itself, is that object (weighed together with the pairs
+           elsewhere, two objects of one kind swap: on a day 2 of the demo room one of two
+           bowls moved, and the encoder's and the extents' cues cannot tell them apart);
+        2. for the rows left, pairs in place weighed on the part of the new object on the
+           old object's surface (:meth:`_where_it_was`), within ``match_in_place``; a new
+           object taken in round 1 is then *shared* (a book that is one segment with the
+           table it lies on is found in the table's segment, the table keeping it);
+        3. the rows left against the groups not taken, within ``match_elsewhere``.
+        """
         ev, near = self.evidence(rows, groups)
-        out = {}
-        for a, b in assign(
-            ev.combined, near, match_in_place=self.bars[0], match_elsewhere=self.bars[1]
-        ):
+        part = ev
+        if near.any():
+            left = np.flatnonzero(near.any(1))
+            olds = [self.old[rows[a]] for a in left]
+            part = self._where_it_was(ev, left, olds, self._shapes(groups), near)
+        out: dict[int, Match] = {}
+        for a, b, shared in match_rounds(ev.combined, part.combined, near, *self.bars):
+            # Round 2's pairs (over the bar whole, or sharing) were weighed on the part.
+            by = part if near[a, b] and (shared or ev.combined[a, b] > self.bars[0]) else ev
             out[rows[a]] = Match(
-                groups[b][0], list(groups[b][1:]), bool(near[a, b]), ev.explain(a, b)
+                groups[b][0], list(groups[b][1:]), bool(near[a, b]), by.explain(a, b), shared
             )
-            self.claimed.update(groups[b])
+            if not shared:
+                self.claimed.update(groups[b])
         return out
+
+    def _shapes(self, groups: list[list[str]]) -> list[ObjectShape]:
+        parts = [[self.new[self.col[k]] for k in g] for g in groups]
+        return [merged_shape(p, p[0].key) if len(p) > 1 else p[0] for p in parts]
 
     def _grow(self, i: int, match: Match) -> Match:
         """The match with the adjacent unmatched pieces that bring it closer to remembered
@@ -370,6 +403,38 @@ def in_place(
     return out
 
 
+def match_rounds(
+    whole: np.ndarray, part: np.ndarray, near: np.ndarray, match_in_place: float,
+    match_elsewhere: float,
+) -> list[tuple[int, int, bool]]:
+    """The rounds of :meth:`Matcher._take` on distances ``whole`` (old row, new column) and
+    ``part`` (the in-place pairs weighed on the part of the new object on the old object's
+    surface; elsewhere as ``whole``), ``near`` the in-place pairs: (row, column, shared).
+
+    1. In-place pairs within ``match_in_place``, one to one.
+    2. The rows left, in-place pairs by ``part`` within ``match_in_place``; a column taken in
+       round 1 is then shared (its object holds both).
+    3. The rows left against the columns not taken, within ``match_elsewhere``."""
+    out: list[tuple[int, int, bool]] = []
+    if whole.size == 0:
+        return out
+    inf = np.full(whole.shape, np.inf)
+    first = _within(np.where(near, whole / match_in_place, inf))
+    out += [(a, b, False) for a, b in first]
+    taken = {b for _, b in first}
+    left = np.setdiff1d(np.arange(whole.shape[0]), [a for a, _ in first])
+    if left.size and near[left].any():
+        second = _within(np.where(near[left], part[left] / match_in_place, inf[left]))
+        out += [(int(left[i]), b, b in taken) for i, b in second]
+        taken |= {b for _, b in second}
+    left = np.setdiff1d(left, [a for a, _, _ in out])
+    free = np.setdiff1d(np.arange(whole.shape[1]), sorted(taken))
+    if left.size and free.size:
+        third = _within(whole[np.ix_(left, free)] / match_elsewhere)
+        out += [(int(left[i]), int(free[j]), False) for i, j in third]
+    return out
+
+
 def assign(
     combined: np.ndarray,
     in_place_pairs: np.ndarray,
@@ -378,25 +443,11 @@ def assign(
     match_elsewhere: float,
 ) -> list[tuple[int, int]]:
     """One-to-one pairs (old row, new column), each within its bar (``match_in_place`` for an
-    ``in_place_pairs`` pair, else ``match_elsewhere``): first among the in-place pairs, then
-    the rows and columns left over all pairs; each time as many pairs as fit their bars, of
-    least total scaled distance.
-
-    In place first: an object found where it was, looking like itself within the bar, is
-    that object. Weighed together, a look-alike could take its place because the cues of two
-    objects of one kind are close: on a day 2 of the demo room one bowl moved and another
-    stayed, and the encoder's and the extents' cues cannot tell two bowls apart, so the
-    least total paired the one that stayed with the moved one's new place and the moved
-    one with the place of the one that stayed (two moves for one)."""
+    ``in_place_pairs`` pair, else ``match_elsewhere``): as many as fit their bars, of least
+    total scaled distance among those."""
     if combined.size == 0:
         return []
-    bar = np.where(in_place_pairs, match_in_place, match_elsewhere)
-    cost = np.where(bar > 0, combined / np.where(bar > 0, bar, 1.0), np.inf)
-    first = _within(np.where(in_place_pairs, cost, np.inf))
-    rows = np.setdiff1d(np.arange(cost.shape[0]), [i for i, _ in first])
-    cols = np.setdiff1d(np.arange(cost.shape[1]), [j for _, j in first])
-    rest = _within(cost[np.ix_(rows, cols)]) if rows.size and cols.size else []
-    return first + [(int(rows[i]), int(cols[j])) for i, j in rest]
+    return _within(combined / np.where(in_place_pairs, match_in_place, match_elsewhere))
 
 
 def _within(cost: np.ndarray) -> list[tuple[int, int]]:
