@@ -229,36 +229,38 @@ class Matcher:
         olds: list[ObjectShape],
         shapes: list[ObjectShape],
         near: np.ndarray,
-    ) -> Evidence:
-        """``ev`` with each in-place pair of the rows ``rows`` (``olds``: their shapes) also
-        weighed on the part of the new object that lies on the old object's surface, the
-        nearer of the two kept.
+    ) -> tuple[Evidence, np.ndarray]:
+        """The in-place pairs of the rows ``rows`` (``olds``: their shapes) weighed on the part
+        of the new object that lies on the old object's surface: ``ev`` with those pairs'
+        cues replaced by the part's (the model's cue stays the whole object's, its embedding
+        being of the whole), and (n_old, n_new) the larger of the part's scaled feature and
+        colour distances (inf for other pairs), what round 2 of :meth:`_take` decides on.
 
         On another day an object where it was can be one segment with something beside it,
         or the user remembered only the part of it the segmentation gave (a potted plant's
         pot, its leaves a piece named by a stuff class, which cannot be merged): the whole
         new object then differs in extents and colours from the remembered one, while its
-        part where the old one was is that object. The model's cue stays the whole
-        object's (its embedding is of the whole)."""
+        part where the old one was is that object. Only the features and the colours
+        decide: the part is cut to the old object's surface, so its extents are the old
+        object's whatever stands there (with ``bridge:lite0`` an added clock standing where
+        a moved bottle was came within 0.47 of the bottle by the median of the part's four
+        cues, its extents at 0.28 and its features at 0.66)."""
         cues = ev.cues.copy()
+        cost = np.full(ev.combined.shape, np.inf)
+        k = [CUES.index("feature"), CUES.index("color")]
         for r, o in zip(rows, olds, strict=True):
             for b in np.flatnonzero(near[r]):
-                self._nearer_part(cues, int(r), int(b), o, shapes[b])
-        return dataclasses.replace(ev, cues=cues)
-
-    def _nearer_part(self, cues: np.ndarray, a: int, b: int, o: ObjectShape, x: ObjectShape):
-        """Replace ``cues[:, a, b]`` by the cues of the part of ``x`` on ``o``'s surface when
-        their median is smaller."""
-        if x.voxel_features is None or x.voxel_colors is None:
-            return
-        d, _ = cKDTree(o.points).query(x.points, k=1, distance_upper_bound=self.radius_m)
-        keep = np.isfinite(d)
-        if keep.all() or keep.sum() < 3:
-            return
-        raw = cue_distances([o], [crop(x, keep, self.voxel_size_m)])[:, 0, 0]
-        part = np.concatenate([cues[:1, a, b], raw / self.scales[1:]])
-        if np.median(part) < np.median(cues[:, a, b]):
-            cues[:, a, b] = part
+                x = shapes[b]
+                if x.voxel_features is None or x.voxel_colors is None:
+                    continue
+                d, _ = cKDTree(o.points).query(x.points, k=1, distance_upper_bound=self.radius_m)
+                keep = np.isfinite(d)
+                if keep.sum() < 3:
+                    continue
+                raw = cue_distances([o], [crop(x, keep, self.voxel_size_m)])[:, 0, 0]
+                cues[1:, r, b] = raw / self.scales[1:]
+                cost[r, b] = cues[k, r, b].max()
+        return dataclasses.replace(ev, cues=cues), cost
 
     def _take(self, rows: list[int], groups: list[list[str]]) -> dict[int, Match]:
         """The matches of old objects ``rows`` among candidate ``groups``, in three rounds:
@@ -274,17 +276,18 @@ class Matcher:
         3. the rows left against the groups not taken, within ``match_elsewhere``.
         """
         ev, near = self.evidence(rows, groups)
-        part = ev
+        part, part_cost = ev, np.full(ev.combined.shape, np.inf)
         if near.any():
             left = np.flatnonzero(near.any(1))
             olds = [self.old[rows[a]] for a in left]
-            part = self._where_it_was(ev, left, olds, self._shapes(groups), near)
+            part, part_cost = self._where_it_was(ev, left, olds, self._shapes(groups), near)
         out: dict[int, Match] = {}
-        for a, b, shared in match_rounds(ev.combined, part.combined, near, *self.bars):
+        for a, b, shared in match_rounds(ev.combined, part_cost, near, *self.bars):
             # Round 2's pairs (over the bar whole, or sharing) were weighed on the part.
-            by = part if near[a, b] and (shared or ev.combined[a, b] > self.bars[0]) else ev
+            round2 = near[a, b] and (shared or ev.combined[a, b] > self.bars[0])
+            evidence = part.explain(a, b) | {"part": round(float(part_cost[a, b]), 4)} if round2 else ev.explain(a, b)
             out[rows[a]] = Match(
-                groups[b][0], list(groups[b][1:]), bool(near[a, b]), by.explain(a, b), shared
+                groups[b][0], list(groups[b][1:]), bool(near[a, b]), evidence, shared
             )
             if not shared:
                 self.claimed.update(groups[b])
@@ -409,7 +412,8 @@ def match_rounds(
 ) -> list[tuple[int, int, bool]]:
     """The rounds of :meth:`Matcher._take` on distances ``whole`` (old row, new column) and
     ``part`` (the in-place pairs weighed on the part of the new object on the old object's
-    surface; elsewhere as ``whole``), ``near`` the in-place pairs: (row, column, shared).
+    surface, see :meth:`Matcher._where_it_was`), ``near`` the in-place pairs: (row, column,
+    shared).
 
     1. In-place pairs within ``match_in_place``, one to one.
     2. The rows left, in-place pairs by ``part`` within ``match_in_place``; a column taken in
