@@ -47,9 +47,17 @@ def test_an_object_where_it_was_in_one_segment_with_its_neighbour_is_found():
     ]
     # Day 2: the pot where it was, one segment with the leaves standing on it.
     leaves = _block("leaves", (-2, -2, 5), (8, 8, 8), (60, 200, 60), dirs[1], rng)
-    plant = _union("plant", _block("pot2", (0, 0, 0), (4, 4, 5), (180, 90, 50), dirs[0], rng), leaves)
+    plant = _union(
+        "plant", _block("pot2", (0, 0, 0), (4, 4, 5), (180, 90, 50), dirs[0], rng), leaves
+    )
     # Elsewhere, small scraps of nothing in particular.
-    new = [plant, *[_block(f"scrap{i}", (10 * i, 30, 0), (2, 2, 2), (0, 0, 0), dirs[7], rng) for i in range(3)]]
+    new = [
+        plant,
+        *[
+            _block(f"scrap{i}", (10 * i, 30, 0), (2, 2, 2), (0, 0, 0), dirs[7], rng)
+            for i in range(3)
+        ],
+    ]
     model = np.full((1, len(new)), 0.5)  # the model: far from everything, as for a weak encoder
     m = Matcher(
         [pot], new, refs=others, model_distance=model, model_scale=1.0,
@@ -70,7 +78,10 @@ def test_in_place_pairs_are_taken_first():
     combined = np.array([[0.20, 0.13], [0.09, 0.21]])
     near = np.array([[True, False], [False, False]])
     # Weighed together, as one assignment, they swap.
-    assert sorted(assign(combined, near, match_in_place=0.5, match_elsewhere=0.33)) == [(0, 1), (1, 0)]
+    assert sorted(assign(combined, near, match_in_place=0.5, match_elsewhere=0.33)) == [
+        (0, 1),
+        (1, 0),
+    ]
     pairs = match_rounds(combined, combined, near, 0.5, 0.33)
     assert sorted(pairs) == [(0, 0, False), (1, 1, False)]
 
@@ -89,4 +100,7 @@ def test_assignment_takes_as_many_pairs_within_their_bars_as_fit():
     must not leave that row over its bar when both can be matched."""
     combined = np.array([[0.0, 0.327], [0.033, 0.35]])  # least total: (0, 0) and (1, 1)
     none = np.zeros((2, 2), bool)
-    assert sorted(assign(combined, none, match_in_place=0.5, match_elsewhere=0.33)) == [(0, 1), (1, 0)]
+    assert sorted(assign(combined, none, match_in_place=0.5, match_elsewhere=0.33)) == [
+        (0, 1),
+        (1, 0),
+    ]

@@ -38,7 +38,9 @@ def test_a_cup_on_a_table_rests_on_it_and_the_legs_and_scraps_do_not():
     small = np.bincount(seg) < 31
     colors = np.where((seg == 1)[:, None], [200, 40, 40], [120, 90, 60]).astype(np.uint8)
     up, free = np.array([0, 0, 1.0]), np.ones(len(seg), bool)
-    resting, cut = _resting_segments(seg, pts, nrm, colors, up, free, edges, small, tol=0.03, voxel_size_m=VS)
+    resting, cut = _resting_segments(
+        seg, pts, nrm, colors, up, free, edges, small, tol=0.03, voxel_size_m=VS
+    )
     assert resting.tolist() == [False, True, False, False]
     a, b = seg[edges[:, 0]], seg[edges[:, 1]]
     cup_edges = (a == 1) ^ (b == 1)
@@ -50,7 +52,9 @@ def test_a_piece_coloured_like_its_support_is_part_of_it():
     small = np.bincount(seg) < 31
     colors = np.full((len(seg), 3), 120, np.uint8)  # the "cup" is the table's colour: a knob
     up, free = np.array([0, 0, 1.0]), np.ones(len(seg), bool)
-    resting, cut = _resting_segments(seg, pts, nrm, colors, up, free, edges, small, tol=0.03, voxel_size_m=VS)
+    resting, cut = _resting_segments(
+        seg, pts, nrm, colors, up, free, edges, small, tol=0.03, voxel_size_m=VS
+    )
     assert not resting.any() and not cut.any()
 
 
@@ -92,7 +96,9 @@ def test_objects_side_by_side_on_a_table_stay_apart():
     # both "dining table" must not make them one object by name.
     bowl = [(i, j, 1) for i in range(3, 6) for j in range(3, 6)]
     bottle = [(6, j, k) for j in range(3, 5) for k in range(1, 5)]
-    cut = _cut_between({1: bowl, 2: bottle}, {0: (120, 90, 60), 1: (200, 200, 210), 2: (40, 90, 40)})
+    cut = _cut_between(
+        {1: bowl, 2: bottle}, {0: (120, 90, 60), 1: (200, 200, 210), 2: (40, 90, 40)}
+    )
     assert cut.all()
 
 
@@ -101,5 +107,7 @@ def test_pieces_of_one_object_stacked_on_a_table_stay_together():
     ring = [(i, j, k) for i in range(3, 7) for j in range(3, 7) for k in range(1, 3)
             if i in (3, 6) or j in (3, 6)]  # fmt: skip
     inside = [(i, j, 1) for i in range(4, 6) for j in range(4, 6)]
-    cut = _cut_between({1: ring, 2: inside}, {0: (120, 90, 60), 1: (230, 230, 230), 2: (60, 30, 10)})
+    cut = _cut_between(
+        {1: ring, 2: inside}, {0: (120, 90, 60), 1: (230, 230, 230), 2: (60, 30, 10)}
+    )
     assert not cut.any()

@@ -9,9 +9,9 @@ import pytest
 
 from insitu.errors import ConfigError
 from insitu.synth import make_day2, make_room
+from insitu.synth.catalog import build
 from insitu.synth.day2 import MIN_MOVE_M, MIN_TURN_DEG
 from insitu.synth.layout import overlap
-from insitu.synth.catalog import build
 from insitu.synth.primitives import rot_z, yaw_symmetric
 
 

@@ -95,7 +95,7 @@ def segment_objects(
         _resting_segments(
             seg, points, normals, colors, up, free, e, small, tol=structure.tolerance_m,
             voxel_size_m=vs,
-        )  # fmt: skip
+        )
         if up is not None
         else (np.zeros(n_seg, bool), np.zeros(len(e), bool))
     )
