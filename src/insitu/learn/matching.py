@@ -24,6 +24,8 @@ from insitu.learn.evidence import (
     CUES,
     Evidence,
     ObjectShape,
+    crop,
+    cue_distances,
     evidence_scales,
     gather_evidence,
     merged_shape,
@@ -56,12 +58,16 @@ class Match:
         matched: the new-version key it was matched to; parts: further keys, its fragments.
         in_place: the match was found where the object was.
         evidence: the scaled cue distances of the match (:meth:`Evidence.explain`).
+        shared: the object was found as the part of ``matched`` on its old surface, a new
+            object that is also another remembered object's match (the two are one segment
+            on the new version; see :meth:`Matcher.match`).
     """
 
     matched: str
     parts: list[str]
     in_place: bool
     evidence: dict
+    shared: bool = False
 
     @property
     def keys(self) -> list[str]:
@@ -122,6 +128,7 @@ class Matcher:
         radius_m: a point within this distance of a surface lies on it.
         in_place_fraction: share of a pair on each other's surface that makes it in place.
         match_in_place, match_elsewhere: largest combined distance of a pair in place / not.
+        voxel_size_m: the scenes' voxel size (a cropped object is a voxel thick at least).
     """
 
     def __init__(
@@ -137,8 +144,10 @@ class Matcher:
         in_place_fraction: float,
         match_in_place: float,
         match_elsewhere: float,
+        voxel_size_m: float,
     ):
         self.old, self.new, self.model_distance = list(old), list(new), model_distance
+        self.voxel_size_m = voxel_size_m
         self.adjacency, self.radius_m = adjacency, radius_m
         self.in_place_fraction = in_place_fraction
         self.bars = (match_in_place, match_elsewhere)
@@ -153,7 +162,8 @@ class Matcher:
         against unions of adjacent unmatched pieces."""
         matches = self._take(list(range(len(self.old))), [[x.key] for x in self.new])
         for i in sorted(matches):
-            matches[i] = self._grow(i, matches[i])
+            if not matches[i].shared:
+                matches[i] = self._grow(i, matches[i])
         rows = [i for i in range(len(self.old)) if i not in matches]
         size = {x.key: x.n_voxels for x in self.new}
         free = [x.key for x in self.new if x.key not in self.claimed]
@@ -212,18 +222,80 @@ class Matcher:
             return ev, None
         return ev, in_place(olds, shapes, radius_m=self.radius_m, fraction=self.in_place_fraction)
 
+    def _where_it_was(
+        self,
+        ev: Evidence,
+        rows: np.ndarray,
+        olds: list[ObjectShape],
+        shapes: list[ObjectShape],
+        near: np.ndarray,
+    ) -> tuple[Evidence, np.ndarray]:
+        """The in-place pairs of the rows ``rows`` (``olds``: their shapes) weighed on the part
+        of the new object that lies on the old object's surface: ``ev`` with those pairs'
+        cues replaced by the part's (the model's cue stays the whole object's, its embedding
+        being of the whole), and (n_old, n_new) the larger of the part's scaled feature and
+        colour distances (inf for other pairs), what round 2 of :meth:`_take` decides on.
+
+        On another day an object where it was can be one segment with something beside it,
+        or the user remembered only the part of it the segmentation gave (a potted plant's
+        pot, its leaves a piece named by a stuff class, which cannot be merged): the whole
+        new object then differs in extents and colours from the remembered one, while its
+        part where the old one was is that object. Only the features and the colours
+        decide: the part is cut to the old object's surface, so its extents are the old
+        object's whatever stands there (with ``bridge:lite0`` an added clock standing where
+        a moved bottle was came within 0.47 of the bottle by the median of the part's four
+        cues, its extents at 0.28 and its features at 0.66)."""
+        cues = ev.cues.copy()
+        cost = np.full(ev.combined.shape, np.inf)
+        k = [CUES.index("feature"), CUES.index("color")]
+        for r, o in zip(rows, olds, strict=True):
+            for b in np.flatnonzero(near[r]):
+                x = shapes[b]
+                if x.voxel_features is None or x.voxel_colors is None:
+                    continue
+                d, _ = cKDTree(o.points).query(x.points, k=1, distance_upper_bound=self.radius_m)
+                keep = np.isfinite(d)
+                if keep.sum() < 3:
+                    continue
+                raw = cue_distances([o], [crop(x, keep, self.voxel_size_m)])[:, 0, 0]
+                cues[1:, r, b] = raw / self.scales[1:]
+                cost[r, b] = cues[k, r, b].max()
+        return dataclasses.replace(ev, cues=cues), cost
+
     def _take(self, rows: list[int], groups: list[list[str]]) -> dict[int, Match]:
-        """The one-to-one matches of old objects ``rows`` among candidate ``groups``."""
+        """The matches of old objects ``rows`` among candidate ``groups``, in three rounds:
+
+        1. pairs in place, one to one, within ``match_in_place``: an object found where it
+           was, looking like itself, is that object (weighed together with the pairs
+           elsewhere, two objects of one kind swap: on a day 2 of the demo room one of two
+           bowls moved, and the encoder's and the extents' cues cannot tell them apart);
+        2. for the rows left, pairs in place weighed on the part of the new object on the
+           old object's surface (:meth:`_where_it_was`), within ``match_in_place``; a new
+           object taken in round 1 is then *shared* (a book that is one segment with the
+           table it lies on is found in the table's segment, the table keeping it);
+        3. the rows left against the groups not taken, within ``match_elsewhere``.
+        """
         ev, near = self.evidence(rows, groups)
-        out = {}
-        for a, b in assign(
-            ev.combined, near, match_in_place=self.bars[0], match_elsewhere=self.bars[1]
-        ):
+        part, part_cost = ev, np.full(ev.combined.shape, np.inf)
+        if near.any():
+            left = np.flatnonzero(near.any(1))
+            olds = [self.old[rows[a]] for a in left]
+            part, part_cost = self._where_it_was(ev, left, olds, self._shapes(groups), near)
+        out: dict[int, Match] = {}
+        for a, b, shared in match_rounds(ev.combined, part_cost, near, *self.bars):
+            # Round 2's pairs (over the bar whole, or sharing) were weighed on the part.
+            round2 = near[a, b] and (shared or ev.combined[a, b] > self.bars[0])
+            evidence = part.explain(a, b) | {"part": round(float(part_cost[a, b]), 4)} if round2 else ev.explain(a, b)
             out[rows[a]] = Match(
-                groups[b][0], list(groups[b][1:]), bool(near[a, b]), ev.explain(a, b)
+                groups[b][0], list(groups[b][1:]), bool(near[a, b]), evidence, shared
             )
-            self.claimed.update(groups[b])
+            if not shared:
+                self.claimed.update(groups[b])
         return out
+
+    def _shapes(self, groups: list[list[str]]) -> list[ObjectShape]:
+        parts = [[self.new[self.col[k]] for k in g] for g in groups]
+        return [merged_shape(p, p[0].key) if len(p) > 1 else p[0] for p in parts]
 
     def _grow(self, i: int, match: Match) -> Match:
         """The match with the adjacent unmatched pieces that bring it closer to remembered
@@ -334,6 +406,39 @@ def in_place(
     return out
 
 
+def match_rounds(
+    whole: np.ndarray, part: np.ndarray, near: np.ndarray, match_in_place: float,
+    match_elsewhere: float,
+) -> list[tuple[int, int, bool]]:
+    """The rounds of :meth:`Matcher._take` on distances ``whole`` (old row, new column) and
+    ``part`` (the in-place pairs weighed on the part of the new object on the old object's
+    surface, see :meth:`Matcher._where_it_was`), ``near`` the in-place pairs: (row, column,
+    shared).
+
+    1. In-place pairs within ``match_in_place``, one to one.
+    2. The rows left, in-place pairs by ``part`` within ``match_in_place``; a column taken in
+       round 1 is then shared (its object holds both).
+    3. The rows left against the columns not taken, within ``match_elsewhere``."""
+    out: list[tuple[int, int, bool]] = []
+    if whole.size == 0:
+        return out
+    inf = np.full(whole.shape, np.inf)
+    first = _within(np.where(near, whole / match_in_place, inf))
+    out += [(a, b, False) for a, b in first]
+    taken = {b for _, b in first}
+    left = np.setdiff1d(np.arange(whole.shape[0]), [a for a, _ in first])
+    if left.size and near[left].any():
+        second = _within(np.where(near[left], part[left] / match_in_place, inf[left]))
+        out += [(int(left[i]), b, b in taken) for i, b in second]
+        taken |= {b for _, b in second}
+    left = np.setdiff1d(left, [a for a, _, _ in out])
+    free = np.setdiff1d(np.arange(whole.shape[1]), sorted(taken))
+    if left.size and free.size:
+        third = _within(whole[np.ix_(left, free)] / match_elsewhere)
+        out += [(int(left[i]), int(free[j]), False) for i, j in third]
+    return out
+
+
 def assign(
     combined: np.ndarray,
     in_place_pairs: np.ndarray,
@@ -341,14 +446,24 @@ def assign(
     match_in_place: float,
     match_elsewhere: float,
 ) -> list[tuple[int, int]]:
-    """One-to-one pairs (old row, new column) of least total scaled distance, each within its
-    bar (``match_in_place`` for an ``in_place_pairs`` pair, else ``match_elsewhere``)."""
+    """One-to-one pairs (old row, new column), each within its bar (``match_in_place`` for an
+    ``in_place_pairs`` pair, else ``match_elsewhere``): as many as fit their bars, of least
+    total scaled distance among those."""
     if combined.size == 0:
         return []
-    cost = combined / np.where(in_place_pairs, match_in_place, match_elsewhere)
-    cost = np.where(np.isfinite(cost), cost, 1e6)
-    rows, cols = linear_sum_assignment(cost)
-    return [(int(i), int(j)) for i, j in zip(rows, cols, strict=True) if cost[i, j] <= 1.0]
+    return _within(combined / np.where(in_place_pairs, match_in_place, match_elsewhere))
+
+
+def _within(cost: np.ndarray) -> list[tuple[int, int]]:
+    """The most pairs of cost <= 1, one to one, of least total cost among those."""
+    ok = np.isfinite(cost) & (cost <= 1.0)
+    if not ok.any():
+        return []
+    # A pair over its bar costs more than any set of pairs within: the assignment takes as
+    # many pairs within as there can be before it lowers their total.
+    big = 2.0 * min(cost.shape) + 1.0
+    rows, cols = linear_sum_assignment(np.where(ok, cost, big))
+    return [(int(i), int(j)) for i, j in zip(rows, cols, strict=True) if ok[i, j]]
 
 
 def object_adjacency(scene: Scene, keys: list[str]) -> dict[str, set[str]]:
