@@ -225,6 +225,12 @@ class TestChannels:
         del header["config"]["channel_cell_m"]  # as written by earlier versions
         back = Volume.from_arrays(header, arrays)
         assert back.config.channel_cell_voxels == 1
+        assert header["format_version"] == 1  # rows per voxel: readable by earlier versions
+        cells = Volume(FusionConfig(voxel_size_m=0.02), channels=(spec,))
+        cells.integrate(
+            plane_frame(1.0), maps={"feat": FeatureMap.regular(torch.rand(6, 8, 3), (48, 64))}
+        )
+        assert cells.to_arrays()[0]["format_version"] == 3  # earlier readers refuse it
         flat = torch.arange(vol.n_voxels)
         torch.testing.assert_close(
             back.channels["feat"].mean(flat), vol.channels["feat"].mean(flat)

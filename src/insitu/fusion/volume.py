@@ -35,10 +35,12 @@ from insitu.fusion.weights import cell_depths, view_weights
 from insitu.models.base import FeatureMap
 
 ARRAYS_FORMAT = "insitu-volume"
-ARRAYS_FORMAT_VERSION = 2
+ARRAYS_FORMAT_VERSION = 3
 """The newest layout of :meth:`Volume.to_arrays` and the files of :mod:`insitu.fusion.io`:
 1, float32 sums; 2 adds the compact layout (``pooled: "mean_fp16"``: pooled channels as
-their fp16 means)."""
+their fp16 means); 3, pooled rows per cell of voxels (``config.channel_cell_m``; listed at
+each cell's first voxel), written only when the cells are larger than one voxel, so that
+earlier readers refuse what they would misread."""
 VIEW_SUMS = ("view_down_sum", "view_origin_sum")
 """Per-frame camera sums a volume keeps beside its voxels (added when volumes merge)."""
 
@@ -492,9 +494,10 @@ class Volume:
         for name, ch in self.channels.items():
             parts = ch.to_arrays(self.n_blocks, means=compact)
             arrays |= {f"{name}.{k}": v for k, v in parts.items()}
+        cells = any(ch.cell > 1 for ch in self.channels.values())
         header = {
             "format": ARRAYS_FORMAT,
-            "format_version": 2 if compact else 1,
+            "format_version": 3 if cells else 2 if compact else 1,
             "software": f"insitu {__version__}",
             "config": self.config.to_dict(),
             "channels": [
