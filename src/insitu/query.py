@@ -339,15 +339,9 @@ def _fp16_rows(a) -> torch.Tensor:
 
 
 def _nonzero_and_sum(F: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Which rows of fp16 ``F`` are non-zero (V,) and the float32 sum of those rows (D,),
-    over row slices (no full-size temporaries)."""
-    has = torch.zeros(len(F), dtype=torch.bool)
-    total = torch.zeros(F.shape[1], dtype=torch.float32)
-    n = 0
-    for sl in _row_slices(len(F)):
-        part = F[sl].float()
-        nz = part.abs().sum(1) > 0
-        has[sl] = nz
-        total += part[nz].sum(0)
-        n += int(nz.sum())
-    return has, total / max(n, 1)
+    """Which rows of fp16 ``F`` are non-zero (V,) and the float32 mean of those rows (D,):
+    the test on the bit patterns (-0 counts as 0), the sum over all rows accumulated in
+    float32 (zero rows add nothing), neither with a float32 copy of ``F``."""
+    bits = F.numpy().view(np.uint16)
+    has = torch.from_numpy((bits & np.uint16(0x7FFF)).any(axis=1))
+    return has, F.sum(0, dtype=torch.float32) / max(int(has.sum()), 1)
