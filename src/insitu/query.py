@@ -292,11 +292,9 @@ def _object_features(scene: Scene) -> torch.Tensor:
     mean feature of each object's surface voxels, averaged half and half with its
     object-centred views' feature where it has one (similarity is linear, so this is the
     mean of the two similarities)."""
-    F = np.asarray(scene.voxel_features)
-    ids = torch.from_numpy(np.asarray(scene.voxel_object, dtype=np.int64))
-    out = torch.zeros((len(scene.objects) + 1, F.shape[1]), dtype=torch.float32)
-    for sl in _row_slices(len(F)):  # float32 a slice at a time, not a copy of all voxels
-        out.index_add_(0, ids[sl], torch.from_numpy(np.asarray(F[sl], dtype=np.float32)))
+    from insitu.scene.appearance import object_feature_sums
+
+    out = object_feature_sums(scene)
     out[0] = 0
     out = torch.nn.functional.normalize(out, dim=1)
     views = scene.object_features
@@ -320,13 +318,6 @@ def turbo(x: np.ndarray) -> np.ndarray:
         12.64194608 + x * (-60.58204836 + x * (110.36276771 + x * (-89.90310912 + x * 27.34824973)))
     )
     return np.clip(np.stack([r, g, b], axis=-1), 0, 1)
-
-
-_SLICE_ROWS = 16384
-
-
-def _row_slices(n: int) -> list[slice]:
-    return [slice(i, min(n, i + _SLICE_ROWS)) for i in range(0, n, _SLICE_ROWS)]
 
 
 def _fp16_rows(a) -> torch.Tensor:

@@ -447,13 +447,13 @@ class Volume:
         specs = [ChannelSpec(**c) for c in header["channels"]]
         if [c.spec for c in self.channels.values()] != specs:
             raise ConfigError("cannot merge volumes with different channels")
-        theirs_cell = FusionConfig(**({"channel_cell_m": 0.0} | header["config"]))
+        theirs_cell = _saved_config(header).channel_cell_voxels
         if any(c.spec.pooled for c in self.channels.values()) and (
-            theirs_cell.channel_cell_voxels != self.config.channel_cell_voxels
+            theirs_cell != self.config.channel_cell_voxels
         ):
             raise ConfigError(
                 f"cannot merge volumes whose pooled channels have cells of "
-                f"{self.config.channel_cell_voxels} and {theirs_cell.channel_cell_voxels} voxels"
+                f"{self.config.channel_cell_voxels} and {theirs_cell} voxels"
             )
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
@@ -523,9 +523,7 @@ class Volume:
         they are copied). Raises KeyError for a missing array, InsituError for duplicate
         blocks."""
         specs = tuple(ChannelSpec(**c) for c in header["channels"])
-        # Volumes written before pooled cells kept a row per voxel.
-        config = {"channel_cell_m": 0.0} | header["config"]
-        vol = cls(FusionConfig(**config), channels=specs, device=device)
+        vol = cls(_saved_config(header), channels=specs, device=device)
         with warnings.catch_warnings():
             # Arrays from np.load or Ray's object store are read-only; they are only read
             # here (copied into the volume's own tensors), never written.
@@ -553,3 +551,9 @@ class Volume:
     def to(self, device: str | torch.device) -> Volume:
         """A copy of this volume on ``device``."""
         return Volume.from_arrays(*self.to_arrays(), device=device)
+
+
+def _saved_config(header: dict) -> FusionConfig:
+    """The fusion config of :meth:`Volume.to_arrays` output; volumes written before pooled
+    cells kept a row per voxel."""
+    return FusionConfig(**({"channel_cell_m": 0.0} | header["config"]))

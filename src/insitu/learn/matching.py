@@ -285,7 +285,11 @@ class Matcher:
         for a, b, shared in match_rounds(ev.combined, part_cost, near, *self.bars):
             # Round 2's pairs (over the bar whole, or sharing) were weighed on the part.
             round2 = near[a, b] and (shared or ev.combined[a, b] > self.bars[0])
-            evidence = part.explain(a, b) | {"part": round(float(part_cost[a, b]), 4)} if round2 else ev.explain(a, b)
+            evidence = (
+                part.explain(a, b) | {"part": round(float(part_cost[a, b]), 4)}
+                if round2
+                else ev.explain(a, b)
+            )
             out[rows[a]] = Match(
                 groups[b][0], list(groups[b][1:]), bool(near[a, b]), evidence, shared
             )
@@ -407,7 +411,10 @@ def in_place(
 
 
 def match_rounds(
-    whole: np.ndarray, part: np.ndarray, near: np.ndarray, match_in_place: float,
+    whole: np.ndarray,
+    part: np.ndarray,
+    near: np.ndarray,
+    match_in_place: float,
     match_elsewhere: float,
 ) -> list[tuple[int, int, bool]]:
     """The rounds of :meth:`Matcher._take` on distances ``whole`` (old row, new column) and

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import threading
+from contextlib import nullcontext
 from functools import cached_property
 from pathlib import Path
 
@@ -146,10 +147,9 @@ class MiniLMText:
         if not texts:
             return torch.zeros(0, self.dim)
         tokens = [e.ids for e in self.tokenizer.encode_batch(list(texts))]
-        if len(texts) <= SMALL_BATCH:  # a search's text: too small to split across threads
-            with single_thread_torch():
-                return self._encode(tokens)
-        return self._encode(tokens)
+        # A search's text is too small to split across threads.
+        with single_thread_torch() if len(texts) <= SMALL_BATCH else nullcontext():
+            return self._encode(tokens)
 
     def _encode(self, tokens: list[list[int]]) -> torch.Tensor:
         # Batches of similar length waste little compute on padding.

@@ -251,12 +251,7 @@ def name_objects(
     T = text_embeddings.float().numpy()
     vo = np.asarray(scene.voxel_object, dtype=np.int64)
     K = len(scene.objects) + 1
-    sums = torch.zeros((K, T.shape[1]), dtype=torch.float32)
-    feats = scene.voxel_features
-    for i in range(0, len(vo), 16384):  # fp16 rows as float32 a slice at a time
-        part = torch.from_numpy(np.asarray(feats[i : i + 16384], np.float32))
-        sums.index_add_(0, torch.from_numpy(vo[i : i + 16384]), part)
-    sums = sums.numpy().astype(np.float64)
+    sums = object_feature_sums(scene).numpy().astype(np.float64)
     size = np.bincount(vo, minlength=K).astype(np.float64)
     ids = np.array([o.object_id for o in objs])
     pooled = sums[ids] / np.maximum(np.linalg.norm(sums[ids], axis=1, keepdims=True), 1e-12)
@@ -294,3 +289,16 @@ def name_objects(
     scene.voxel_class = np.where(vo > 0, cls_of[vo], scene.voxel_class).astype(np.int16)
     vobj = np.asarray(scene.vertex_object)
     scene.vertex_class = np.where(vobj > 0, cls_of[vobj], scene.vertex_class).astype(np.int16)
+
+
+def object_feature_sums(scene: Scene) -> torch.Tensor:
+    """(K + 1, D) float32 sums of each object's surface-voxel features (row 0: voxels of no
+    object), the fp16 rows taken as float32 a slice at a time rather than copied whole."""
+    vo = torch.from_numpy(np.asarray(scene.voxel_object, dtype=np.int64))
+    feats = np.asarray(scene.voxel_features)
+    sums = torch.zeros((len(scene.objects) + 1, feats.shape[1]), dtype=torch.float32)
+    step = 16384
+    for i in range(0, len(feats), step):
+        part = torch.from_numpy(np.asarray(feats[i : i + step], dtype=np.float32))
+        sums.index_add_(0, vo[i : i + step], part)
+    return sums

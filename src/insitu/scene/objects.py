@@ -93,7 +93,15 @@ def segment_objects(
     # in two by occlusion or by the structure between its parts).
     resting, cut = (
         _resting_segments(
-            seg, points, normals, colors, up, free, e, small, tol=structure.tolerance_m,
+            seg,
+            points,
+            normals,
+            colors,
+            up,
+            free,
+            e,
+            small,
+            tol=structure.tolerance_m,
             voxel_size_m=vs,
         )
         if up is not None

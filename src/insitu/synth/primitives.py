@@ -197,5 +197,7 @@ def yaw_symmetric(parts: tuple[Primitive, ...], tol_m: float = 1e-6) -> bool:
         isinstance(p, Cylinder | Sphere) and math.hypot(p.center[0], p.center[1]) <= tol_m
         for p in parts
     )
+
+
 PRIMITIVE_TYPES: dict[str, type] = {t.kind: t for t in (Box, Cylinder, Sphere, Rect)}
 """Primitive classes by their ``kind`` (the tag used in ground_truth.json)."""
