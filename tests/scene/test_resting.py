@@ -47,15 +47,60 @@ def test_a_cup_on_a_table_rests_on_it_and_the_legs_and_scraps_do_not():
     assert cup_edges.any() and np.array_equal(cut, cup_edges)
 
 
-def test_a_piece_coloured_like_its_support_is_part_of_it():
-    pts, nrm, seg, edges = _case()
+def test_a_piece_coloured_like_its_support_is_part_of_it_at_its_edge_only():
+    # The same colour everywhere: a piece amid the top (a wooden bowl on a wooden table) or
+    # at its edge (a cup near it) is an object on it; a piece of that colour along the whole
+    # rear edge (a chair's backrest on its seat) is part of the support.
+    cells = {1: [(i, j, k) for i in (5, 6) for j in (5, 6) for k in (1, 2, 3)],
+             2: [(i, 11, k) for i in range(12) for k in (1, 2)],
+             3: [(0, j, k) for j in (4, 5) for k in (1, 2, 3)]}  # fmt: skip
+    pts, nrm, seg, edges = _table_with(cells)
     small = np.bincount(seg) < 31
-    colors = np.full((len(seg), 3), 120, np.uint8)  # the "cup" is the table's colour: a knob
+    assert small[1:].all()
+    colors = np.full((len(seg), 3), 120, np.uint8)
     up, free = np.array([0, 0, 1.0]), np.ones(len(seg), bool)
     resting, cut = _resting_segments(
         seg, pts, nrm, colors, up, free, edges, small, tol=0.03, voxel_size_m=VS
     )
-    assert not resting.any() and not cut.any()
+    assert resting.tolist() == [False, True, False, True]
+    a, b = seg[edges[:, 0]], seg[edges[:, 1]]
+    assert np.array_equal(cut, resting[a] != resting[b])
+
+
+def test_a_large_piece_amid_a_support_rests_on_it_and_one_along_its_edge_does_not():
+    # A book lying amid the table (larger than a small segment, one voxel above the top) is
+    # an object on it; a long piece along the whole rear edge is the support's own.
+    book = [(i, j, 1) for i in range(3, 9) for j in range(3, 9)]
+    rim = [(i, 11, k) for i in range(12) for k in (1, 2, 3)]
+    pts, nrm, seg, edges = _table_with({1: book, 2: rim})
+    small = np.bincount(seg) < 31
+    assert not small[1] and not small[2]
+    colors = np.where((seg == 1)[:, None], [200, 200, 190], [120, 90, 60]).astype(np.uint8)
+    up, free = np.array([0, 0, 1.0]), np.ones(len(seg), bool)
+    resting, _ = _resting_segments(
+        seg, pts, nrm, colors, up, free, edges, small, tol=0.03, voxel_size_m=VS
+    )
+    assert resting.tolist() == [False, True, False]
+
+
+def test_a_table_top_with_a_noisy_rim_is_still_a_support():
+    # Most of the top faces up; its rim's normals are tilted far enough that the mean normal
+    # leaves the up-facing cone (as at coarse voxels): the cup on it still rests on it.
+    pts, nrm, seg, edges = _table_with({1: [(5, 5, k) for k in (1, 2, 3)]})
+    rim = (seg == 0) & ((pts[:, 0] < VS / 2) | (pts[:, 0] > 10.5 * VS) | (pts[:, 1] < VS / 2)
+                        | (pts[:, 1] > 10.5 * VS))  # fmt: skip
+    nrm = nrm.copy()
+    nrm[rim] = [0.0, 0.6, 0.8]  # 37 degrees off up
+    nrm[(seg == 0) & ~rim] = [0.0, 0.4, 0.92]  # 23 degrees: still facing up
+    top = nrm[seg == 0] @ [0, 0, 1.0]
+    assert top.mean() < np.cos(np.radians(25.0)) and (top > np.cos(np.radians(25.0))).mean() > 0.5
+    small = np.bincount(seg) < 31
+    colors = np.where((seg == 1)[:, None], [200, 40, 40], [120, 90, 60]).astype(np.uint8)
+    up, free = np.array([0, 0, 1.0]), np.ones(len(seg), bool)
+    resting, _ = _resting_segments(
+        seg, pts, nrm, colors, up, free, edges, small, tol=0.03, voxel_size_m=VS
+    )
+    assert resting.tolist() == [False, True]
 
 
 def _table_with(pieces):

@@ -233,10 +233,11 @@ def _smooth_small_segments(
 
 
 RESTING_MIN_COLOR = 0.1
-"""A piece resting on a support must differ from it in mean colour by at least this share of
-the colour cube's diagonal (the unit of :func:`~insitu.scene.segment.edge_weights`) to be an
-object on it: a chair's backrest on its seat has the seat's colour, a cup on a table rarely
-has the table's."""
+"""A small piece resting at a support's edge must differ from it in mean colour by at least
+this share of the colour cube's diagonal (the unit of
+:func:`~insitu.scene.segment.edge_weights`) to be an object on it: a chair's backrest on its
+seat has the seat's colour. Inside the support's footprint colour does not decide (a wooden
+bowl on a wooden table; room 21's cup was 0.05 from the table's wood)."""
 RESTING_MIN_STACKED = 0.5
 """Two adjacent resting pieces are one object when the horizontal footprint of one overlaps
 this share of the other's (a cup's rim over its inside, a bottle's neck over its body, a
@@ -247,12 +248,13 @@ table a bottle and two bowls, each resting, met at footprint overlaps of 0 to 0.
 def _resting_segments(
     seg, points, normals, colors, up, free, edges, small, *, tol: float, voxel_size_m: float
 ):
-    """Small segments resting on a support: adjacent to a larger segment that faces up (a
-    table top, a shelf), protruding above it by more than ``tol``, reaching nowhere below it
-    (a cup, a bowl, a book; not the table's own edge or legs, which reach below its top), and
-    unlike in colour every support they rest on (:data:`RESTING_MIN_COLOR`). Such a segment
-    is an object on the support even when its fused evidence is the support's (a stride-32
-    cell sees the cup and the table as one patch).
+    """Segments resting on a support: adjacent to a larger segment most of whose voxels face
+    up (a table top, a shelf), protruding above it by more than ``tol``, reaching nowhere
+    below it (a cup, a bowl, a book; not the table's own edge or legs, which reach below its
+    top), and either inside its footprint (:func:`_inside`) or small and unlike in colour
+    every support they rest on (:data:`RESTING_MIN_COLOR`). Such a segment is an object on
+    the support even when its fused evidence is the support's (a stride-32 cell sees the cup
+    and the table as one patch).
 
     Returns ``(resting (n_seg,) bool, cut (E,) bool)``: the resting segments, and the edges
     between them and any segment that is not resting, or another resting one beside them
@@ -262,7 +264,10 @@ def _resting_segments(
     s_of = seg[f]
     h = points[f] @ up
     size = np.maximum(np.bincount(s_of, minlength=n_seg), 1)
-    facing = np.bincount(s_of, weights=normals[f] @ up, minlength=n_seg) / size
+    # The share of voxels facing up, not the mean normal: a table top's rim and noisy normals
+    # at coarse voxels pull its mean normal past the angle while most of it faces up.
+    up_facing = normals[f] @ up > np.cos(np.radians(25.0))
+    facing = np.bincount(s_of, weights=up_facing, minlength=n_seg) / size
     level = np.bincount(s_of, weights=h, minlength=n_seg) / size
     colour = np.stack(
         [np.bincount(s_of, weights=colors[f, c].astype(np.float64), minlength=n_seg) for c in range(3)],
@@ -271,11 +276,11 @@ def _resting_segments(
     lo, hi = np.full(n_seg, np.inf), np.full(n_seg, -np.inf)
     np.minimum.at(lo, s_of, h)
     np.maximum.at(hi, s_of, h)
-    support = ~small & (facing > np.cos(np.radians(25.0)))
+    support = ~small & (facing > 0.5)
     a, b = seg[edges[:, 0]], seg[edges[:, 1]]
-    # (small, support) segment pairs across an edge, each once.
+    # (piece, support) segment pairs across an edge, each once.
     both = np.concatenate([np.stack([a, b], 1), np.stack([b, a], 1)])
-    both = both[small[both[:, 0]] & support[both[:, 1]]]
+    both = both[support[both[:, 1]] & (size[both[:, 0]] < size[both[:, 1]])]
     pairs = np.unique(both[:, 0] * n_seg + both[:, 1])
     x, y = pairs // n_seg, pairs % n_seg
     rests = (x != y) & (lo[x] >= level[y] - tol) & (hi[x] > level[y] + tol)
@@ -283,9 +288,15 @@ def _resting_segments(
     alike = (
         np.linalg.norm(colour[x] - colour[y], axis=1) / (255.0 * np.sqrt(3.0)) < RESTING_MIN_COLOR
     )
+    inside = _inside(seg, points, up, free, x, y, margin_m=RESTING_MARGIN_VOXELS * voxel_size_m)
+    # A piece inside a support's footprint is an object on it whatever its size or colour (a
+    # wooden bowl or a book on a wooden table); at the support's edge it is one only when it
+    # is small and unlike the support, so a chair's backrest on its seat stays the chair's.
+    on = inside | (small[x] & ~alike)
+    part = ~inside & small[x] & alike
     resting = np.zeros(n_seg, bool)
-    resting[x] = True
-    resting[x[alike]] = False  # part of a support it rests on
+    resting[x[on]] = True
+    resting[x[part]] = False  # part of a support it rests on
     # A resting object joins only other resting pieces (a cup's rim and its inside), not the
     # support's small scraps around it, through which two cups would become one; and only
     # those stacked with it: on a table objects stand side by side, each named "table" by
@@ -297,13 +308,59 @@ def _resting_segments(
     return resting, cut
 
 
+RESTING_MARGIN_VOXELS = 1.5
+"""A support reaches past a piece's footprint on a side when it extends this many voxels
+beyond it there (a voxel of fusion noise is not a reach)."""
+RESTING_MAX_SPAN = 0.5
+"""A piece inside a support's footprint spans at most this share of the support's extent
+along either horizontal axis: a cup at a table's edge is compact against it, a backrest along
+its seat's rear edge spans the seat."""
+
+
+def _plane_frame(up: np.ndarray) -> np.ndarray:
+    """(3, 2) orthonormal axes of the horizontal plane about ``up``."""
+    t = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    t /= np.linalg.norm(t)
+    return np.stack([t, np.cross(up, t)], axis=1)
+
+
+def _inside(seg, points, up, mask, x, y, *, margin_m: float) -> np.ndarray:
+    """(len(x),) bool: segment ``x[i]`` lies inside the footprint of segment ``y[i]`` (their
+    voxels in ``mask``, in the horizontal plane about ``up``): ``y`` reaches past ``x`` by
+    more than ``margin_m`` on three of the four sides at least, each side counted within the
+    piece's span across it, and ``x`` spans at most :data:`RESTING_MAX_SPAN` of ``y`` along
+    both axes. A cup amid a table top or at its edge; not a backrest along the rear edge of
+    its seat."""
+    out = np.zeros(len(x), bool)
+    if not len(x):
+        return out
+    f = np.flatnonzero(mask)
+    f = f[np.isin(seg[f], np.union1d(x, y))]
+    p2 = points[f] @ _plane_frame(up)
+    order = np.argsort(seg[f], kind="stable")
+    p2, s_sorted = p2[order], seg[f][order]
+    start = np.searchsorted(s_sorted, np.arange(int(seg.max()) + 2))
+    for i, (sx, sy) in enumerate(zip(x, y, strict=True)):
+        px, py = p2[start[sx] : start[sx + 1]], p2[start[sy] : start[sy + 1]]
+        lo, hi = px.min(0), px.max(0)
+        if np.any(hi - lo > RESTING_MAX_SPAN * (py.max(0) - py.min(0))):
+            continue
+        sides = 0
+        for axis in (0, 1):
+            across = 1 - axis
+            along = py[(py[:, across] >= lo[across]) & (py[:, across] <= hi[across]), axis]
+            if along.size:
+                sides += int(along.min() < lo[axis] - margin_m)
+                sides += int(along.max() > hi[axis] + margin_m)
+        out[i] = sides >= 3
+    return out
+
+
 def _stacked(seg, points, up, mask, x, y, voxel_size_m: float) -> np.ndarray:
     """(len(x),) bool: segments ``x[i]`` and ``y[i]`` overlap in their horizontal footprints
     (bounding rectangles of their voxels in ``mask``, a voxel wide at least, in a frame about
     ``up``) by :data:`RESTING_MIN_STACKED` of the smaller one."""
-    t = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
-    t /= np.linalg.norm(t)
-    plane = np.stack([t, np.cross(up, t)], axis=1)  # (3, 2)
+    plane = _plane_frame(up)
     f = np.flatnonzero(mask)
     n_seg = int(seg.max()) + 1
     h = points[f] @ plane
