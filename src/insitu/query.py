@@ -60,10 +60,18 @@ class QueryConfig:
     geometry) scored by how close the query's text is to that class's prompt. A query that
     names a class then finds what the scene labelled so; a free text ("where can I sit")
     spreads over the classes near it."""
+    max_label_z: float = 3.0
+    """Largest standardised label evidence of a vertex. Standardised over the scene's
+    vertices, a class few vertices carry stands out without bound: in the demo room a
+    27-voxel scrap of a chair named "dog" ranked first for "a cat" at z 17 on its label alone
+    (and one named "sink" for "bowl"). Capped at full relevance, a label counts as much as
+    the features do at most."""
 
     def __post_init__(self) -> None:
         if "{}" not in self.template:
             raise ConfigError(f"template must contain '{{}}', got {self.template!r}")
+        if not self.max_label_z > 0:
+            raise ConfigError(f"max_label_z must be > 0, got {self.max_label_z}")
 
 
 @dataclass
@@ -249,7 +257,8 @@ class SceneSearch:
         if sd <= 1e-12:
             return z
         b = self.config.label_blend
-        out = (1 - b) * z + b * (lab - float(lab[ok].mean())) / sd
+        lz = np.minimum((lab - float(lab[ok].mean())) / sd, self.config.max_label_z)
+        out = (1 - b) * z + b * lz
         out_sd = float(np.nanstd(out[ok]))
         return (out - float(np.nanmean(out[ok]))) / max(out_sd, 1e-12)
 

@@ -102,3 +102,23 @@ def test_stuff_objects_other_than_structure_are_ranked(oracle_scene):
     assert all(o.class_name not in structure for o in res.objects)
     with_structure = SceneSearch(scene, oracle_scene["encoder"], QueryConfig(include_stuff=True))
     assert any(o.class_name in structure for o in with_structure("wall").objects)
+
+
+def test_a_rare_label_near_the_query_does_not_outrank_what_the_features_find(oracle_scene):
+    # The object the query is about carries another name, and a scrap of another object
+    # carries the query's: standardised over the vertices, a label so rare would stand out
+    # without bound and rank the scrap first on its label alone.
+    scene = copy.deepcopy(oracle_scene["scene"])
+    things = sorted((o for o in scene.objects if not o.stuff), key=lambda o: -o.n_voxels)
+    target, scrap = things[0], things[-1]
+    other = next(o for o in things if o.class_index != target.class_index)
+    query = target.class_name
+    vo, vc = np.asarray(scene.vertex_object), np.asarray(scene.vertex_class).copy()
+    vc[vo == target.object_id] = other.class_index
+    vc[vo == scrap.object_id] = target.class_index
+    scene.vertex_class = vc
+    assert (vc == target.class_index).mean() < 0.01
+    res = SceneSearch(scene, oracle_scene["encoder"])(query)
+    assert res.objects[0].key == target.key, [o.key for o in res.objects[:3]]
+    uncapped = SceneSearch(scene, oracle_scene["encoder"], QueryConfig(max_label_z=np.inf))
+    assert uncapped(query).objects[0].key == scrap.key  # what the cap prevents
