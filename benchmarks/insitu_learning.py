@@ -39,7 +39,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
+
+import insitu  # noqa: F401  (before torch: the thread budget, idle OpenMP threads that sleep)
+
+import torch  # isort: skip  (loaded first, torch's threads spin: training 4x slower at load 3)
 
 VOXEL = 0.03
 STATES = ("unchanged", "moved", "missing", "new")
