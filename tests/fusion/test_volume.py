@@ -402,6 +402,33 @@ def test_incremental_without_bounds():
     assert vol.block_coords[n:, 0].min() * 0.16 > 24
 
 
+def test_growing_and_dropping_the_frame_buffers_fuse_the_same_volume():
+    # Blocks added over several frames (capacity grown, spare rows never written) and the
+    # per-frame buffers dropped between frames: the same sums as one run through.
+    frames = [plane_frame(1.0), plane_frame(1.0, T=translated(25.0, -40.0)), plane_frame(1.2)]
+    ref = Volume(FusionConfig(voxel_size_m=0.02), device="cpu")
+    vol = Volume(FusionConfig(voxel_size_m=0.02), device="cpu")
+    for f in frames:
+        ref.integrate(f)
+        vol.integrate(f)
+        vol.drop_scratch()
+    assert vol._cap > vol.n_blocks  # spare capacity, zero where no frame wrote
+    assert not vol._tsdf_sum[vol.n_blocks :].any() and not vol._weight[vol.n_blocks :].any()
+    torch.testing.assert_close(vol.tsdf_sum, ref.tsdf_sum, rtol=0, atol=0)
+    torch.testing.assert_close(vol.weight, ref.weight, rtol=0, atol=0)
+
+
+def test_a_released_volume_holds_nothing_and_refuses_frames():
+    from insitu.errors import InsituError
+
+    vol = Volume(FusionConfig(voxel_size_m=0.02), device="cpu")
+    vol.integrate(plane_frame(1.0))
+    vol.release()
+    assert vol.n_blocks == 0 and vol.nbytes() == 0 and vol.frames_integrated == 1
+    with pytest.raises(InsituError, match="released"):
+        vol.integrate(plane_frame(1.0))
+
+
 def test_real_frames_make_a_plausible_mesh(redkitchen):
     reader = open_capture(redkitchen, CaptureOptions(max_frames=4, stride=20))
     vol = Volume(FusionConfig(voxel_size_m=0.04), device="cpu")

@@ -29,7 +29,7 @@ from insitu.fusion.blockindex import (
     sorted_lookup,
     unpack_keys_torch,
 )
-from insitu.fusion.channels import Channel
+from insitu.fusion.channels import Channel, _grow
 from insitu.fusion.config import COLOR, ChannelSpec, FusionConfig
 from insitu.fusion.weights import cell_depths, view_weights
 from insitu.models.base import FeatureMap
@@ -171,6 +171,31 @@ class Volume:
                 ch.release()
         self._released = True
 
+    def release(self) -> None:
+        """Free every voxel array (geometry, colour, pooled channels) once nothing will read
+        the volume again, e.g. when the scene has its mesh and surface and the volume is not
+        kept. What remains is the configuration and the camera sums; the volume then has no
+        blocks and can no longer be integrated into, merged or saved."""
+        self.release_pooled()
+        dev = self.device
+        self._keys = torch.zeros(0, dtype=torch.int64, device=dev)
+        self._coords = torch.zeros((0, 3), dtype=torch.int32, device=dev)
+        self._tsdf_sum = torch.zeros((0, self.nvox), dtype=torch.float32, device=dev)
+        self._weight = torch.zeros((0, self.nvox), dtype=torch.float32, device=dev)
+        self._stamp = np.zeros(0, dtype=np.int64)
+        for ch in self.channels.values():
+            if not ch.spec.pooled:
+                ch.sum = torch.zeros((0, ch.spec.width), dtype=torch.float32, device=dev)
+                ch.w = torch.zeros(0, dtype=torch.float32, device=dev)
+        self.n_blocks = self._cap = 0
+        self._index = self._sorted = None
+        self.drop_scratch()
+
+    def drop_scratch(self) -> None:
+        """Free the per-frame buffers kept from one frame to the next (tens of MB at 2 cm),
+        when no frame will follow for a while: the next frame allocates them again."""
+        self._band = None
+
     def _check_whole(self, action: str) -> None:
         if self._released:
             raise InsituError(f"cannot {action}: the volume's pooled channels were released")
@@ -188,8 +213,10 @@ class Volume:
 
         self._keys = grow(self._keys, -1)
         self._coords = grow(self._coords)
-        self._tsdf_sum = grow(self._tsdf_sum)
-        self._weight = grow(self._weight)
+        # The per-voxel sums start at zero: calloc'd on CPU (channels' _grow), so the spare
+        # capacity (up to as much again as the blocks in use) costs no memory until written.
+        self._tsdf_sum = _grow(self._tsdf_sum, cap, self.n_blocks)
+        self._weight = _grow(self._weight, cap, self.n_blocks)
         stamp = np.full(cap, -1, dtype=np.int64)
         stamp[: self.n_blocks] = self._stamp[: self.n_blocks]
         self._stamp = stamp
