@@ -179,13 +179,13 @@ def scene_from_volume(
     config: SceneConfig | None = None,
     timings: Timings | None = None,
     on_progress: ProgressFn | None = None,
-    release_pooled: bool = False,
+    release_volume: bool = False,
 ) -> Scene:
     """Post-processing, once per capture whatever ran the fusion: mesh, objects, scene.
 
     ``timings`` (when given) gets ``scene_s`` and is recorded in the scene's metadata.
-    ``release_pooled``: the volume is not needed afterwards: its feature and class rows are
-    freed once read (see :func:`~insitu.scene.build.build_scene`).
+    ``release_volume``: the volume is not needed afterwards: its arrays are freed once read
+    (see :func:`~insitu.scene.build.build_scene`).
     """
     if on_progress is not None:
         on_progress(0.9, "scene")
@@ -195,7 +195,7 @@ def scene_from_volume(
         vocabulary,
         encoder_name=encoder_name,
         config=config,
-        release_pooled=release_pooled,
+        release_volume=release_volume,
     )
     if timings is not None:
         timings.scene_s = time.perf_counter() - t0

@@ -224,24 +224,39 @@ def test_frame_sample_is_even_and_bounded():
     assert kept[-1] >= 1000 - gaps[0]  # reaches the end of the stream
 
 
-def test_releasing_the_feature_rows_builds_the_same_scene(oracle_scene):
+def test_releasing_the_volume_builds_the_same_scene(oracle_scene):
     # What processing does when the volume is not kept: the scene reads the surface's
-    # features and classes, frees the volume's rows, and is the same scene.
+    # features and classes, frees the volume's rows, then the rest of the volume once the
+    # mesh is extracted, and is the same scene.
+    from insitu.capture import open_capture
     from insitu.errors import InsituError
     from insitu.scene.build import build_scene
 
     vol = oracle_scene["volume"].to("cpu")  # a copy: the fixture's volume stays whole
     vocab = oracle_scene["segmenter"].vocabulary
     kept = build_scene(vol, vocab, encoder_name="oracle")
-    released = build_scene(vol, vocab, encoder_name="oracle", release_pooled=True)
+    released = build_scene(vol, vocab, encoder_name="oracle", release_volume=True)
     for name in (
         "voxel_coords",
         "voxel_features",
         "voxel_probs",
         "vertex_features",
+        "vertex_class",
+        "vertex_object",
+        "face_object",
         "voxel_object",
+        "voxel_class",
     ):
         np.testing.assert_array_equal(getattr(released, name), getattr(kept, name), err_msg=name)
+    np.testing.assert_array_equal(released.mesh.vertices, kept.mesh.vertices)
+    np.testing.assert_array_equal(released.mesh.faces, kept.mesh.faces)
+    assert [(o.label, o.n_voxels) for o in released.objects] == [
+        (o.label, o.n_voxels) for o in kept.objects
+    ]
     assert vol.channels["feature"].n_rows == 0 and vol.channels["semantic"].n_rows == 0
+    assert vol.n_blocks == 0 and vol.nbytes() == 0
     with pytest.raises(InsituError, match="released"):
         vol.to_arrays()
+    frame = open_capture(oracle_scene["capture"]).frame(0)
+    with pytest.raises(InsituError, match="released"):
+        vol.integrate(frame)

@@ -10,6 +10,7 @@ import torch
 
 from insitu.errors import ConfigError
 from insitu.fusion.fp16 import from_half, nonzero_rows, normalize_rows_, to_half
+from insitu.memory import trim_heap
 from insitu.models.vocabulary import Vocabulary
 from insitu.scene import calibrate as cal
 from insitu.scene.geometry import surface_normals, up_direction, upright_box, voxel_edges
@@ -64,14 +65,16 @@ def build_scene(
     *,
     encoder_name: str,
     config: SceneConfig | None = None,
-    release_pooled: bool = False,
+    release_volume: bool = False,
 ) -> Scene:
     """Mesh, surface voxels, objects and per-vertex arrays of a fused volume.
 
     The volume must have ``feature`` and ``semantic`` channels (see ``insitu.pipeline``).
-    ``release_pooled``: free the volume's feature and class rows (its largest arrays) as soon
-    as the surface's are read (:meth:`~insitu.fusion.Volume.release_pooled`), when nothing
-    will save or extend the volume afterwards.
+    ``release_volume``: nothing will save or extend the volume afterwards: its feature and
+    class rows (its largest arrays) are freed as soon as the surface's are read
+    (:meth:`~insitu.fusion.Volume.release_pooled`), and the rest once the mesh and the
+    normals are (:meth:`~insitu.fusion.Volume.release`), so that the objects, the
+    per-vertex arrays and everything after them run without the volume in memory.
     """
     cfg = config or SceneConfig()
     for ch in (FEATURE, SEMANTIC):
@@ -91,7 +94,7 @@ def build_scene(
     # Surface features stay fp16, as fused and as the scene keeps them: the widest arrays.
     feats_np = volume.channels[FEATURE].mean(flat, dtype=torch.float16)[0].cpu().numpy()
     normalize_rows_(feats_np.view(np.uint16))
-    if release_pooled:
+    if release_volume:
         volume.release_pooled(FEATURE)
     probs, pw = volume.channels[SEMANTIC].mean(flat)
     probs /= probs.sum(1, keepdim=True).clamp(min=1e-12)
@@ -103,17 +106,22 @@ def build_scene(
     probs_np = probs.cpu().numpy()
     probs_np[(pw <= 0).cpu().numpy()] = 0
     del probs
-    if release_pooled:
+    if release_volume:
         volume.release_pooled(SEMANTIC)
-    if cfg.calibrate:
-        probs_np = cal.calibrate(probs_np, cal.class_prior(probs_np))
+    if cfg.calibrate:  # in place: the float32 table once, not twice
+        probs_np = cal.calibrate(probs_np, cal.class_prior(probs_np), out=probs_np)
     points = coords.astype(np.float64) * vs
     normals = surface_normals(volume, coords)
     has_views = bool(volume.view_down_sum.any())  # volumes written before the sums: none
     up = up_direction(normals, volume.view_down_sum if has_views else None)
+    # The cameras' mean position bounds the floor (below) and the ceiling (above).
+    camera = volume.view_origin_sum / max(volume.frames_integrated, 1) if has_views else None
+    # The mesh is the last thing read from the volume (the objects need only the surface).
+    mesh = extract_mesh(volume, min_weight=cfg.min_mesh_weight)
+    if release_volume:
+        volume.release()
+        trim_heap()
     if cfg.objects == "segments":
-        # The cameras' mean position bounds the floor (below) and the ceiling (above).
-        camera = volume.view_origin_sum / max(volume.frames_integrated, 1) if has_views else None
         structure = find_structure(
             points, normals, up, voxel_size_m=vs, camera_centre=camera, config=cfg.structure
         )
@@ -131,8 +139,11 @@ def build_scene(
         voxel_object, voxel_class, objects = flood_objects(
             coords, voxel_class, probs_np, voxel_color, vocabulary, vs, cfg.min_object_voxels
         )
+    # The scene keeps the class probabilities as fp16; the float32 table is not read again.
+    voxel_probs = probs_np.astype(np.float16)
+    del probs_np
+    trim_heap()  # the objects' temporaries, before the per-vertex arrays
 
-    mesh = extract_mesh(volume, min_weight=cfg.min_mesh_weight)
     corner_idx, corner_w, corner_d = _vertex_sources(mesh.vertices / vs, coords, feats_np)
     vertex_index = _nearest_corner(corner_idx, corner_d)
     has = vertex_index >= 0
@@ -150,7 +161,7 @@ def build_scene(
         voxel_size_m=vs,
         voxel_coords=coords,
         voxel_features=feats_np,
-        voxel_probs=probs_np.astype(np.float16),
+        voxel_probs=voxel_probs,
         up=up,
         voxel_class=voxel_class,
         voxel_object=voxel_object,

@@ -40,11 +40,15 @@ def class_prior(probs: np.ndarray, weights: np.ndarray | None = None) -> np.ndar
     return np.maximum(total / max(w_total, 1e-12), 1e-6)
 
 
-def calibrate(probs: np.ndarray, prior: np.ndarray) -> np.ndarray:
+def calibrate(probs: np.ndarray, prior: np.ndarray, *, out: np.ndarray | None = None) -> np.ndarray:
     """(N, C) float32 probabilities with ``prior`` divided out and rows renormalised (rows
-    that were all zero stay zero)."""
+    that were all zero stay zero). ``out``: where to write them, e.g. ``probs`` itself (each
+    slice of rows is read before it is written), a float32 array of the same shape."""
     probs = np.asarray(probs)
-    out = np.empty(probs.shape, dtype=np.float32)
+    if out is None:
+        out = np.empty(probs.shape, dtype=np.float32)
+    elif out.shape != probs.shape or out.dtype != np.float32:
+        raise ValueError(f"out must be float32 {probs.shape}, got {out.dtype} {out.shape}")
     for i in range(0, len(probs), _ROWS):
         q = probs[i : i + _ROWS].astype(np.float64) / prior[None, :]
         s = q.sum(1, keepdims=True)

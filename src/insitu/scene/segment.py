@@ -42,6 +42,19 @@ def edge_weights(
     config: SegmentConfig,
 ) -> np.ndarray:
     """(E,) float32 dissimilarity of each edge's two voxels (see the module docstring)."""
+    # A slice of edges at a time: the per-edge float64 normals, offsets and colours of all
+    # 1.4 M edges of a 2 cm room at once were 150 MB of temporaries.
+    out = np.empty(len(edges), np.float32)
+    for k in range(0, len(edges), _EDGE_SLICE):
+        part = slice(k, k + _EDGE_SLICE)
+        out[part] = _edge_weights(points, normals, colors, features, edges[part], config)
+    return out
+
+
+_EDGE_SLICE = 1 << 17
+
+
+def _edge_weights(points, normals, colors, features, edges, config: SegmentConfig) -> np.ndarray:
     i, j = edges[:, 0], edges[:, 1]
     ni, nj = normals[i], normals[j]
     w_normal = 1.0 - np.einsum("ij,ij->i", ni, nj)

@@ -18,6 +18,7 @@ from insitu.errors import CaptureError, NotFound
 from insitu.execution import FuseBackend, LocalBackend
 from insitu.execution.base import FusedCapture
 from insitu.fusion import Volume, load_volume, save_volume
+from insitu.memory import trim_heap
 from insitu.models.cache import CachedEncoder, TextMemo, default_cache_dir
 from insitu.models.registry import check_weights, full_spec, load_encoder, weights_sha256
 from insitu.models.vocabulary import Vocabulary, coco_panoptic
@@ -129,6 +130,7 @@ def store_fused(
         CaptureError: no surface was reconstructed (nothing is stored).
     """
     volume, timings = fused.volume, fused.timings
+    volume.drop_scratch()  # fusion is over
     scene = scene_from_volume(
         volume,
         vocab,
@@ -136,8 +138,9 @@ def store_fused(
         config=opts.scene,
         timings=timings,
         on_progress=on_progress,
-        release_pooled=not opts.keep_volume,
+        release_volume=not opts.keep_volume,
     )
+    trim_heap()  # the scene's temporaries, before the object views load the image model
     if scene.mesh.n_faces == 0:
         raise CaptureError(
             f"capture {capture_name!r}: no surface was reconstructed (is the depth valid, "
@@ -150,6 +153,7 @@ def store_fused(
         enc = encoder or _process_encoder(opts)
         describe_objects(scene, view_frames(), enc)
         timings.extra["views_s"] = round(time.perf_counter() - t1, 3)
+        trim_heap()  # the image model's activations and the views' crops
     if not any(s.name == space for s in store.list_spaces()):
         store.create_space(space)
     if on_progress is not None:

@@ -1,0 +1,37 @@
+"""Giving freed memory back to the operating system between processing stages.
+
+numpy's and torch's arrays below glibc's mmap threshold (128 KiB, raised up to 32 MiB as
+large blocks are freed) come from malloc's heaps, and glibc returns a heap's free pages only
+from its top: the fusion's per-frame temporaries and the post-processing's slices, freed in
+between long-lived arrays, stay resident and count towards the process's peak in every
+later stage. :func:`trim_heap` hands those pages back (``malloc_trim``, which since glibc
+2.8 releases free pages anywhere in every arena, not only at the top); processing calls it
+where a stage has just freed its largest arrays.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import sys
+from functools import cache
+
+
+@cache
+def _malloc_trim():
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(None)  # the C library this process runs on
+    except OSError:
+        return None
+    fn = getattr(libc, "malloc_trim", None)  # glibc only (musl has none)
+    if fn is not None:
+        fn.argtypes, fn.restype = [ctypes.c_size_t], ctypes.c_int
+    return fn
+
+
+def trim_heap() -> bool:
+    """Return the C heap's free pages to the operating system; False where the C library
+    cannot (not glibc) or nothing was released. A few milliseconds for a gigabyte of heap."""
+    fn = _malloc_trim()
+    return bool(fn(0)) if fn is not None else False
