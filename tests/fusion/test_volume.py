@@ -423,7 +423,7 @@ def test_a_released_volume_holds_nothing_and_refuses_frames():
 
     vol = Volume(FusionConfig(voxel_size_m=0.02), device="cpu")
     vol.integrate(plane_frame(1.0))
-    vol.release()
+    vol.release_geometry()
     assert vol.n_blocks == 0 and vol.nbytes() == 0 and vol.frames_integrated == 1
     with pytest.raises(InsituError, match="released"):
         vol.integrate(plane_frame(1.0))

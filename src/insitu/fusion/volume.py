@@ -32,6 +32,7 @@ from insitu.fusion.blockindex import (
 from insitu.fusion.channels import Channel, _grow
 from insitu.fusion.config import COLOR, ChannelSpec, FusionConfig
 from insitu.fusion.weights import cell_depths, view_weights
+from insitu.memory import trim_heap
 from insitu.models.base import FeatureMap
 
 ARRAYS_FORMAT = "insitu-volume"
@@ -170,13 +171,14 @@ class Volume:
             if ch.spec.pooled and (not names or name in names):
                 ch.release()
         self._released = True
+        trim_heap()  # arrays below malloc's mmap threshold went back to its heap
 
-    def release(self) -> None:
-        """Free every voxel array (geometry, colour, pooled channels) once nothing will read
-        the volume again, e.g. when the scene has its mesh and surface and the volume is not
-        kept. What remains is the configuration and the camera sums; the volume then has no
+    def release_geometry(self) -> None:
+        """Free the TSDF, the weights, the blocks and the dense channels (colour) once nothing
+        will read them again, e.g. when the scene has its mesh, normals and surface colours
+        and the volume is not kept. The pooled channels stay readable by the flat voxel
+        indices taken before (:meth:`release_pooled` frees them); the volume then has no
         blocks and can no longer be integrated into, merged or saved."""
-        self.release_pooled()
         dev = self.device
         self._keys = torch.zeros(0, dtype=torch.int64, device=dev)
         self._coords = torch.zeros((0, 3), dtype=torch.int32, device=dev)
@@ -190,6 +192,8 @@ class Volume:
         self.n_blocks = self._cap = 0
         self._index = self._sorted = None
         self.drop_scratch()
+        self._released = True
+        trim_heap()
 
     def drop_scratch(self) -> None:
         """Free the per-frame buffers kept from one frame to the next (tens of MB at 2 cm),

@@ -71,10 +71,11 @@ def build_scene(
 
     The volume must have ``feature`` and ``semantic`` channels (see ``insitu.pipeline``).
     ``release_volume``: nothing will save or extend the volume afterwards: its feature and
-    class rows (its largest arrays) are freed as soon as the surface's are read
-    (:meth:`~insitu.fusion.Volume.release_pooled`), and the rest once the mesh and the
-    normals are (:meth:`~insitu.fusion.Volume.release`), so that the objects, the
-    per-vertex arrays and everything after them run without the volume in memory.
+    class rows (its largest arrays) as soon as the surface's are read
+    (:meth:`~insitu.fusion.Volume.release_pooled`), its geometry and colour once the mesh,
+    the normals and the surface colours are (:meth:`~insitu.fusion.Volume.release_geometry`),
+    so that the objects, the per-vertex arrays and everything after them run without the
+    volume in memory.
     """
     cfg = config or SceneConfig()
     for ch in (FEATURE, SEMANTIC):
@@ -90,7 +91,27 @@ def build_scene(
     tsdf = volume.tsdf().reshape(-1)
     observed = volume.weight.reshape(-1) > 0
     flat = torch.nonzero(observed & (tsdf.abs() < band), as_tuple=True)[0]
+    del tsdf, observed
     coords = volume.voxel_coords_of(flat).cpu().numpy().astype(np.int32)
+    # Geometry and colour first: the mesh (the largest temporaries of this function) is
+    # extracted and the volume's voxel arrays freed before the feature and class tables,
+    # the widest arrays, are read.
+    if "color" in volume.channels:
+        col, _ = volume.channels["color"].mean(flat)
+        voxel_color = col.clamp(0, 255).round().to(torch.uint8).cpu().numpy()
+        del col
+    else:
+        voxel_color = np.full((len(flat), 3), 200, np.uint8)
+    points = coords.astype(np.float64) * vs
+    normals = surface_normals(volume, coords)
+    has_views = bool(volume.view_down_sum.any())  # volumes written before the sums: none
+    up = up_direction(normals, volume.view_down_sum if has_views else None)
+    # The cameras' mean position bounds the floor (below) and the ceiling (above).
+    camera = volume.view_origin_sum / max(volume.frames_integrated, 1) if has_views else None
+    trim_heap()  # the TSDF tables of the surface and normals, before the mesh's
+    mesh = extract_mesh(volume, min_weight=cfg.min_mesh_weight)
+    if release_volume:
+        volume.release_geometry()
     # Surface features stay fp16, as fused and as the scene keeps them: the widest arrays.
     feats_np = volume.channels[FEATURE].mean(flat, dtype=torch.float16)[0].cpu().numpy()
     normalize_rows_(feats_np.view(np.uint16))
@@ -98,29 +119,13 @@ def build_scene(
         volume.release_pooled(FEATURE)
     probs, pw = volume.channels[SEMANTIC].mean(flat)
     probs /= probs.sum(1, keepdim=True).clamp(min=1e-12)
-    if "color" in volume.channels:
-        col, _ = volume.channels["color"].mean(flat)
-        voxel_color = col.clamp(0, 255).round().to(torch.uint8).cpu().numpy()
-    else:
-        voxel_color = np.full((len(flat), 3), 200, np.uint8)
     probs_np = probs.cpu().numpy()
     probs_np[(pw <= 0).cpu().numpy()] = 0
     del probs
-    if release_volume:
-        volume.release_pooled(SEMANTIC)
     if cfg.calibrate:  # in place: the float32 table once, not twice
         probs_np = cal.calibrate(probs_np, cal.class_prior(probs_np), out=probs_np)
-    points = coords.astype(np.float64) * vs
-    normals = surface_normals(volume, coords)
-    has_views = bool(volume.view_down_sum.any())  # volumes written before the sums: none
-    up = up_direction(normals, volume.view_down_sum if has_views else None)
-    # The cameras' mean position bounds the floor (below) and the ceiling (above).
-    camera = volume.view_origin_sum / max(volume.frames_integrated, 1) if has_views else None
-    # The mesh is the last thing read from the volume (the objects need only the surface).
-    mesh = extract_mesh(volume, min_weight=cfg.min_mesh_weight)
-    if release_volume:
-        volume.release()
-        trim_heap()
+    if release_volume:  # last, so that its heap trim takes the calibration's slices too
+        volume.release_pooled(SEMANTIC)
     if cfg.objects == "segments":
         structure = find_structure(
             points, normals, up, voxel_size_m=vs, camera_centre=camera, config=cfg.structure
@@ -216,14 +221,13 @@ def _corner_table(p: np.ndarray, coords: np.ndarray) -> tuple[np.ndarray, np.nda
     """For continuous voxel-unit points (V, 3): the 8 integer voxel corners of each point's
     cell as indices into ``coords`` (V, 8; -1 where a corner is not a surface voxel), their
     trilinear weights (V, 8) and distances (V, 8)."""
-    base = np.floor(p).astype(np.int64)
+    V = len(p)
+    idx = np.full((V, 8), -1, dtype=np.int64)
+    w = np.empty((V, 8), dtype=np.float32)
+    dist = np.empty((V, 8), dtype=np.float64)
     offs = np.array(list(np.ndindex(2, 2, 2)))
-    corners = base[:, None, :] + offs[None]
-    frac = p - base
-    w = np.prod(np.where(offs[None] == 1, frac[:, None, :], 1 - frac[:, None, :]), axis=2)
-    dist = np.linalg.norm(corners - p[:, None, :], axis=2)
-    idx = np.full(corners.shape[:2], -1, dtype=np.int64)
-    if len(coords) and len(p):
+    search = None
+    if len(coords) and V:
         lo = coords.min(0).astype(np.int64) - 1
         dims = coords.max(0).astype(np.int64) - lo + 2
 
@@ -233,13 +237,27 @@ def _corner_table(p: np.ndarray, coords: np.ndarray) -> tuple[np.ndarray, np.nda
 
         keys = pack(coords.astype(np.int64))
         order = np.argsort(keys)
-        sk = keys[order]
-        inside = np.all((corners >= lo) & (corners < lo + dims), axis=2)
-        q = pack(corners)
-        pos = np.clip(np.searchsorted(sk, q), 0, len(sk) - 1)
-        found = (sk[pos] == q) & inside
-        idx = np.where(found, order[pos], -1)
-    return idx, w.astype(np.float32), dist
+        search = (lo, dims, pack, keys[order], order)
+    # A slice of points at a time: the (V, 8, 3) corner, offset and weight tables of a 2 cm
+    # room's 100k vertices were a dozen temporaries of 20 MB each.
+    for k in range(0, V, _CORNER_SLICE):
+        part = slice(k, k + _CORNER_SLICE)
+        base = np.floor(p[part]).astype(np.int64)
+        corners = base[:, None, :] + offs[None]
+        frac = p[part] - base
+        w[part] = np.prod(np.where(offs[None] == 1, frac[:, None, :], 1 - frac[:, None, :]), axis=2)
+        dist[part] = np.linalg.norm(corners - p[part][:, None, :], axis=2)
+        if search is not None:
+            lo, dims, pack, sk, order = search
+            inside = np.all((corners >= lo) & (corners < lo + dims), axis=2)
+            q = pack(corners)
+            pos = np.clip(np.searchsorted(sk, q), 0, len(sk) - 1)
+            found = (sk[pos] == q) & inside
+            idx[part] = np.where(found, order[pos], -1)
+    return idx, w, dist
+
+
+_CORNER_SLICE = 16384
 
 
 def _nearest_corner(idx: np.ndarray, dist: np.ndarray) -> np.ndarray:

@@ -142,7 +142,8 @@ def _pooled(q, labels, mask, n_labels):
     for c in range(0, q.shape[1], 16):
         sums[:, c : c + 16] = member @ np.asarray(q[cols, c : c + 16], dtype=np.float64)
     size = np.bincount(rows, minlength=n_labels)
-    return sums / np.maximum(size, 1)[:, None], size
+    sums /= np.maximum(size, 1)[:, None]  # in place: as large as the labels' count x C
+    return sums, size
 
 
 def _stuff_classes_whole(group, voxel_class, vocab: Vocabulary) -> np.ndarray:
