@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from insitu.evaluation.segmentation import segmentation_metrics
 from insitu.query import SceneSearch
@@ -62,6 +63,32 @@ def test_save_load_gives_identical_queries(oracle_scene, tmp_path):
         np.testing.assert_array_equal(
             SceneSearch(back, enc)(text).relevance, SceneSearch(scene, enc)(text).relevance
         )
+
+
+def test_spilled_arrays_are_saved_once_and_a_changed_one_again(oracle_scene, tmp_path):
+    # Processing writes the widest arrays before the object views and saves the rest after:
+    # the version is the scene saved in one go, and an array replaced in between (a slice
+    # of a spilled one here) is written as it now is.
+    import dataclasses
+
+    from insitu.scene.io import spill_arrays
+
+    scene = dataclasses.replace(oracle_scene["scene"])  # the fixture's scene stays as it is
+    save_scene(scene, tmp_path / "whole")
+    spill_arrays(scene, tmp_path / "s", ("vertex_features", "voxel_features", "voxel_probs"))
+    assert isinstance(scene.voxel_features, np.memmap) and not scene.voxel_features.flags.writeable
+    before = (tmp_path / "s" / "vertex_features.npy").stat().st_mtime_ns
+    save_scene(scene, tmp_path / "s")
+    assert (tmp_path / "s" / "vertex_features.npy").stat().st_mtime_ns == before
+    for name in ("vertex_features", "voxel_features", "voxel_probs", "voxel_class"):
+        np.testing.assert_array_equal(
+            np.load(tmp_path / "s" / f"{name}.npy"), np.load(tmp_path / "whole" / f"{name}.npy")
+        )
+    scene.voxel_probs = scene.voxel_probs[:3]
+    save_scene(scene, tmp_path / "s")
+    assert np.load(tmp_path / "s" / "voxel_probs.npy").shape[0] == 3
+    with pytest.raises(ValueError, match="not one of"):
+        spill_arrays(scene, tmp_path / "s", ("mesh",))
 
 
 def test_object_mesh_export(oracle_scene, tmp_path):

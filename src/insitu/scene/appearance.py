@@ -190,13 +190,15 @@ def add_object_features(
     *,
     text_embeddings: torch.Tensor | None = None,
     config: AppearanceConfig | None = None,
+    feature_sums: torch.Tensor | None = None,
 ) -> int:
     """Encode each thing object's best views into ``scene.object_features`` and name the
     objects from their pooled surface feature and their views together; returns the number
     of objects viewed.
 
     ``text_embeddings``: (C, D) prompts of the scene's vocabulary in the encoder's space (for
-    naming); without them, names stay as they are.
+    naming); without them, names stay as they are. ``feature_sums``: the scene's
+    :func:`object_feature_sums` when already computed (see :func:`name_objects`).
     """
     cfg = config or AppearanceConfig()
     views = select_views(scene, frames, cfg, crop=hasattr(encoder, "encode_images"))
@@ -216,7 +218,9 @@ def add_object_features(
     scene.object_features = feats.astype(np.float16)
     if text_embeddings is not None:
         temperature = float(getattr(encoder, "zero_shot_temperature", 0.01))
-        name_objects(scene, text_embeddings, temperature=temperature, config=cfg)
+        name_objects(
+            scene, text_embeddings, temperature=temperature, config=cfg, feature_sums=feature_sums
+        )
     return len(views)
 
 
@@ -231,6 +235,7 @@ def name_objects(
     *,
     temperature: float,
     config: AppearanceConfig | None = None,
+    feature_sums: torch.Tensor | None = None,
 ) -> None:
     """Name every thing object by its pooled evidence: the mean feature of its surface
     voxels classified against the vocabulary's prompts as one object (as OpenScene and
@@ -241,7 +246,11 @@ def name_objects(
 
     Pooling the features first averages out the noise of single cells before the softmax;
     the mean of per-voxel probabilities (what the segments are named by) lets a few
-    confident cells of a hub class outvote the object's consistent but weaker evidence."""
+    confident cells of a hub class outvote the object's consistent but weaker evidence.
+
+    ``feature_sums``: :func:`object_feature_sums` of the scene, when the caller computed them
+    before (processing does, so that the voxel features can leave memory before the object
+    views load the image model); the voxel features are not read then."""
     cfg = config or AppearanceConfig()
     vocab = scene.vocabulary
     things = ~np.asarray(vocab.stuff)
@@ -251,7 +260,8 @@ def name_objects(
     T = text_embeddings.float().numpy()
     vo = np.asarray(scene.voxel_object, dtype=np.int64)
     K = len(scene.objects) + 1
-    sums = object_feature_sums(scene).numpy().astype(np.float64)
+    sums = (feature_sums if feature_sums is not None else object_feature_sums(scene)).numpy()
+    sums = sums.astype(np.float64)
     size = np.bincount(vo, minlength=K).astype(np.float64)
     ids = np.array([o.object_id for o in objs])
     pooled = sums[ids] / np.maximum(np.linalg.norm(sums[ids], axis=1, keepdims=True), 1e-12)

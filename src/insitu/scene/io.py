@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +42,9 @@ def save_scene(scene: Scene, folder: str | Path) -> Path:
     np.save(folder / "mesh_faces.npy", scene.mesh.faces)
     np.save(folder / "mesh_colors.npy", scene.mesh.colors)
     for name in ARRAYS:
-        np.save(folder / f"{name}.npy", getattr(scene, name))
+        path = folder / f"{name}.npy"
+        if not _mapped_from(getattr(scene, name), path):  # written already (spill_arrays)
+            np.save(path, getattr(scene, name))
     if scene.object_features is not None:
         np.save(folder / "object_features.npy", np.asarray(scene.object_features, np.float16))
     (folder / "objects.json").write_text(json.dumps([o.to_dict() for o in scene.objects], indent=1))
@@ -65,6 +68,44 @@ def save_scene(scene: Scene, folder: str | Path) -> Path:
     }
     (folder / "scene.json").write_text(json.dumps(header, indent=2))
     return folder
+
+
+def spill_arrays(scene: Scene, folder: str | Path, names: tuple[str, ...]) -> None:
+    """Write the scene's arrays ``names`` (of :data:`ARRAYS`) into ``folder`` now and keep
+    them memory-mapped from there: arrays that the steps before :func:`save_scene` neither
+    read nor change then leave memory early (their pages are read back only if something
+    reads them), and :func:`save_scene` into the same folder leaves their files as they are.
+    Arrays of a scene are not changed in place (steps assign new ones), so a read-only map
+    is safe."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        if name not in ARRAYS:
+            raise ValueError(f"{name!r} is not one of a scene's arrays {ARRAYS}")
+        path = folder / f"{name}.npy"
+        if _mapped_from(getattr(scene, name), path):
+            continue
+        np.save(path, getattr(scene, name))
+        mapped = np.load(path, mmap_mode="r", allow_pickle=False)
+        _remember_spilled(mapped, path)
+        setattr(scene, name, mapped)
+
+
+def _mapped_from(array, path: Path) -> bool:
+    """Whether ``array`` is the very map :func:`spill_arrays` made of the file ``path``
+    (anything derived from it, a slice or a copy, is written as any other array)."""
+    entry = _SPILLED.get(id(array))
+    return entry is not None and entry[0]() is array and entry[1] == Path(path).resolve()
+
+
+_SPILLED: dict[int, tuple[weakref.ref, Path]] = {}
+"""The maps :func:`spill_arrays` made, by ``id``: (a weak reference, their file)."""
+
+
+def _remember_spilled(array: np.ndarray, path: Path) -> None:
+    for key in [k for k, (ref, _) in _SPILLED.items() if ref() is None]:
+        del _SPILLED[key]
+    _SPILLED[id(array)] = (weakref.ref(array), path.resolve())
 
 
 def load_scene(folder: str | Path, *, mmap: bool = True) -> Scene:

@@ -23,8 +23,8 @@ from insitu.models.cache import CachedEncoder, TextMemo, default_cache_dir
 from insitu.models.registry import check_weights, full_spec, load_encoder, weights_sha256
 from insitu.models.vocabulary import Vocabulary, coco_panoptic
 from insitu.pipeline import ProcessOptions, ProgressFn, describe_objects, scene_from_volume
-from insitu.scene.appearance import AppearanceConfig
-from insitu.scene.io import load_scene, save_scene
+from insitu.scene.appearance import AppearanceConfig, object_feature_sums
+from insitu.scene.io import load_scene, save_scene, spill_arrays
 from insitu.scene.scene import Scene
 from insitu.store import Store, Version
 
@@ -131,6 +131,7 @@ def store_fused(
     """
     volume, timings = fused.volume, fused.timings
     volume.drop_scratch()  # fusion is over
+    trim_heap()  # and its per-frame temporaries are freed
     scene = scene_from_volume(
         volume,
         vocab,
@@ -146,20 +147,28 @@ def store_fused(
             f"capture {capture_name!r}: no surface was reconstructed (is the depth valid, "
             "and the camera's intrinsics right?); no version is stored"
         )
-    if opts.object_views:
-        if on_progress is not None:
-            on_progress(0.95, "views")
-        t1 = time.perf_counter()
-        enc = encoder or _process_encoder(opts)
-        describe_objects(scene, view_frames(), enc)
-        timings.extra["views_s"] = round(time.perf_counter() - t1, 3)
-        trim_heap()  # the image model's activations and the views' crops
     if not any(s.name == space for s in store.list_spaces()):
         store.create_space(space)
-    if on_progress is not None:
-        on_progress(0.98, "save")
     with store.new_version(space, capture_name=capture_name) as draft:
-        t1 = time.perf_counter()
+        spill_s = 0.0
+        if opts.object_views:
+            # The widest arrays go to the version before the image model loads: the views
+            # neither change nor read them (naming reads the voxel features' per-object
+            # sums, taken first).
+            sums = object_feature_sums(scene)
+            t1 = time.perf_counter()
+            spill_arrays(scene, draft.path, ("vertex_features", "voxel_features", "voxel_probs"))
+            spill_s = time.perf_counter() - t1
+            if on_progress is not None:
+                on_progress(0.95, "views")
+            t1 = time.perf_counter()
+            enc = encoder or _process_encoder(opts)
+            describe_objects(scene, view_frames(), enc, feature_sums=sums)
+            timings.extra["views_s"] = round(time.perf_counter() - t1, 3)
+            trim_heap()  # the image model's activations and the views' crops
+        if on_progress is not None:
+            on_progress(0.98, "save")
+        t1 = time.perf_counter() - spill_s
         save_scene(scene, draft.path)
         if opts.keep_volume:
             save_volume(volume, draft.path / VOLUME_DIR, compact=True)
