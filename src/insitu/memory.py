@@ -12,6 +12,7 @@ where a stage has just freed its largest arrays.
 from __future__ import annotations
 
 import ctypes
+import mmap
 import sys
 from functools import cache
 
@@ -35,3 +36,20 @@ def trim_heap() -> bool:
     cannot (not glibc) or nothing was released. A few milliseconds for a gigabyte of heap."""
     fn = _malloc_trim()
     return bool(fn(0)) if fn is not None else False
+
+
+def release_mapped_pages(array) -> bool:
+    """Hand back the resident pages of a read-only memory-mapped array (a stored scene's)
+    once it has been read through and will not be read again soon: they stay in the page
+    cache and are read back from it if the array is used again (``MADV_DONTNEED`` on a map
+    that was never written loses nothing). False, and nothing done, for arrays in memory,
+    writable maps, or where the platform has no ``madvise``."""
+    if getattr(array, "flags", None) is None or array.flags.writeable:
+        return False
+    base = array
+    while base is not None and not isinstance(base, mmap.mmap):
+        base = getattr(base, "base", None)
+    if base is None or not hasattr(base, "madvise") or not hasattr(mmap, "MADV_DONTNEED"):
+        return False
+    base.madvise(mmap.MADV_DONTNEED)
+    return True

@@ -23,6 +23,7 @@ and ``z`` = ``QueryConfig.full_z`` to 1. Objects rank by their own calibrated sc
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -321,18 +322,34 @@ def turbo(x: np.ndarray) -> np.ndarray:
 
 
 def _fp16_rows(a) -> torch.Tensor:
-    """(V, D) fp16 tensor of a feature array (a read-only memory map is copied once, as
-    fp16; an fp16 array in memory is shared)."""
+    """(V, D) fp16 tensor of a feature array, sharing its memory when it is fp16 already
+    (in memory, or a stored scene's read-only memory map); other dtypes are copied as fp16.
+
+    A stored scene's features are not copied: the copy and the map's pages read to make it
+    were twice the features in memory (0.95 GB for a 2 cm room of 615k vertices), and the
+    map's pages are the page cache's, which the system can take back from an idle server.
+    The searcher only reads these rows (a product and sums), never writes them."""
     a = np.asarray(a)
-    if a.dtype != np.float16 or not a.flags.writeable:
-        a = np.array(a, dtype=np.float16)
-    return torch.from_numpy(a)
+    if a.dtype != np.float16:
+        return torch.from_numpy(np.array(a, dtype=np.float16))
+    if a.flags.writeable:
+        return torch.from_numpy(a)
+    with warnings.catch_warnings():  # torch warns that a read-only array stays read-only
+        warnings.filterwarnings("ignore", message=".*not writable.*", category=UserWarning)
+        return torch.from_numpy(a)
 
 
 def _nonzero_and_sum(F: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Which rows of fp16 ``F`` are non-zero (V,) and the float32 mean of those rows (D,):
     the test on the bit patterns (-0 counts as 0), the sum over all rows accumulated in
-    float32 (zero rows add nothing), neither with a float32 copy of ``F``."""
+    float32 (zero rows add nothing), neither with a float32 copy of ``F``: both a slice of
+    rows at a time (torch's ``sum(dtype=float32)`` of fp16 rows converts all of them first,
+    0.94 GB for a 2 cm room of 615k vertices, and the masked bits were the rows' size)."""
     bits = F.numpy().view(np.uint16)
-    has = torch.from_numpy((bits & np.uint16(0x7FFF)).any(axis=1))
-    return has, F.sum(0, dtype=torch.float32) / max(int(has.sum()), 1)
+    has = np.empty(len(bits), dtype=bool)
+    total = torch.zeros(F.shape[1], dtype=torch.float32)
+    step = 4096
+    for i in range(0, len(bits), step):
+        has[i : i + step] = (bits[i : i + step] & np.uint16(0x7FFF)).any(axis=1)
+        total += F[i : i + step].sum(0, dtype=torch.float32)
+    return torch.from_numpy(has), total / max(int(has.sum()), 1)

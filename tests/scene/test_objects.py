@@ -91,6 +91,22 @@ def test_spilled_arrays_are_saved_once_and_a_changed_one_again(oracle_scene, tmp
         spill_arrays(scene, tmp_path / "s", ("mesh",))
 
 
+def test_released_pages_of_a_stored_array_read_back_the_same(tmp_path):
+    from insitu.memory import release_mapped_pages
+
+    a = np.arange(3 * 4096, dtype=np.float32).reshape(-1, 8)
+    np.save(tmp_path / "a.npy", a)
+    mapped = np.load(tmp_path / "a.npy", mmap_mode="r")
+    assert mapped.sum() == a.sum()
+    assert release_mapped_pages(mapped) is True
+    np.testing.assert_array_equal(mapped, a)
+    assert release_mapped_pages(a) is False  # in memory: nothing to hand back
+    writable = np.load(tmp_path / "a.npy", mmap_mode="c")
+    writable[0] = -1
+    assert release_mapped_pages(writable) is False  # its private pages would be lost
+    assert writable[0, 0] == -1
+
+
 def test_object_mesh_export(oracle_scene, tmp_path):
     scene = oracle_scene["scene"]
     obj = next(o for o in scene.objects if not o.stuff)

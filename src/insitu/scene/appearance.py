@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from insitu.capture.frame import Frame
+from insitu.memory import release_mapped_pages
 from insitu.models.crops import encode_regions
 from insitu.scene import calibrate as cal
 from insitu.scene.scene import Scene, assign_keys
@@ -311,4 +312,7 @@ def object_feature_sums(scene: Scene) -> torch.Tensor:
     for i in range(0, len(feats), step):
         part = torch.from_numpy(np.asarray(feats[i : i + step], dtype=np.float32))
         sums.index_add_(0, vo[i : i + step], part)
+        # A stored scene's features are read through once here (a searcher's setup): their
+        # pages need not stay resident beside the vertex features every search reads.
+        release_mapped_pages(scene.voxel_features)
     return sums

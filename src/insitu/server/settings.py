@@ -81,7 +81,8 @@ class ServerSettings(BaseSettings):
     ray_workers: int | None = Field(None, ge=1)
     """With ``backend=ray``: encoder workers (default: one per GPU, else one per CPU)."""
     scene_cache: int = Field(4, ge=1, le=256)
-    """Versions kept open for meshes and search (memory-mapped, plus fp32 search features)."""
+    """Versions kept open for meshes and search (memory-mapped; search reads the maps' fp16
+    vertex features in place)."""
     demo: bool = False
     """Create the space ``demo`` from a synthetic capture on start, if it does not exist."""
     demo_frames: int = Field(40, ge=2, le=2000)
