@@ -151,6 +151,7 @@ def build_scene(
 
     corner_idx, corner_w, corner_d = _vertex_sources(mesh.vertices / vs, coords, feats_np)
     vertex_index = _nearest_corner(corner_idx, corner_d)
+    del corner_d  # (V, 8) float64: freed before the vertex features are allocated
     has = vertex_index >= 0
     vertex_class = np.where(has, voxel_class[np.maximum(vertex_index, 0)], -1).astype(np.int16)
     vertex_object = np.where(has, voxel_object[np.maximum(vertex_index, 0)], 0).astype(np.int32)
