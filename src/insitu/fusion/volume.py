@@ -29,9 +29,10 @@ from insitu.fusion.blockindex import (
     sorted_lookup,
     unpack_keys_torch,
 )
-from insitu.fusion.channels import Channel
+from insitu.fusion.channels import Channel, _grow
 from insitu.fusion.config import COLOR, ChannelSpec, FusionConfig
 from insitu.fusion.weights import cell_depths, view_weights
+from insitu.memory import trim_heap
 from insitu.models.base import FeatureMap
 
 ARRAYS_FORMAT = "insitu-volume"
@@ -170,6 +171,34 @@ class Volume:
             if ch.spec.pooled and (not names or name in names):
                 ch.release()
         self._released = True
+        trim_heap()  # arrays below malloc's mmap threshold went back to its heap
+
+    def release_geometry(self) -> None:
+        """Free the TSDF, the weights, the blocks and the dense channels (colour) once nothing
+        will read them again, e.g. when the scene has its mesh, normals and surface colours
+        and the volume is not kept. The pooled channels stay readable by the flat voxel
+        indices taken before (:meth:`release_pooled` frees them); the volume then has no
+        blocks and can no longer be integrated into, merged or saved."""
+        dev = self.device
+        self._keys = torch.zeros(0, dtype=torch.int64, device=dev)
+        self._coords = torch.zeros((0, 3), dtype=torch.int32, device=dev)
+        self._tsdf_sum = torch.zeros((0, self.nvox), dtype=torch.float32, device=dev)
+        self._weight = torch.zeros((0, self.nvox), dtype=torch.float32, device=dev)
+        self._stamp = np.zeros(0, dtype=np.int64)
+        for ch in self.channels.values():
+            if not ch.spec.pooled:
+                ch.sum = torch.zeros((0, ch.spec.width), dtype=torch.float32, device=dev)
+                ch.w = torch.zeros(0, dtype=torch.float32, device=dev)
+        self.n_blocks = self._cap = 0
+        self._index = self._sorted = None
+        self.drop_scratch()
+        self._released = True
+        trim_heap()
+
+    def drop_scratch(self) -> None:
+        """Free the per-frame buffers kept from one frame to the next (tens of MB at 2 cm),
+        when no frame will follow for a while: the next frame allocates them again."""
+        self._band = None
 
     def _check_whole(self, action: str) -> None:
         if self._released:
@@ -188,8 +217,10 @@ class Volume:
 
         self._keys = grow(self._keys, -1)
         self._coords = grow(self._coords)
-        self._tsdf_sum = grow(self._tsdf_sum)
-        self._weight = grow(self._weight)
+        # The per-voxel sums start at zero: calloc'd on CPU (channels' _grow), so the spare
+        # capacity (up to as much again as the blocks in use) costs no memory until written.
+        self._tsdf_sum = _grow(self._tsdf_sum, cap, self.n_blocks)
+        self._weight = _grow(self._weight, cap, self.n_blocks)
         stamp = np.full(cap, -1, dtype=np.int64)
         stamp[: self.n_blocks] = self._stamp[: self.n_blocks]
         self._stamp = stamp
