@@ -56,6 +56,25 @@ def test_search_a_stored_version(synthetic, tmp_path):
         assert res.objects[0].class_name == "chair"
 
 
+def test_a_failed_first_version_leaves_no_empty_space(synthetic, tmp_path, monkeypatch):
+    cap, enc, opts = synthetic
+    store = Store(tmp_path / "data")
+
+    def boom(*a, **k):
+        raise RuntimeError("the image model failed")
+
+    monkeypatch.setattr("insitu.spaces.process.describe_objects", boom)
+    with pytest.raises(RuntimeError, match="image model"):
+        process_capture(store, "home", cap, opts, encoder=enc, progress=False)
+    assert [s.name for s in store.list_spaces()] == []
+    monkeypatch.undo()
+    process_capture(store, "home", cap, opts, encoder=enc, progress=False)  # and it can be made
+    monkeypatch.setattr("insitu.spaces.process.describe_objects", boom)
+    with pytest.raises(RuntimeError):
+        process_capture(store, "home", cap, opts, encoder=enc, progress=False)
+    assert [v.name for v in store.list_versions("home")] == ["v000"]  # an existing space stays
+
+
 def test_a_crash_while_writing_leaves_no_version(synthetic, tmp_path, monkeypatch):
     cap, enc, opts = synthetic
     store = Store(tmp_path / "data")

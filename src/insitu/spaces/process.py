@@ -147,62 +147,72 @@ def store_fused(
             f"capture {capture_name!r}: no surface was reconstructed (is the depth valid, "
             "and the camera's intrinsics right?); no version is stored"
         )
-    if not any(s.name == space for s in store.list_spaces()):
+    created = not any(s.name == space for s in store.list_spaces())
+    if created:
         store.create_space(space)
-    with store.new_version(space, capture_name=capture_name) as draft:
-        spill_s = 0.0
-        if opts.object_views:
-            # The widest arrays go to the version before the image model loads: the views
-            # neither change nor read them (naming reads the voxel features' per-object
-            # sums, taken first).
-            sums = object_feature_sums(scene)
-            t1 = time.perf_counter()
-            spill_arrays(scene, draft.path, ("vertex_features", "voxel_features", "voxel_probs"))
-            spill_s = time.perf_counter() - t1
+    try:
+        with store.new_version(space, capture_name=capture_name) as draft:
+            spill_s = 0.0
+            if opts.object_views:
+                # The widest arrays go to the version before the image model loads: the views
+                # neither change nor read them (naming reads the voxel features' per-object
+                # sums, taken first).
+                sums = object_feature_sums(scene)
+                t1 = time.perf_counter()
+                spill_arrays(
+                    scene, draft.path, ("vertex_features", "voxel_features", "voxel_probs")
+                )
+                spill_s = time.perf_counter() - t1
+                if on_progress is not None:
+                    on_progress(0.95, "views")
+                t1 = time.perf_counter()
+                enc = encoder or _process_encoder(opts)
+                describe_objects(scene, view_frames(), enc, feature_sums=sums)
+                timings.extra["views_s"] = round(time.perf_counter() - t1, 3)
+                trim_heap()  # the image model's activations and the views' crops
             if on_progress is not None:
-                on_progress(0.95, "views")
-            t1 = time.perf_counter()
-            enc = encoder or _process_encoder(opts)
-            describe_objects(scene, view_frames(), enc, feature_sums=sums)
-            timings.extra["views_s"] = round(time.perf_counter() - t1, 3)
-            trim_heap()  # the image model's activations and the views' crops
-        if on_progress is not None:
-            on_progress(0.98, "save")
-        t1 = time.perf_counter() - spill_s
-        save_scene(scene, draft.path)
-        if opts.keep_volume:
-            save_volume(volume, draft.path / VOLUME_DIR, compact=True)
-        draft.manifest = {
-            "encoder": fused.encoder_name,
-            "encoder_spec": spec or fused.encoder_name,
-            "encoder_weights_sha256": weights,
-            "feature_dim": fused.feature_dim,
-            "vocabulary": list(vocab.names),
-            "voxel_size_m": opts.fusion.voxel_size_m,
-            "fusion": opts.fusion.to_dict(),
-            "capture": {
-                "path": capture_path,
-                "format": fused.format_name,
-                "frames_used": timings.frames,
-                "frames_skipped": fused.frames_skipped,
-                "options": dataclasses.asdict(opts.capture),
-            },
-            "timings": timings.to_dict()
-            | {
-                "save_s": round(time.perf_counter() - t1, 3),
-                "total_s": round(time.perf_counter() - started, 3),
-            },
-            "counts": {
-                "surface_voxels": len(scene.voxel_coords),
-                "vertices": scene.mesh.n_vertices,
-                "faces": scene.mesh.n_faces,
-                "objects": len(scene.objects),
-            },
-            "software": f"insitu {__version__}",
-            "volume_kept": opts.keep_volume,
-        }
-        if job is not None:
-            draft.manifest["job"] = job
+                on_progress(0.98, "save")
+            t1 = time.perf_counter() - spill_s
+            save_scene(scene, draft.path)
+            if opts.keep_volume:
+                save_volume(volume, draft.path / VOLUME_DIR, compact=True)
+            draft.manifest = {
+                "encoder": fused.encoder_name,
+                "encoder_spec": spec or fused.encoder_name,
+                "encoder_weights_sha256": weights,
+                "feature_dim": fused.feature_dim,
+                "vocabulary": list(vocab.names),
+                "voxel_size_m": opts.fusion.voxel_size_m,
+                "fusion": opts.fusion.to_dict(),
+                "capture": {
+                    "path": capture_path,
+                    "format": fused.format_name,
+                    "frames_used": timings.frames,
+                    "frames_skipped": fused.frames_skipped,
+                    "options": dataclasses.asdict(opts.capture),
+                },
+                "timings": timings.to_dict()
+                | {
+                    "save_s": round(time.perf_counter() - t1, 3),
+                    "total_s": round(time.perf_counter() - started, 3),
+                },
+                "counts": {
+                    "surface_voxels": len(scene.voxel_coords),
+                    "vertices": scene.mesh.n_vertices,
+                    "faces": scene.mesh.n_faces,
+                    "objects": len(scene.objects),
+                },
+                "software": f"insitu {__version__}",
+                "volume_kept": opts.keep_volume,
+            }
+            if job is not None:
+                draft.manifest["job"] = job
+    except BaseException:
+        # A space made for this version and still empty goes too: a failed processing
+        # leaves nothing behind.
+        if created and not store.list_versions(space):
+            store.delete_space(space)
+        raise
     return draft.version
 
 
