@@ -122,9 +122,10 @@ class QueryResult:
         seen = self.relevance[np.isfinite(self.z)]
         if len(seen) == 0:
             return 1.0 / 3, 1.0
-        low = max(float(np.quantile(seen, HEAT_LOW_QUANTILE)), self.min_low)
-        low = min(low, 0.9)
-        high = min(max(float(np.quantile(seen, HEAT_HIGH_QUANTILE)), low + 0.1), 1.0)
+        # Both quantiles from one partition of the values (a millisecond of every search).
+        q_low, q_high = np.quantile(seen, [HEAT_LOW_QUANTILE, HEAT_HIGH_QUANTILE])
+        low = min(max(float(q_low), self.min_low), 0.9)
+        high = min(max(float(q_high), low + 0.1), 1.0)
         return round(low, 4), round(high, 4)
 
     def heat_colors(self, base_rgb: np.ndarray) -> np.ndarray:
