@@ -47,10 +47,13 @@ class QueryConfig:
     """Rank the room's structure (the floor, wall and ceiling classes) too. Other stuff
     objects (a surface segment named "rug" or "curtain") always rank like things: they are
     pieces of the room a query can be about."""
-    prior_vertices: int = 20
-    """An object's score is shrunk towards the scene's mean as if it had this many more
-    vertices at that mean: a 7-vertex fragment needs far stronger evidence than a 700-vertex
-    chair to rank first."""
+    prior_area_m2: float = 0.1
+    """An object's score is shrunk towards the scene's mean as if it had this much more
+    surface at that mean (in vertices at the scene's density, so it means the same at any
+    voxel size): a scrap of a few hundred square centimetres needs far stronger evidence than
+    a whole chair to rank first. In the demo room 13- and 27-voxel scraps named "bear" and
+    "dog" outranked the cat for "cat" at 0.026 m² (20 vertices at 4 cm); at 0.1 m² the cat
+    ranks first, and on eight other synthetic scenes search top-1 is the same (0.41)."""
     object_blend: float = 0.5
     """Share of a vertex's similarity taken from its object's pooled feature."""
     full_z: float = 3.0
@@ -71,6 +74,8 @@ class QueryConfig:
     def __post_init__(self) -> None:
         if "{}" not in self.template:
             raise ConfigError(f"template must contain '{{}}', got {self.template!r}")
+        if not self.prior_area_m2 >= 0:
+            raise ConfigError(f"prior_area_m2 must be >= 0, got {self.prior_area_m2}")
         if not self.max_label_z > 0:
             raise ConfigError(f"max_label_z must be > 0, got {self.max_label_z}")
 
@@ -204,6 +209,11 @@ class SceneSearch:
         """(C, D) the vocabulary's prompt embeddings, stacked on the first search that
         blends labels (the same every query)."""
         self._unranked = set() if self.config.include_stuff else _structure_classes(scene)
+        # Mesh vertices per square metre of surface (the surface band holds about one voxel
+        # per voxel face of surface).
+        n_voxels = max(len(scene.voxel_coords), 1)
+        density = scene.mesh.n_vertices / (n_voxels * scene.voxel_size_m**2)
+        self._prior_vertices = self.config.prior_area_m2 * density
         """Classes whose stuff objects are not ranked (the room's structure)."""
 
     def embed(self, texts: list[str]) -> torch.Tensor:
@@ -270,7 +280,7 @@ class SceneSearch:
         sums = np.bincount(self.vertex_object[ok], weights=sim[ok], minlength=n_obj)
         rsum = np.bincount(self.vertex_object[ok], weights=relevance[ok], minlength=n_obj)
         counts = np.bincount(self.vertex_object[ok], minlength=n_obj)
-        m = self.config.prior_vertices
+        m = self._prior_vertices
         mu, mu_r = 0.0, float(relevance[ok].mean()) if ok.any() else 0.0
         ranked = []
         for o in self.scene.objects:

@@ -122,3 +122,21 @@ def test_a_rare_label_near_the_query_does_not_outrank_what_the_features_find(ora
     assert res.objects[0].key == target.key, [o.key for o in res.objects[:3]]
     uncapped = SceneSearch(scene, oracle_scene["encoder"], QueryConfig(max_label_z=np.inf))
     assert uncapped(query).objects[0].key == scrap.key  # what the cap prevents
+
+
+def test_a_scrap_needs_stronger_evidence_than_a_whole_object_to_rank_first(oracle_scene):
+    scene = oracle_scene["scene"]
+    things = sorted((o for o in scene.objects if not o.stuff), key=lambda o: -o.n_voxels)
+    whole, scrap = things[0], things[-1]
+    assert scrap.n_voxels * scene.voxel_size_m**2 < 0.05  # a few hundred square centimetres
+    vo = np.asarray(scene.vertex_object)
+    sim = np.zeros(len(vo), np.float32)
+    sim[vo == whole.object_id], sim[vo == scrap.object_id] = 2.0, 3.0
+    relevance = np.clip(sim / 3, 0, 1)
+    search = SceneSearch(scene, oracle_scene["encoder"])
+    assert search._rank(sim, relevance)[0].key == whole.key
+    sim[vo == scrap.object_id] = 20.0  # far stronger evidence wins
+    assert search._rank(sim, relevance)[0].key == scrap.key
+    no_prior = SceneSearch(scene, oracle_scene["encoder"], QueryConfig(prior_area_m2=0))
+    sim[vo == scrap.object_id] = 3.0
+    assert no_prior._rank(sim, relevance)[0].key == scrap.key
