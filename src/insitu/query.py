@@ -209,12 +209,13 @@ class SceneSearch:
         """(C, D) the vocabulary's prompt embeddings, stacked on the first search that
         blends labels (the same every query)."""
         self._unranked = set() if self.config.include_stuff else _structure_classes(scene)
+        """Classes whose stuff objects are not ranked (the room's structure)."""
         # Mesh vertices per square metre of surface (the surface band holds about one voxel
         # per voxel face of surface).
         n_voxels = max(len(scene.voxel_coords), 1)
         density = scene.mesh.n_vertices / (n_voxels * scene.voxel_size_m**2)
         self._prior_vertices = self.config.prior_area_m2 * density
-        """Classes whose stuff objects are not ranked (the room's structure)."""
+        """The size prior of :meth:`_rank` in vertices (``prior_area_m2`` at this density)."""
 
     def embed(self, texts: list[str]) -> torch.Tensor:
         """(N, D) prompt embeddings, cached per text."""
