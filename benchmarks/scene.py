@@ -95,7 +95,8 @@ def child(voxel: float, frames: int, encoder_spec: str, cache: str) -> dict:
     from insitu.fusion import FusionConfig
     from insitu.pipeline import ProcessOptions
     from insitu.query import SceneSearch
-    from insitu.spaces.process import loaded_encoder, open_scene, process_capture
+    from insitu.spaces.encoders import loaded_encoder
+    from insitu.spaces.process import open_scene, process_capture
     from insitu.store import Store
     from insitu.threads import apply_thread_budget
 

@@ -304,7 +304,7 @@ class SceneSearch:
 def _structure_classes(scene: Scene) -> set[int]:
     """Vocabulary indices of the room's structure classes (floor, wall, ceiling and their
     COCO variants such as "wall-brick")."""
-    from insitu.scene.objects import role_classes
+    from insitu.scene.structure import role_classes
 
     return {int(i) for classes in role_classes(scene.vocabulary).values() for i in classes}
 

@@ -100,3 +100,25 @@ def test_front_ends_leave_operations_to_the_library(edges):
         if a.startswith(("insitu.server", "insitu.cli")) and b.startswith(operations)
     ]
     assert not bad, bad
+
+
+def test_a_search_loads_neither_the_fusion_kernels_nor_the_training_code():
+    """A cold `insitu query` pays for what a search runs: the store, the scene, the searcher
+    (torch and the text model), not numba's kernels or the in-situ model's training."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from insitu.spaces import search\n"
+        "from insitu.query import QueryConfig\n"
+        "from insitu.cli import main\n"
+        "from insitu.cli.space_cmds import run_query\n"
+        "heavy = ('numba', 'insitu.pipeline', 'insitu.fusion.kernels_numba',\n"
+        "         'insitu.scene.marching', 'insitu.learn.train', 'insitu.learn.diff')\n"
+        "print([m for m in heavy if m in sys.modules])\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
+    assert out.strip() == "[]", out

@@ -22,36 +22,66 @@ colours). Scoring against synthetic ground truth is
 :mod:`insitu.evaluation.reidentification`.
 """
 
-from insitu.learn.actions import (
-    ACTIONS,
-    Personalization,
-    Tracked,
-    applicable,
-    check_action,
-    merge_objects,
-    rename,
-    replay,
-    replay_applicable,
-)
-from insitu.learn.core import ClassEntry, InsituModel, LabelTable, NodeSpec
-from insitu.learn.diff import Diff, DiffConfig, DiffView, ObjectDiff, diff_colors, diff_versions
-from insitu.learn.model import EdgeConv, GraphClassifier, ModelConfig
-from insitu.learn.persist import (
-    MODEL_DIR,
-    ModelFileError,
-    install_model,
-    load_model,
-    save_model,
-)
-from insitu.learn.register import Registration, register_points, register_scenes
-from insitu.learn.reid import Identification, identify
-from insitu.learn.train import (
-    TrainConfig,
-    TrainingSource,
-    TrainResult,
-    train_model,
-    training_sources,
-)
+from typing import TYPE_CHECKING
+
+from insitu.lazy import lazy_attributes
+
+# Each name loads with its module on first use: replaying a label log (every search that
+# applies the user's names) needs the actions, not the network, training and diff code.
+__getattr__ = lazy_attributes(
+    __name__,
+    {
+        "insitu.learn.actions": [
+            "ACTIONS", "Personalization", "Tracked", "applicable", "check_action",
+            "merge_objects", "rename", "replay", "replay_applicable",
+        ],
+        "insitu.learn.core": ["ClassEntry", "InsituModel", "LabelTable", "NodeSpec"],
+        "insitu.learn.diff": [
+            "Diff", "DiffConfig", "DiffView", "ObjectDiff", "diff_colors", "diff_versions",
+        ],
+        "insitu.learn.model": ["EdgeConv", "GraphClassifier", "ModelConfig"],
+        "insitu.learn.persist": [
+            "MODEL_DIR", "ModelFileError", "install_model", "load_model", "save_model",
+        ],
+        "insitu.learn.register": ["Registration", "register_points", "register_scenes"],
+        "insitu.learn.reid": ["Identification", "identify"],
+        "insitu.learn.train": [
+            "TrainConfig", "TrainingSource", "TrainResult", "train_model", "training_sources",
+        ],
+    },
+)  # fmt: skip
+
+if TYPE_CHECKING:
+    from insitu.learn.actions import (
+        ACTIONS,
+        Personalization,
+        Tracked,
+        applicable,
+        check_action,
+        merge_objects,
+        rename,
+        replay,
+        replay_applicable,
+    )
+    from insitu.learn.core import ClassEntry, InsituModel, LabelTable, NodeSpec
+    from insitu.learn.diff import Diff, DiffConfig, DiffView, ObjectDiff, diff_colors, diff_versions
+    from insitu.learn.model import EdgeConv, GraphClassifier, ModelConfig
+    from insitu.learn.persist import (
+        MODEL_DIR,
+        ModelFileError,
+        install_model,
+        load_model,
+        save_model,
+    )
+    from insitu.learn.register import Registration, register_points, register_scenes
+    from insitu.learn.reid import Identification, identify
+    from insitu.learn.train import (
+        TrainConfig,
+        TrainingSource,
+        TrainResult,
+        train_model,
+        training_sources,
+    )
 
 __all__ = [
     "ACTIONS",

@@ -13,7 +13,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from insitu.errors import InsituError
-from insitu.scene.marching import EDGES, TABLE, march_blocks, neighbour_rows
 
 if TYPE_CHECKING:  # trimesh (and networkx with it) loads only to export: tens of MB
     import trimesh
@@ -133,6 +132,10 @@ def extract_mesh(volume, *, min_weight: float = 0.0) -> Mesh:
         volume: a :class:`insitu.fusion.Volume` (any device; meshing runs on the CPU).
         min_weight: voxels with at most this summed weight count as unobserved.
     """
+    # The numba kernels load here, not with the module: reading and searching a stored
+    # scene (a cold `insitu query`) needs the Mesh, never marching cubes.
+    from insitu.scene.marching import EDGES, TABLE, march_blocks, neighbour_rows
+
     if volume.n_blocks == 0:
         return _empty()
     n, nvox = volume.n_blocks, volume.nvox

@@ -25,7 +25,7 @@ from insitu.models.vocabulary import Vocabulary
 from insitu.scene.calibrate import confident_class
 from insitu.scene.scene import SceneObject
 from insitu.scene.segment import SegmentConfig, edge_weights, felzenszwalb
-from insitu.scene.structure import NONE, ROLES, Structure
+from insitu.scene.structure import NONE, ROLES, Structure, role_classes
 
 
 def flood_objects(
@@ -407,22 +407,6 @@ def _join_fragments(
     for _ in range(8):
         target = target[target]
     return target[comp]
-
-
-def role_classes(vocab: Vocabulary) -> dict[int, np.ndarray]:
-    """Vocabulary classes per structure role: names that are the role word or start with it
-    (COCO's "floor-wood", "wall-brick", "ceiling-merged")."""
-    out = {}
-    for r, word in ROLES.items():
-        out[r] = np.array(
-            [
-                i
-                for i, name in enumerate(vocab.names)
-                if name.lower().split("-")[0].split(" ")[0] == word
-            ],
-            dtype=np.int64,
-        )
-    return out
 
 
 def _same_class_components(n, edges, seg, seg_class) -> np.ndarray:

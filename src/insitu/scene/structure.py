@@ -15,11 +15,31 @@ at any voxel size and on synthetic and real rooms alike.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+if TYPE_CHECKING:
+    from insitu.models.vocabulary import Vocabulary
+
 NONE, FLOOR, WALL, CEILING = 0, 1, 2, 3
 ROLES = {FLOOR: "floor", WALL: "wall", CEILING: "ceiling"}
+
+
+def role_classes(vocab: Vocabulary) -> dict[int, np.ndarray]:
+    """Vocabulary classes per structure role: names that are the role word or start with it
+    (COCO's "floor-wood", "wall-brick", "ceiling-merged")."""
+    out = {}
+    for r, word in ROLES.items():
+        out[r] = np.array(
+            [
+                i
+                for i, name in enumerate(vocab.names)
+                if name.lower().split("-")[0].split(" ")[0] == word
+            ],
+            dtype=np.int64,
+        )
+    return out
 
 
 @dataclass(frozen=True)

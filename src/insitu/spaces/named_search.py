@@ -20,8 +20,8 @@ from insitu.models.cache import weights_fingerprint
 from insitu.query import QueryConfig, QueryResult, RankedObject, SceneSearch
 from insitu.scene.io import load_scene
 from insitu.scene.scene import Scene
+from insitu.spaces.encoders import cached_encoder, version_encoder_spec
 from insitu.spaces.labels import current_objects
-from insitu.spaces.process import cached_encoder, version_encoder_spec
 from insitu.store import Store, Version
 
 ALL_OBJECTS = 1_000_000

@@ -6,7 +6,6 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, Iterable, Iterator
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -19,13 +18,14 @@ from insitu.execution import FuseBackend, LocalBackend
 from insitu.execution.base import FusedCapture
 from insitu.fusion import Volume, load_volume, save_volume
 from insitu.memory import trim_heap
-from insitu.models.cache import CachedEncoder, TextMemo, default_cache_dir
-from insitu.models.registry import check_weights, full_spec, load_encoder, weights_sha256
+from insitu.models.cache import CachedEncoder, TextMemo
+from insitu.models.registry import full_spec, weights_sha256
 from insitu.models.vocabulary import Vocabulary, coco_panoptic
 from insitu.pipeline import ProcessOptions, ProgressFn, describe_objects, scene_from_volume
 from insitu.scene.appearance import AppearanceConfig, object_feature_sums
 from insitu.scene.io import load_scene, save_scene, spill_arrays
 from insitu.scene.scene import Scene
+from insitu.spaces.encoders import loaded_encoder
 from insitu.store import Store, Version
 
 VOLUME_DIR = "volume"
@@ -254,35 +254,9 @@ def open_volume(
     return v, load_volume(folder, device=device)
 
 
-@lru_cache(maxsize=4)
-def loaded_encoder(spec: str, device: str | None = None):
-    """One loaded encoder per spec per process (models take seconds to load)."""
-    return load_encoder(spec, device=device)
-
-
-@lru_cache(maxsize=4)
-def cached_encoder(spec: str, device: str | None = None):
-    """The searching encoder: :func:`loaded_encoder` remembering its text embeddings, in
-    memory and in the user cache folder: every search of every version shares the class-name
-    negatives, and a new process embeds only texts never seen before."""
-    return TextMemo(loaded_encoder(spec, device), root=default_cache_dir())
-
-
 def _process_encoder(opts: ProcessOptions) -> TextMemo:
     # Texts kept on disk only where the options let the feature cache be (--no-cache: none).
     return TextMemo(loaded_encoder(opts.encoder, opts.device), root=opts.cache_dir)
-
-
-def version_encoder_spec(v: Version, scene: Scene) -> str:
-    """The spec that loads the encoder a version was made with: the full spec stored in its
-    manifest (a checkpoint's whole path), else (older versions) the embedding space's name.
-
-    Raises:
-        ConfigError: the checkpoint file has changed since (another SHA-256).
-    """
-    spec = v.manifest.get("encoder_spec") or scene.encoder_name
-    check_weights(spec, v.manifest.get("encoder_weights_sha256"), what=f"version {v.name}")
-    return spec
 
 
 def user_scene(store: Store, space: str, version: str | int = "latest"):
