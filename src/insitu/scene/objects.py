@@ -277,6 +277,11 @@ def _resting_segments(
     lo, hi = np.full(n_seg, np.inf), np.full(n_seg, -np.inf)
     np.minimum.at(lo, s_of, h)
     np.maximum.at(hi, s_of, h)
+    # Horizontal footprints: the voxels in the plane about up, and each segment's rectangle.
+    flat = points[f] @ _plane_frame(up)
+    foot_lo, foot_hi = np.full((n_seg, 2), np.inf), np.full((n_seg, 2), -np.inf)
+    np.minimum.at(foot_lo, s_of, flat)
+    np.maximum.at(foot_hi, s_of, flat)
     support = ~small & (facing > 0.5)
     a, b = seg[edges[:, 0]], seg[edges[:, 1]]
     # (piece, support) segment pairs across an edge, each once.
@@ -289,7 +294,9 @@ def _resting_segments(
     alike = (
         np.linalg.norm(colour[x] - colour[y], axis=1) / (255.0 * np.sqrt(3.0)) < RESTING_MIN_COLOR
     )
-    inside = _inside(seg, points, up, free, x, y, margin_m=RESTING_MARGIN_VOXELS * voxel_size_m)
+    inside = _inside(
+        s_of, flat, foot_lo, foot_hi, x, y, margin_m=RESTING_MARGIN_VOXELS * voxel_size_m
+    )
     # A piece inside a support's footprint is an object on it whatever its size or colour (a
     # wooden bowl or a book on a wooden table); at the support's edge it is one only when it
     # is small and unlike the support, so a chair's backrest on its seat stays the chair's.
@@ -305,7 +312,7 @@ def _resting_segments(
     cut = resting[a] != resting[b]
     both = np.flatnonzero(resting[a] & resting[b] & (a != b))
     if both.size:
-        cut[both] = ~_stacked(seg, points, up, free & resting[seg], a[both], b[both], voxel_size_m)
+        cut[both] = ~_stacked(foot_lo, foot_hi, a[both], b[both], voxel_size_m)
     return resting, cut
 
 
@@ -325,27 +332,26 @@ def _plane_frame(up: np.ndarray) -> np.ndarray:
     return np.stack([t, np.cross(up, t)], axis=1)
 
 
-def _inside(seg, points, up, mask, x, y, *, margin_m: float) -> np.ndarray:
-    """(len(x),) bool: segment ``x[i]`` lies inside the footprint of segment ``y[i]`` (their
-    voxels in ``mask``, in the horizontal plane about ``up``): ``y`` reaches past ``x`` by
-    more than ``margin_m`` on three of the four sides at least, each side counted within the
-    piece's span across it, and ``x`` spans at most :data:`RESTING_MAX_SPAN` of ``y`` along
-    both axes. A cup amid a table top or at its edge; not a backrest along the rear edge of
-    its seat."""
+def _inside(s_of, flat, foot_lo, foot_hi, x, y, *, margin_m: float) -> np.ndarray:
+    """(len(x),) bool: segment ``x[i]`` lies inside the footprint of segment ``y[i]``
+    (``flat``: the horizontal coordinates of voxels of segments ``s_of``; ``foot_lo``,
+    ``foot_hi``: each segment's rectangle): ``y`` reaches past ``x`` by more than
+    ``margin_m`` on three of the four sides at least, each side counted within the piece's
+    span across it, and ``x`` spans at most :data:`RESTING_MAX_SPAN` of ``y`` along both
+    axes. A cup amid a table top or at its edge; not a backrest along the rear edge of its
+    seat."""
     out = np.zeros(len(x), bool)
     if not len(x):
         return out
-    f = np.flatnonzero(mask)
-    f = f[np.isin(seg[f], np.union1d(x, y))]
-    p2 = points[f] @ _plane_frame(up)
-    order = np.argsort(seg[f], kind="stable")
-    p2, s_sorted = p2[order], seg[f][order]
-    start = np.searchsorted(s_sorted, np.arange(int(seg.max()) + 2))
+    keep = np.isin(s_of, y)
+    order = np.argsort(s_of[keep], kind="stable")
+    pts, owner = flat[keep][order], s_of[keep][order]
+    start = np.searchsorted(owner, np.arange(len(foot_lo) + 1))
     for i, (sx, sy) in enumerate(zip(x, y, strict=True)):
-        px, py = p2[start[sx] : start[sx + 1]], p2[start[sy] : start[sy + 1]]
-        lo, hi = px.min(0), px.max(0)
-        if np.any(hi - lo > RESTING_MAX_SPAN * (py.max(0) - py.min(0))):
+        lo, hi = foot_lo[sx], foot_hi[sx]
+        if np.any(hi - lo > RESTING_MAX_SPAN * (foot_hi[sy] - foot_lo[sy])):
             continue
+        py = pts[start[sy] : start[sy + 1]]
         sides = 0
         for axis in (0, 1):
             across = 1 - axis
@@ -357,18 +363,11 @@ def _inside(seg, points, up, mask, x, y, *, margin_m: float) -> np.ndarray:
     return out
 
 
-def _stacked(seg, points, up, mask, x, y, voxel_size_m: float) -> np.ndarray:
+def _stacked(foot_lo, foot_hi, x, y, voxel_size_m: float) -> np.ndarray:
     """(len(x),) bool: segments ``x[i]`` and ``y[i]`` overlap in their horizontal footprints
-    (bounding rectangles of their voxels in ``mask``, a voxel wide at least, in a frame about
-    ``up``) by :data:`RESTING_MIN_STACKED` of the smaller one."""
-    plane = _plane_frame(up)
-    f = np.flatnonzero(mask)
-    n_seg = int(seg.max()) + 1
-    h = points[f] @ plane
-    lo, hi = np.full((n_seg, 2), np.inf), np.full((n_seg, 2), -np.inf)
-    np.minimum.at(lo, seg[f], h)
-    np.maximum.at(hi, seg[f], h)
-    lo, hi = lo - voxel_size_m / 2, hi + voxel_size_m / 2
+    (their rectangles ``foot_lo``..``foot_hi``, a voxel wide at least) by
+    :data:`RESTING_MIN_STACKED` of the smaller one."""
+    lo, hi = foot_lo - voxel_size_m / 2, foot_hi + voxel_size_m / 2
     side = np.clip(np.minimum(hi[x], hi[y]) - np.maximum(lo[x], lo[y]), 0.0, None)
     area = lambda s: np.prod(hi[s] - lo[s], axis=1)  # noqa: E731
     return side.prod(1) >= RESTING_MIN_STACKED * np.minimum(area(x), area(y))
