@@ -135,7 +135,7 @@ def child(voxel: float, frames: int, encoder_spec: str, cache: str) -> dict:
     _, scene = open_scene(store, "kitchen")
     c = np.asarray(scene.voxel_coords)
     bbox_voxels = int(np.prod(c.max(0) - c.min(0) + 1))
-    dense = bbox_voxels * (scene.voxel_features.shape[1] + len(scene.vocabulary)) * 4
+    dense = bbox_voxels * (scene.feature_dim + len(scene.vocabulary)) * 4
     # The model itself, not the text cache processing used: each query's first time embeds it.
     search = SceneSearch(scene, loaded_encoder(encoder_spec, None))
     search.embed(search.negatives)  # the scene's class names: embedded once per scene
@@ -190,15 +190,18 @@ def warm_cache(frames: int, encoder_spec: str, cache: str) -> tuple[int, float]:
 
     reader = open_capture(DATA, CaptureOptions(max_frames=frames))
     enc = load_encoder(encoder_spec, cache_dir=cache)
-    todo = [
-        f
-        for f in (reader.frame(k) for k in range(len(reader)))
-        if f is not None and not enc.contains(f.rgb)
-    ]
-    t = time.perf_counter()
-    for f in tqdm(todo, desc="encoding (cache warm-up)", unit="frame"):
+    # A frame at a time: a list of the frames to encode held 2 GB of images, and Linux keeps
+    # a process's peak RSS across exec, so the children's stage peaks reported it.
+    n, seconds = 0, 0.0
+    for k in tqdm(range(len(reader)), desc="encoding (cache warm-up)", unit="frame"):
+        f = reader.frame(k)
+        if f is None or enc.contains(f.rgb):
+            continue
+        t = time.perf_counter()
         enc.encode_image_dense(f.rgb)
-    return len(todo), 1000 * (time.perf_counter() - t) / max(1, len(todo))
+        seconds += time.perf_counter() - t
+        n += 1
+    return n, 1000 * seconds / max(1, n)
 
 
 def main() -> None:

@@ -126,7 +126,7 @@ def _labels(scene, encoder_spec: str) -> dict[str, np.ndarray]:
     heat = np.stack([search(n).z for n in CLASSES], axis=1)  # (V, 20)
     ms = 1000 * (time.perf_counter() - t0) / len(CLASSES)
     print(f"20 searches: {ms:.1f} ms each (text embedding included)")
-    has_feature = np.abs(np.asarray(scene.vertex_features[:, :8], dtype=np.float32)).sum(1) > 0
+    has_feature = scene.has_feature(scene.vertex_cell)
     by_search = np.where(has_feature, np.nan_to_num(heat, nan=-np.inf).argmax(1), -1)
     return {"class": by_class, "search": by_search}
 

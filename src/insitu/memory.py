@@ -13,22 +13,49 @@ from __future__ import annotations
 
 import ctypes
 import mmap
+import os
 import sys
 from functools import cache
 
 
 @cache
-def _malloc_trim():
+def _libc():
     if not sys.platform.startswith("linux"):
         return None
     try:
-        libc = ctypes.CDLL(None)  # the C library this process runs on
+        return ctypes.CDLL(None)  # the C library this process runs on
     except OSError:
         return None
-    fn = getattr(libc, "malloc_trim", None)  # glibc only (musl has none)
+
+
+@cache
+def _malloc_trim():
+    libc = _libc()
+    fn = getattr(libc, "malloc_trim", None) if libc is not None else None  # glibc only
     if fn is not None:
         fn.argtypes, fn.restype = [ctypes.c_size_t], ctypes.c_int
     return fn
+
+
+M_ARENA_MAX = -8
+"""glibc's ``mallopt`` parameter for the most malloc arenas (``malloc.h``)."""
+
+
+def limit_malloc_arenas(n: int) -> bool:
+    """At most ``n`` malloc arenas for the threads of this process (glibc's default is 8 per
+    core): every thread that allocates (torch's and numba's workers, the encoder's and the
+    server's threads) otherwise gets an arena of its own, whose freed pages stay resident
+    beside the others' (a ScanNet room at 2 cm peaked at 2.0 GB with the default, 1.8 GB with
+    two arenas; RedKitchen at 2 cm is the same either way, at the same speed). Left to the
+    user where ``MALLOC_ARENA_MAX`` is set; False where the C library is not glibc."""
+    if "MALLOC_ARENA_MAX" in os.environ or n < 1:
+        return False
+    libc = _libc()
+    fn = getattr(libc, "mallopt", None) if libc is not None else None
+    if fn is None or _malloc_trim() is None:  # musl has mallopt as a no-op, no malloc_trim
+        return False
+    fn.argtypes, fn.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return bool(fn(M_ARENA_MAX, int(n)))
 
 
 def trim_heap() -> bool:

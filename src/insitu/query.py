@@ -32,7 +32,7 @@ import torch
 from insitu.errors import ConfigError, InsituError
 from insitu.models.base import Encoder
 from insitu.models.segment import PROMPT_TEMPLATE
-from insitu.scene.scene import Scene
+from insitu.scene.scene import Scene, nonzero_cells
 
 
 @dataclass(frozen=True)
@@ -164,7 +164,7 @@ def heat_colors(relevance: np.ndarray, base_rgb: np.ndarray, low: float, high: f
 
 
 class SceneSearch:
-    """Search one scene; holds the fp32 vertex features and a text-embedding cache.
+    """Search one scene; holds the scene's fp16 cell features and a text-embedding cache.
 
     Example:
         >>> search = SceneSearch(scene, encoder)
@@ -189,12 +189,14 @@ class SceneSearch:
         self.scene = scene
         self.encoder = encoder
         self.config = config or QueryConfig()
-        # The vertex features stay fp16, as stored: a matrix-vector product reads half the
-        # bytes (faster, it is bound by memory) and a float32 copy was the searcher's largest
-        # array (0.9 GB for a 2 cm room of 615k vertices). Similarities differ from float32's
-        # by under 1e-4 (standardised: 0.004).
-        self.features = _fp16_rows(scene.vertex_features)
-        self.has_feature, g = _nonzero_and_sum(self.features)
+        # The features stay fp16, as stored, and are scored once per cell (a row shared by
+        # the vertices of a 2^3 cell of voxels at 2 cm), then gathered per vertex: the
+        # product reads the cells' bytes, not a row per vertex (0.47 GB for a 2 cm room of
+        # 615k vertices), and a stored scene's map is read in place, not copied.
+        # Similarities differ from float32's by under 1e-4 (standardised: 0.004).
+        self.features = _fp16_rows(scene.cell_features)
+        self.vertex_cell = torch.from_numpy(np.asarray(scene.vertex_cell, dtype=np.int64))
+        self.has_feature, g = _nonzero_and_sum(self.features, self.vertex_cell)
         self.global_feature = g / g.norm().clamp(min=1e-12)
         self.vertex_object = np.asarray(scene.vertex_object)
         self.object_features = _object_features(scene)  # (K + 1, D), row 0: no object
@@ -239,7 +241,8 @@ class SceneSearch:
             direction = Tw[0] - Tw.mean(0)
         else:
             direction = T[0]
-        sim = (self.features @ direction.half()).float().numpy()  # (V,)
+        cell_sim = (self.features @ direction.half()).float()  # (M,): each cell once
+        sim = cell_sim[self.vertex_cell].numpy()  # (V,)
         obj_sim = (self.object_features @ direction).numpy()  # (K + 1,)
         has_obj = self.vertex_object > 0
         a = self.config.object_blend
@@ -343,11 +346,11 @@ def turbo(x: np.ndarray) -> np.ndarray:
 
 
 def _fp16_rows(a) -> torch.Tensor:
-    """(V, D) fp16 tensor of a feature array, sharing its memory when it is fp16 already
+    """(M, D) fp16 tensor of a feature array, sharing its memory when it is fp16 already
     (in memory, or a stored scene's read-only memory map); other dtypes are copied as fp16.
 
     A stored scene's features are not copied: the copy and the map's pages read to make it
-    were twice the features in memory (0.95 GB for a 2 cm room of 615k vertices), and the
+    were twice the features in memory (0.95 GB for a 2 cm room's 615k vertex rows), and the
     map's pages are the page cache's, which the system can take back from an idle server.
     The searcher only reads these rows (a product and sums), never writes them."""
     a = np.asarray(a)
@@ -360,17 +363,20 @@ def _fp16_rows(a) -> torch.Tensor:
         return torch.from_numpy(a)
 
 
-def _nonzero_and_sum(F: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Which rows of fp16 ``F`` are non-zero (V,) and the float32 mean of those rows (D,):
-    the test on the bit patterns (-0 counts as 0), the sum over all rows accumulated in
-    float32 (zero rows add nothing), neither with a float32 copy of ``F``: both a slice of
-    rows at a time (torch's ``sum(dtype=float32)`` of fp16 rows converts all of them first,
-    0.94 GB for a 2 cm room of 615k vertices, and the masked bits were the rows' size)."""
+def _nonzero_and_sum(
+    F: torch.Tensor, vertex_cell: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which vertices have a non-zero feature row of the fp16 cell table ``F`` (V,) and the
+    float32 mean of their rows (D,), each cell's row counted once per vertex on it: the
+    test on the bit patterns (-0 counts as 0), the weighted sum accumulated in float32 a
+    slice of cells at a time (no float32 copy of ``F``)."""
     bits = F.numpy().view(np.uint16)
-    has = np.empty(len(bits), dtype=bool)
+    has_cell = np.empty(len(bits), dtype=bool)
+    per_cell = torch.bincount(vertex_cell, minlength=len(bits)).to(torch.float32)
     total = torch.zeros(F.shape[1], dtype=torch.float32)
     step = 4096
     for i in range(0, len(bits), step):
-        has[i : i + step] = (bits[i : i + step] & np.uint16(0x7FFF)).any(axis=1)
-        total += F[i : i + step].sum(0, dtype=torch.float32)
-    return torch.from_numpy(has), total / max(int(has.sum()), 1)
+        has_cell[i : i + step] = nonzero_cells(bits[i : i + step])
+        total += per_cell[i : i + step] @ F[i : i + step].float()
+    has = torch.from_numpy(has_cell)[vertex_cell]
+    return has, total / max(int(has.sum()), 1)

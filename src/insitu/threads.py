@@ -135,7 +135,8 @@ def apply_thread_budget(threads: int | None = None) -> int:
 
 
 def default_thread_environment() -> None:
-    """At ``import insitu``: the budget for libraries not loaded yet, unless the user chose.
+    """At ``import insitu``: the budget for libraries not loaded yet, unless the user chose,
+    and as many malloc arenas (:func:`insitu.memory.limit_malloc_arenas`).
 
     A bad ``$INSITU_THREADS`` is left for :func:`thread_budget` to report where it is used.
     """
@@ -144,6 +145,10 @@ def default_thread_environment() -> None:
     except ConfigError:
         return
     set_thread_environment(n, override=THREADS_ENV in os.environ)
+    # One malloc arena per thread of the budget, before the libraries start their threads.
+    from insitu.memory import limit_malloc_arenas
+
+    limit_malloc_arenas(n)
 
 
 @contextmanager

@@ -18,7 +18,7 @@ from insitu.learn.actions import (
 )
 from insitu.models.vocabulary import Vocabulary
 from insitu.scene.mesh import Mesh
-from insitu.scene.scene import Scene, SceneObject
+from insitu.scene.scene import Scene, SceneObject, cells_of_rows
 
 VS = 0.1
 
@@ -58,16 +58,20 @@ def tiny_scene() -> Scene:
                 1.0,
             )
         )
+    table, (voxel_cell, vertex_cell) = cells_of_rows(
+        np.eye(n, 4, dtype=np.float16), np.eye(n, 4, dtype=np.float16)
+    )
     return Scene(
         mesh=mesh,
         voxel_size_m=VS,
         voxel_coords=coords,
-        voxel_features=np.eye(n, 4, dtype=np.float16),
+        cell_features=table,
+        voxel_cell=voxel_cell,
         voxel_probs=probs,
         voxel_class=cls,
         voxel_object=obj_of_voxel,
         voxel_color=color,
-        vertex_features=np.eye(n, 4, dtype=np.float16),
+        vertex_cell=vertex_cell,
         vertex_class=cls,
         vertex_object=obj_of_voxel.copy(),
         face_object=np.array([1, 1, 2, 3, 4], dtype=np.int32),

@@ -132,7 +132,7 @@ def test_unknown_object_on_old_surfaces_is_not_new(days, trained):
     v = rng.standard_normal(feats.shape[1])
     m = scene.voxel_object == target.object_id
     feats[m] = v / np.linalg.norm(v)
-    changed = dataclasses.replace(scene, voxel_features=feats.astype(np.float16))
+    changed = scene.with_voxel_features(feats.astype(np.float16))
     (ident,) = identify(model, changed, keys=[target.key])
     assert not ident.known
     # The untaught objects left after teaching are small fragments: count them as candidates,
@@ -178,7 +178,7 @@ def test_a_moved_object_the_encoder_sees_differently_is_moved(diff, days, traine
     m = np.isin(scene.voxel_object, ids)
     v = np.random.default_rng(1).standard_normal(feats.shape[1])
     feats[m] = v / np.linalg.norm(v)
-    changed = dataclasses.replace(scene, voxel_features=feats.astype(np.float16))
+    changed = scene.with_voxel_features(feats.astype(np.float16))
     d = diff_versions(days["taught"], changed, trained.model, days["pers"])
     again = d.object(moved.key)
     assert again.state == "moved" and again.matched in [moved.matched, *moved.parts]

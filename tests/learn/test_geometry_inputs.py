@@ -13,7 +13,7 @@ from insitu.learn.core import NodeSpec
 from insitu.learn.data import GraphPool, GraphSampler, farthest_points, node_attributes
 from insitu.learn.evidence import describe, gather_evidence, merged_shape
 from insitu.learn.model import GraphClassifier, ModelConfig
-from insitu.scene.geometry import voxel_normals
+from insitu.scene.geometry import vertex_normals, voxel_normals
 
 
 def test_node_attributes_carry_unit_normals_and_centred_offsets(days):
@@ -31,6 +31,23 @@ def test_node_attributes_carry_unit_normals_and_centred_offsets(days):
     n = voxel_normals(scene)[np.asarray(scene.voxel_object) == floor.object_id]
     assert np.abs(n.mean(0)).max() > 0.9
     assert NodeSpec.from_dict({"feature_dim": 8, "use_color": 1, "use_offset": 0}).in_dim == 11
+
+
+def test_vertex_normals_point_out_of_a_sphere_and_weigh_faces_by_area():
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    n = vertex_normals(sphere.vertices, sphere.faces)
+    radial = sphere.vertices / np.linalg.norm(sphere.vertices, axis=1, keepdims=True)
+    assert (np.einsum("ij,ij->i", n, radial) > 0.999).all()
+    # A vertex shared by a large face in the xy plane and a small one in the xz plane leans
+    # towards the large face's normal; a vertex of no face gets zeros.
+    v = np.array([[0, 0, 0], [2, 0, 0], [0, 2, 0], [0, 0, 0.1], [5, 5, 5]], float)
+    f = np.array([[0, 1, 2], [0, 3, 1]])
+    n = vertex_normals(v, f)
+    expected = np.array([0.0, 0.1, 2.0]) / np.linalg.norm([0.0, 0.1, 2.0])
+    np.testing.assert_allclose(n[0], expected, atol=1e-6)
+    np.testing.assert_array_equal(n[4], 0.0)
 
 
 def test_first_graph_is_the_3d_neighbourhood():

@@ -104,3 +104,74 @@ def test_assignment_takes_as_many_pairs_within_their_bars_as_fit():
         (0, 1),
         (1, 0),
     ]
+
+
+def test_a_moved_object_found_as_one_piece_gathers_its_fragments_round_by_round():
+    """A chair turned by 70 degrees and moved, found as half its seat: the other half lies
+    on the surface the first half's motion gives, its legs only on the one the whole seat
+    gives. Settling takes both (one round would leave the legs to be reported new)."""
+    from insitu.learn.matching import Match, settle
+
+    vs = 0.03
+
+    def plate(x, y, z):
+        g = np.meshgrid(np.arange(*x), np.arange(*y), np.arange(*z), indexing="ij")
+        return np.stack(g, -1).reshape(-1, 3)
+
+    back, seat = plate((0, 14), (0, 2), (0, 16)), plate((0, 14), (2, 15), (7, 9))
+    legs = np.concatenate([plate((0, 2), (13, 15), (0, 7)), plate((12, 14), (13, 15), (0, 7))])
+    old = np.concatenate([back, seat, legs]) * vs
+    th = np.radians(70.0)
+    R = np.array([[np.cos(th), -np.sin(th), 0], [np.sin(th), np.cos(th), 0], [0, 0, 1]])
+
+    def moved(g):  # onto the grid again, as a new scan's voxels are
+        return np.round((g * vs) @ R.T / vs) * vs + [1.0, 0.4, 0.0]
+
+    pieces = {
+        "seat:0": moved(seat[seat[:, 1] < 8]),
+        "seat:1": moved(seat[seat[:, 1] >= 8]),
+        "legs:0": moved(legs),
+    }
+    match, placement = settle(
+        Match("seat:0", [], False, {}), old, pieces, claimed={"seat:0"},
+        centroid_old=old.mean(0), move_threshold_m=0.05, up=np.array([0.0, 0.0, 1.0]),
+        voxel_size_m=vs, radius_m=1.5 * vs, fragment_fraction=0.5,
+    )  # fmt: skip
+    assert placement.state == "moved"
+    assert sorted(match.parts) == ["legs:0", "seat:1"]
+
+
+def test_things_put_on_a_remembered_table_are_not_fragments_of_it():
+    """On a remembered table's old top, day 2 has a piece of the table itself (its corner),
+    a place mat lying in the top's plane and a wooden book standing a voxel above it. All
+    lie on its surface; the corner joins it, the book (its rise) never does, and the mat
+    (unlike the table there) does not once colours are known."""
+    from insitu.learn.matching import Match, settle
+
+    g = np.stack(np.meshgrid(np.arange(20), np.arange(12), [0], indexing="ij"), -1).reshape(-1, 3)
+    top = g * VS
+    wood = np.tile([[120, 80, 40]], (len(top), 1)).astype(np.uint8)
+    on_mat = (g[:, 0] < 6) & (g[:, 1] < 5)
+    book = (g[(g[:, 0] >= 8) & (g[:, 0] < 12) & (g[:, 1] < 5)] + [0, 0, 1]) * VS
+    corner = g[:, 0] >= 16
+    pieces = {
+        "table:0": top[~corner & ~on_mat], "mat:0": top[on_mat], "book:0": book,
+        "table:1": top[corner],
+    }  # fmt: skip
+    colours = {
+        "table:0": wood[~corner & ~on_mat],
+        "mat:0": np.tile([[200, 200, 190]], (int(on_mat.sum()), 1)).astype(np.uint8),
+        "book:0": wood[: len(book)],
+        "table:1": wood[corner],
+    }
+    kw = dict(
+        centroid_old=top.mean(0), move_threshold_m=0.05, up=np.array([0.0, 0.0, 1.0]),
+        voxel_size_m=VS, radius_m=1.5 * VS, fragment_fraction=0.5,
+    )  # fmt: skip
+    start = Match("table:0", [], True, {})
+    plain, _ = settle(start, top, pieces, claimed={"table:0"}, **kw)
+    assert sorted(plain.parts) == ["mat:0", "table:1"]
+    seen, placement = settle(
+        start, top, pieces, claimed={"table:0"}, old_colors=wood, new_colors=colours, **kw
+    )
+    assert seen.parts == ["table:1"] and placement.state == "unchanged"

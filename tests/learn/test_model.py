@@ -8,7 +8,15 @@ import pytest
 import torch
 
 from insitu.errors import ConfigError, ShapeError
-from insitu.learn.model import EDGE_MODES, EdgeConv, GraphClassifier, ModelConfig, knn
+from insitu.learn.model import (
+    EDGE_MODES,
+    EdgeConv,
+    GraphClassifier,
+    ModelConfig,
+    _argmax_neighbour,
+    gather_neighbours,
+    knn,
+)
 
 
 class TestKnn:
@@ -41,6 +49,24 @@ class TestEdgeConv:
         for mode in ("split", "fused"):
             for a, b in zip(outs["naive"], outs[mode], strict=True):
                 torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+    def test_extreme_neighbour_is_the_first_maximum(self):
+        """The fused path's neighbour choice, on graphs with repeated nodes (a uniform draw
+        repeats voxels): the node of each channel's maximum, the first of equal ones."""
+        gen = torch.Generator().manual_seed(3)
+        x = torch.randint(0, 4, (2, 9, 5), generator=gen).float()  # many ties
+        x[:, 5] = x[:, 2]
+        idx = torch.stack([torch.randperm(9, generator=gen)[:6] for _ in range(18)]).reshape(
+            2, 9, 6
+        )
+        j = _argmax_neighbour(x, idx)
+        vals = gather_neighbours(x, idx)  # (B, N, k, C)
+        for b in range(2):
+            for i in range(9):
+                for c in range(5):
+                    col = vals[b, i, :, c]
+                    first = int(torch.nonzero(col == col.max())[0])
+                    assert int(j[b, i, c]) == int(idx[b, i, first])
 
     def test_unknown_mode(self):
         with pytest.raises(ConfigError):

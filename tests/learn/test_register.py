@@ -91,3 +91,17 @@ def test_object_motion_recovers_a_turn_on_the_floor():
     assert np.degrees(rotation_angle(T[:3, :3])) == pytest.approx(95.0, abs=0.5)
     moved = old @ T[:3, :3].T + T[:3, 3]
     assert np.abs(moved - new).max() < 0.1 * vs
+
+
+def test_object_motion_of_a_large_object_from_thinned_starts():
+    """A large object (3000 surface points, more than the starts are tried on): the turn
+    found on thinned points and refined on all of them is the exact one."""
+    rng = np.random.default_rng(0)
+    arm = rng.uniform([0, 0, 0], [0.36, 0.12, 0.09], (1500, 3))
+    foot = rng.uniform([0, 0.12, 0], [0.12, 0.36, 0.09], (1500, 3))
+    old = np.concatenate([arm, foot])
+    theta = np.radians(95.0)
+    R = np.array([[np.cos(theta), -np.sin(theta), 0], [np.sin(theta), np.cos(theta), 0], [0, 0, 1]])
+    new = old @ R.T + [0.5, -0.2, 0.0]
+    T = object_motion(old, rng.permutation(new), up=np.array([0.0, 0.0, 1.0]), voxel_size_m=0.03)
+    assert np.abs(old @ T[:3, :3].T + T[:3, 3] - new).max() < 1e-6

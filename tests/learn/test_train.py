@@ -128,3 +128,30 @@ class TestIncremental:
         preds = np.array([i.index for i in identify(res.model, sc)])
         assert entry.index not in preds
         assert entry.index not in res.model.memory["classes"]
+
+
+def test_adam_follows_torch_optim_adams_trajectory():
+    """The training's own Adam (no torch._dynamo import) moves a network's parameters
+    exactly as torch.optim.Adam does, over steps where some parameters get no gradient."""
+    from insitu.learn.model import GraphClassifier, ModelConfig
+    from insitu.learn.train import Adam
+
+    torch.manual_seed(0)
+    ours = GraphClassifier(ModelConfig(in_dim=7, n_classes=3, k=4))
+    theirs = GraphClassifier(ModelConfig(in_dim=7, n_classes=3, k=4))
+    theirs.load_state_dict(ours.state_dict())
+    start = [q.detach().clone() for q in ours.parameters()]
+    opts = [Adam(ours.parameters(), lr=1e-2), torch.optim.Adam(theirs.parameters(), lr=1e-2)]
+    x, y = torch.randn(6, 12, 7), torch.tensor([0, 1, 2, 0, 1, 2])
+    for step in range(12):
+        for net, opt in zip((ours, theirs), opts, strict=True):
+            opt.zero_grad(set_to_none=True)
+            torch.manual_seed(step)  # the same dropout masks for both
+            torch.nn.functional.cross_entropy(net(x), y).backward()
+            if step % 4 == 3:  # a parameter without a gradient this step is left alone
+                next(net.parameters()).grad = None
+            opt.step()
+    for a, b in zip(ours.parameters(), theirs.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
+    moved = [not torch.equal(a, b) for a, b in zip(ours.parameters(), start, strict=True)]
+    assert all(moved)

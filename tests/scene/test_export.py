@@ -148,9 +148,10 @@ def test_objects_as_glbs_with_an_index(kitchen, tmp_path):
         np.testing.assert_allclose(e["centroid"], o.centroid, atol=1e-4)
         glb = trimesh.load(tmp_path / "objects" / e["file"])
         (part,) = glb.geometry.values()
-        # A face is the object's by its vertices' majority: border vertices may be a
-        # neighbour's.
-        assert (part.vertex_attributes["_object_id"].ravel() == o.object_id).mean() > 0.7
+        # A face is the object's when two of its vertices are (else by its first): border
+        # vertices may be a neighbour's, and every face keeps the object's majority.
+        own = part.vertex_attributes["_object_id"].ravel()[part.faces] == o.object_id
+        assert np.all((own.sum(1) >= 2) | own[:, 0])
         assert len(part.faces) == int((np.asarray(scene.face_object) == o.object_id).sum())
 
 

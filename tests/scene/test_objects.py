@@ -75,12 +75,12 @@ def test_spilled_arrays_are_saved_once_and_a_changed_one_again(oracle_scene, tmp
 
     scene = dataclasses.replace(oracle_scene["scene"])  # the fixture's scene stays as it is
     save_scene(scene, tmp_path / "whole")
-    spill_arrays(scene, tmp_path / "s", ("vertex_features", "voxel_features", "voxel_probs"))
-    assert isinstance(scene.voxel_features, np.memmap) and not scene.voxel_features.flags.writeable
-    before = (tmp_path / "s" / "vertex_features.npy").stat().st_mtime_ns
+    spill_arrays(scene, tmp_path / "s", ("cell_features", "voxel_probs"))
+    assert isinstance(scene.cell_features, np.memmap) and not scene.cell_features.flags.writeable
+    before = (tmp_path / "s" / "cell_features.npy").stat().st_mtime_ns
     save_scene(scene, tmp_path / "s")
-    assert (tmp_path / "s" / "vertex_features.npy").stat().st_mtime_ns == before
-    for name in ("vertex_features", "voxel_features", "voxel_probs", "voxel_class"):
+    assert (tmp_path / "s" / "cell_features.npy").stat().st_mtime_ns == before
+    for name in ("cell_features", "voxel_cell", "vertex_cell", "voxel_probs", "voxel_class"):
         np.testing.assert_array_equal(
             np.load(tmp_path / "s" / f"{name}.npy"), np.load(tmp_path / "whole" / f"{name}.npy")
         )

@@ -148,13 +148,13 @@ def test_segments_beat_the_flood_fill_on_fragments(oracle_scene):
 
 def test_every_vertex_near_the_surface_has_a_feature_and_a_class(oracle_scene):
     scene = oracle_scene["scene"]
-    has_feature = np.abs(np.asarray(scene.vertex_features, np.float32)).sum(1) > 0
+    has_feature = scene.has_feature(scene.vertex_cell)
     labelled = np.asarray(scene.vertex_class) >= 0
     # A class without a feature was the old bug; every vertex has a surface voxel nearby.
     assert not (labelled & ~has_feature).any()
     assert has_feature.mean() > 0.995
     np.testing.assert_allclose(
-        np.linalg.norm(np.asarray(scene.vertex_features[has_feature], np.float32), axis=1),
+        np.linalg.norm(np.asarray(scene.vertex_features_at(has_feature), np.float32), axis=1),
         1,
         atol=2e-3,
     )
@@ -238,9 +238,10 @@ def test_releasing_the_volume_builds_the_same_scene(oracle_scene):
     released = build_scene(vol, vocab, encoder_name="oracle", release_volume=True)
     for name in (
         "voxel_coords",
-        "voxel_features",
+        "cell_features",
+        "voxel_cell",
         "voxel_probs",
-        "vertex_features",
+        "vertex_cell",
         "vertex_class",
         "vertex_object",
         "face_object",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from insitu.scene.objects import _resting_segments
+from insitu.scene.objects import _resting_segments, _split_protrusions
 
 VS = 0.04
 
@@ -156,3 +156,30 @@ def test_pieces_of_one_object_stacked_on_a_table_stay_together():
         {1: ring, 2: inside}, {0: (120, 90, 60), 1: (230, 230, 230), 2: (60, 30, 10)}
     )
     assert not cut.any()
+
+
+def test_a_flat_book_joined_to_the_table_top_is_split_off_and_the_top_kept_whole():
+    # One segment (as the over-segmentation leaves it when the book's sides blend into the
+    # table's colour): the table top, a book lying on it (its top two voxels up, its side
+    # one), and a sheet of 4 voxels, too small to be a segment of its own.
+    book = [(i, j, 2) for i in range(3, 8) for j in range(3, 8)]
+    side = [(i, 2, 1) for i in range(3, 8)]
+    sheet = [(10, 1, 2), (10, 2, 2), (9, 1, 2), (9, 2, 2)]
+    pts, nrm, seg, edges = _table_with({0: book + side + sheet})
+    nrm = np.where((pts[:, 2] > 0.72 + 1.5 * VS)[:, None], [0, 0, 1.0], nrm)
+    top = np.isclose(pts[:, 2], 0.72)
+    nrm[top] = [0, 0, 1.0]
+    assert (seg == 0).all()
+    free, up = np.ones(len(seg), bool), np.array([0, 0, 1.0])
+    out = _split_protrusions(
+        seg, pts, nrm, up, free, edges, tol=0.03, min_size=6, support_voxels=31
+    )
+    on_book = (pts[:, 2] > 0.72 + 0.5 * VS) & (pts[:, 0] < 8.5 * VS)  # its top and side
+    assert len(np.unique(out[on_book])) == 1 and out[on_book][0] != 0
+    assert (out[~on_book] == 0).all()  # the top and the small sheet
+    # Nothing stands above a bare top: the segments are left as they are.
+    pts, nrm, seg, edges = _table_with({})
+    out = _split_protrusions(
+        seg, pts, nrm, up, np.ones(len(seg), bool), edges, tol=0.03, min_size=6, support_voxels=31
+    )
+    assert np.array_equal(out, seg)

@@ -41,7 +41,7 @@ def test_process_creates_versions_in_order(synthetic, tmp_path):
     assert v0.manifest["encoder"] == enc.name
     assert v0.manifest["capture"]["frames_used"] == 16
     _, scene = open_scene(store, "home", "v000")
-    assert isinstance(scene.vertex_features, np.memmap)  # memory-mapped, not read whole
+    assert isinstance(scene.cell_features, np.memmap)  # memory-mapped, not read whole
     listed = store.list_objects("home", "v000")
     assert sorted(o["key"] for o in listed) == sorted(o.key for o in scene.objects)
 

@@ -150,3 +150,49 @@ def test_single_thread_torch_is_scoped_to_the_calling_thread():
     assert inside == [1]
     assert other == [2]
     assert torch.get_num_threads() == 2
+
+
+ARENA_PROBE = """
+import ctypes, re, sys, tempfile, threading
+{before}
+def churn():  # enough live blocks at once that each thread takes an arena if it may
+    blocks = [bytearray(4096) for _ in range(2000)]
+    barrier.wait()
+    del blocks
+barrier = threading.Barrier(8)
+workers = [threading.Thread(target=churn) for _ in range(8)]
+for w in workers: w.start()
+for w in workers: w.join()
+libc = ctypes.CDLL(None)
+libc.fopen.restype = ctypes.c_void_p
+libc.fopen.argtypes = [ctypes.c_char_p, ctypes.c_char_p]
+libc.malloc_info.argtypes = [ctypes.c_int, ctypes.c_void_p]
+libc.fclose.argtypes = [ctypes.c_void_p]
+with tempfile.NamedTemporaryFile(suffix=".xml") as f:
+    fp = libc.fopen(f.name.encode(), b"w")
+    libc.malloc_info(0, fp)
+    libc.fclose(fp)
+    print(len(re.findall(r'<heap nr="', open(f.name).read())))
+"""
+
+
+def _arenas(before: str, **env: str) -> int:
+    full = {k: v for k, v in os.environ.items() if k != "MALLOC_ARENA_MAX"}
+    full |= {"PYTHONPATH": str(SRC)} | env
+    out = subprocess.run(
+        [sys.executable, "-c", ARENA_PROBE.format(before=before)],
+        capture_output=True, text=True, env=full, check=True, timeout=120,
+    ).stdout  # fmt: skip
+    return int(out.strip().splitlines()[-1])
+
+
+@pytest.mark.skipif(
+    not sys.platform.startswith("linux") or not os.confstr("CS_GNU_LIBC_VERSION"),
+    reason="malloc arenas are glibc's",
+)
+def test_import_insitu_keeps_one_malloc_arena_per_thread_of_the_budget():
+    """Eight threads allocating at once get arenas of their own (the freed pages of each
+    stay resident); after ``import insitu`` with a budget of two they share two."""
+    assert _arenas("", INSITU_THREADS="2") > 2
+    assert _arenas("import insitu", INSITU_THREADS="2") <= 2
+    assert _arenas("import insitu", INSITU_THREADS="2", MALLOC_ARENA_MAX="4") > 2

@@ -125,7 +125,11 @@ class Volume:
     def tsdf(self) -> torch.Tensor:
         """(N, B^3) running-average TSDF in [-1, 1]; 1 where unobserved."""
         w = self.weight
-        return torch.where(w > 0, self.tsdf_sum / w.clamp(min=1e-12), torch.ones_like(w))
+        # One output and one temporary (the clamped weights): a ``where`` of a quotient and
+        # a tensor of ones held four arrays of the volume's size at once (170 MB at 2 cm on
+        # a ScanNet room, the peak of building its scene).
+        out = torch.div(self.tsdf_sum, w.clamp(min=1e-12))
+        return out.masked_fill_(w <= 0, 1.0)
 
     def voxel_coords(self) -> torch.Tensor:
         """(N, B^3, 3) int64 voxel coordinates of every allocated voxel."""

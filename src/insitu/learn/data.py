@@ -29,7 +29,7 @@ def node_attributes(scene: Scene, members: np.ndarray, nodes: NodeSpec) -> np.nd
         raise ConfigError(
             f"scene features are {scene.feature_dim}-d, expected {nodes.feature_dim}-d"
         )
-    parts = [np.asarray(scene.voxel_features)[members].astype(np.float32)]
+    parts = [scene.voxel_features_at(members).astype(np.float32)]
     if nodes.use_color:
         parts.append(np.asarray(scene.voxel_color)[members].astype(np.float32) / 255.0 - 0.5)
     if nodes.use_normal:
@@ -162,10 +162,10 @@ class GraphSampler:
         m = n * CANDIDATES_PER_POINT if self.nodes.use_offset else n
         u = torch.rand(len(groups), m, generator=self.gen, dtype=torch.float64)
         rows = self.starts[groups, None] + (u * self.counts[groups, None]).long()
+        if m > n:  # only the candidates' offsets are read to choose; then the picked rows
+            offsets = self.attrs[rows.to(self.device), self.nodes.offset_slice].float()
+            rows = torch.gather(rows, 1, farthest_points(offsets, n, self.gen).cpu())
         x = self.attrs[rows.to(self.device)].float()
-        if m > n:
-            pick = farthest_points(x[..., self.nodes.offset_slice], n, self.gen)
-            x = torch.gather(x, 1, pick[..., None].expand(-1, -1, x.shape[2]))
         geo = self.nodes.geometry_slice
         if augment and geo.stop > geo.start:
             rot = random_rotations(len(groups), self.gen).to(self.device)
@@ -185,15 +185,19 @@ def farthest_points(p: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tens
     the arithmetic (the sets are a few hundred points)."""
     B, M, _ = p.shape
     start = torch.randint(M, (B,), generator=gen).numpy()
-    pts = p.detach().cpu().numpy()
+    pts = p.detach().cpu().float()
+    # All pairwise squared distances at once (B x M x M, a few MB): each step then reads
+    # one row per set instead of recomputing it from the coordinates. The product by
+    # torch's batched kernel: NumPy's stacked matmul of (M, 3) sets took 60 % of a draw.
+    sq = (pts * pts).sum(2)
+    pair = (sq[:, :, None] + sq[:, None, :] - 2.0 * torch.bmm(pts, pts.transpose(1, 2))).numpy()
     pick = np.empty((B, n), dtype=np.int64)
     dist = np.full((B, M), np.inf, dtype=np.float32)
     rows = np.arange(B)
     cur = start.astype(np.int64)
     for t in range(n):
         pick[:, t] = cur
-        d = ((pts - pts[rows, cur][:, None, :]) ** 2).sum(2)
-        np.minimum(dist, d, out=dist)
+        np.minimum(dist, pair[rows, cur], out=dist)
         cur = dist.argmax(1)
     return torch.from_numpy(pick).to(p.device)
 

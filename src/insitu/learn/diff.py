@@ -333,6 +333,7 @@ def diff_versions(
     new_shapes = [
         dataclasses.replace(x, points=new_pts[x.key]) for x in describe(new, new_mem, things)
     ]
+    new_colors = {x.key: x.voxel_colors for x in new_shapes}
     claimed: set[str] = set()
     r = cfg.surface_voxels * vs
     adjacency = object_adjacency(new, things)
@@ -354,6 +355,8 @@ def diff_versions(
                 voxel_size_m=vs,
                 radius_m=r,
                 fragment_fraction=cfg.in_place_fraction,
+                old_colors=old_shapes[i].voxel_colors,
+                new_colors=new_colors,
             )
             claimed.update(match.parts)
             results[j] = _found(results[j], match, placement)

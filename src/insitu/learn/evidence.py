@@ -54,12 +54,12 @@ def describe(scene: Scene, members: dict[int, np.ndarray], keys: list[str]) -> l
     voxel indices, as :func:`insitu.learn.data.object_members`)."""
     out = []
     coords = np.asarray(scene.voxel_coords)
-    feats = np.asarray(scene.voxel_features)
     colors = np.asarray(scene.voxel_color)
     for key in keys:
         rows = members[scene.object(key).object_id]
         p = coords[rows].astype(np.float64) * scene.voxel_size_m
-        out.append(_shape(key, p, feats[rows], colors[rows], scene.voxel_size_m))
+        feats = scene.voxel_features_at(rows)
+        out.append(_shape(key, p, feats, colors[rows], scene.voxel_size_m))
     return out
 
 

@@ -332,10 +332,18 @@ def settle(
     voxel_size_m: float,
     radius_m: float,
     fragment_fraction: float,
+    old_colors: np.ndarray | None = None,
+    new_colors: Mapping[str, np.ndarray] | None = None,
 ) -> tuple[Match, Placement]:
     """Unchanged or moved; then the unclaimed pieces of ``new_points`` (thing key -> old-frame
     voxel centres) lying mostly (``fragment_fraction``) on the surface the object has now (its
-    old voxels after its motion) join it as fragments, and it is placed again."""
+    old voxels after its motion) join it as fragments, and it is placed again. With the
+    voxel colours (``old_colors`` (n, 3) of ``old_points``, ``new_colors`` by key), a piece
+    must also have the colour of the part of the object it lies on
+    (:data:`FRAGMENT_MAX_COLOR`): a book put on a remembered table lies on its old top, but
+    is not a piece of it. Nor is a piece standing above the surface it lies on
+    (:data:`FRAGMENT_MAX_RISE`): a book the colour of the table rests a voxel over its top,
+    where a piece of the top lies on it."""
 
     def placed(m: Match) -> Placement:
         found = np.concatenate([new_points[k] for k in m.keys])
@@ -345,17 +353,54 @@ def settle(
         )  # fmt: skip
 
     placement = placed(match)
-    tree = cKDTree(transform_points(placement.motion, old_points))
-    pieces = []
-    for k, pts in new_points.items():
-        if k not in claimed:
-            d, _ = tree.query(pts, k=1, distance_upper_bound=radius_m)
-            if np.mean(np.isfinite(d)) >= fragment_fraction:
-                pieces.append(k)
-    if not pieces:
-        return match, placement
-    match = dataclasses.replace(match, parts=[*match.parts, *pieces])
-    return match, placed(match)
+    # Each round's fragments refine the motion, which may bring further pieces onto the
+    # surface (a moved chair found as its back alone: its seat lies a voxel off the surface
+    # that the back's motion gives, and on the one the back and legs give).
+    for _ in range(SETTLE_ROUNDS):
+        surface = transform_points(placement.motion, old_points)
+        tree = cKDTree(surface)
+        pieces = []
+        for k, pts in new_points.items():
+            if k not in claimed and k not in match.keys:
+                d, j = tree.query(pts, k=1, distance_upper_bound=radius_m)
+                on = np.isfinite(d)
+                if np.mean(on) < fragment_fraction:
+                    continue
+                rise = float(np.mean((pts[on] - surface[j[on]]) @ up)) / voxel_size_m
+                if rise < FRAGMENT_MAX_RISE and (
+                    old_colors is None
+                    or new_colors is None
+                    or _colour_distance(new_colors[k][on], old_colors[j[on]]) < FRAGMENT_MAX_COLOR
+                ):
+                    pieces.append(k)
+        if not pieces:
+            break
+        match = dataclasses.replace(match, parts=[*match.parts, *pieces])
+        placement = placed(match)
+    return match, placement
+
+
+SETTLE_ROUNDS = 3
+"""Rounds of :func:`settle`'s fragment search (each with the motion of the pieces so far)."""
+
+FRAGMENT_MAX_RISE = 0.5
+"""A fragment's voxels stand on average less than this many voxels above (along ``up``) the
+object's voxels they lie on. Voxels of one surface fused twice lie on the same grid cells
+(a mean rise near 0: 0.00-0.02 voxels on the synthetic rooms' tables); a thing put on the
+surface stands a whole voxel over it where it lies on it (0.86 for a 4 cm book at 3 cm)."""
+
+FRAGMENT_MAX_COLOR = 0.15
+"""A fragment's mean colour differs from that of the object's voxels it lies on by less than
+this share of the colour cube's diagonal (the unit of the scene's segmentation and of its
+resting rule: a piece unlike its support by 0.1 is an object on it); the margin above 0.1
+leaves room for the exposure of another day's capture."""
+
+
+def _colour_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Distance between the mean colours of (n, 3) colour sets, as a share of the cube's
+    diagonal."""
+    d = a.astype(np.float64).mean(0) - b.astype(np.float64).mean(0)
+    return float(np.linalg.norm(d) / (255.0 * np.sqrt(3.0)))
 
 
 def place(

@@ -109,8 +109,17 @@ def knn(x: torch.Tensor, k: int) -> torch.Tensor:
 def gather_neighbours(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """(B, N, k, C) attributes of each node's neighbours; x (B, N, C), idx (B, N, k)."""
     B, N, k = idx.shape
-    flat = idx.reshape(B, N * k, 1).expand(-1, -1, x.shape[2])
-    return torch.gather(x, 1, flat).reshape(B, N, k, x.shape[2])
+    return _take_rows(x, idx).reshape(B, N, k, x.shape[2])
+
+
+def _take_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """(B, *idx.shape[1:], C) rows ``x[b, idx[b, ...]]`` of x (B, N, C), as one
+    ``index_select`` of whole rows: ``torch.gather`` with a channel-expanded index reads an
+    index per value and was 5-10 times slower on a CPU for these shapes."""
+    B, N, C = x.shape
+    offsets = (torch.arange(B, device=idx.device) * N).reshape(B, *([1] * (idx.ndim - 1)))
+    rows = (idx + offsets).reshape(-1)
+    return x.reshape(B * N, C).index_select(0, rows).reshape(*idx.shape, C)
 
 
 class EdgeConv(nn.Module):
@@ -172,8 +181,7 @@ class EdgeConv(nn.Module):
         sign = torch.where(bn.weight >= 0, 1.0, -1.0).to(b.dtype)  # (C',)
         sb = b * sign
         with torch.no_grad():  # which neighbour is extreme, per node and channel
-            arg = gather_neighbours(sb, idx).max(dim=2).indices  # (B, N, C') in [0, k)
-            j = torch.gather(idx, 2, arg)  # (B, N, C') node index
+            j = _argmax_neighbour(sb, idx)  # (B, N, C') node index
         # A (B, N, C') gather: autograd never sees the (B, N, k, C') edge tensor.
         z = a + sign * torch.gather(sb, 1, j)
         if bn.training:
@@ -201,6 +209,21 @@ class EdgeConv(nn.Module):
             mean, var = bn.running_mean, bn.running_var
         y = (z - mean) * torch.rsqrt(var + bn.eps) * bn.weight + bn.bias
         return self.act(y)
+
+
+def _argmax_neighbour(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """(B, N, C) index of the neighbour (of the k in ``idx``, (B, N, k)) where each channel
+    of ``x`` (B, N, C) is largest, the first of ties. The neighbours' values are laid out
+    neighbour-major within each graph, (B, k, N, C), so the max and the first index reaching
+    it are plain reductions over k contiguous slices: a max with indices over a middle
+    dimension was several times slower on a CPU."""
+    k = idx.shape[2]
+    vals = _take_rows(x, idx.transpose(1, 2))  # (B, k, N, C)
+    # k - (first index of the maximum) as the max of descending weights where it is reached.
+    small = torch.int8 if k < 128 else torch.int32
+    down = torch.arange(k, 0, -1, dtype=small, device=x.device)[None, :, None, None]
+    hit = (vals == vals.amax(dim=1, keepdim=True)).to(small) * down
+    return torch.gather(idx, 2, k - hit.amax(dim=1).long())
 
 
 def _mlp_block(i: int, o: int) -> list[nn.Module]:
@@ -269,7 +292,7 @@ class GraphClassifier(nn.Module):
             idx = None
             outs.append(h)
         h = self.lift(torch.cat(outs, dim=2))
-        pooled = torch.cat([h.max(dim=1).values, h.mean(dim=1)], dim=1)
+        pooled = torch.cat([h.amax(dim=1), h.mean(dim=1)], dim=1)
         return self.head(pooled)
 
     def classify(self, emb: torch.Tensor) -> torch.Tensor:

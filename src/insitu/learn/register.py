@@ -174,6 +174,12 @@ def _candidates(src: np.ndarray, dst: np.ndarray) -> list[tuple[str, np.ndarray]
     return out
 
 
+def _subsample(p: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``p`` itself when it has at most ``n`` rows, else ``n`` of them drawn without
+    replacement."""
+    return p if len(p) <= n else p[rng.choice(len(p), n, replace=False)]
+
+
 def register_points(
     new_points: np.ndarray,
     old_points: np.ndarray,
@@ -206,18 +212,15 @@ def register_points(
             raise ShapeError(f"{name}: expected (N >= 10, 3), got {p.shape}")
     rng = np.random.default_rng(seed)
 
-    def sample(p, n):
-        p = np.asarray(p, dtype=np.float64)
-        return p if len(p) <= n else p[rng.choice(len(p), n, replace=False)]
-
     # All old points in the tree (a thinned target would inflate every distance); the moving
     # side is subsampled.
-    src, dst = sample(new_points, max_points), np.asarray(old_points, dtype=np.float64)
+    new_points = np.asarray(new_points, dtype=np.float64)
+    src, dst = _subsample(new_points, max_points, rng), np.asarray(old_points, dtype=np.float64)
     tree = cKDTree(dst)
-    csrc = sample(src, coarse_points)
+    csrc = _subsample(src, coarse_points, rng)
     csal = None
     if salient_new is not None and np.count_nonzero(salient_new) >= 10:
-        csal = sample(np.asarray(new_points)[np.asarray(salient_new, bool)], coarse_points)
+        csal = _subsample(new_points[np.asarray(salient_new, bool)], coarse_points, rng)
     tol, vs = 0.01 * voxel_size_m, voxel_size_m
 
     def inliers(T, p) -> float:
@@ -239,7 +242,7 @@ def register_points(
             best = (name, T, key)
         settled = rms <= good_residual_voxels * vs and (csal is None or inliers(T, csal) >= 0.5)
         if i == 0 and not settled:
-            cands.extend(_candidates(src, sample(dst, max_points)))
+            cands.extend(_candidates(src, _subsample(dst, max_points, rng)))
     name, T, _ = best
     # Point-to-plane on the surfaces of the old version: walls and floor converge in a few
     # steps, where point-to-point crawls along them.
@@ -303,26 +306,32 @@ def object_motion(
     up: np.ndarray,
     voxel_size_m: float,
     turns: int = 12,
+    coarse_points: int = 300,
+    seed: int = 0,
 ) -> np.ndarray:
     """(4, 4) rigid motion taking an object's old voxels onto its new ones (one frame).
 
     Tries ``turns`` rotations about ``up`` through the centroids, refines each by trimmed ICP
-    (70 % of the pairs: the two scans see different parts) and keeps the best.
+    (70 % of the pairs: the two scans see different parts) on at most ``coarse_points`` of
+    each side, keeps the best and refines it on all the points (a chair's 12 starts on all
+    its voxels cost most of a diff).
     """
     if len(old_pts) < 3 or len(new_pts) < 3:
         raise ConfigError("object_motion: need at least 3 points on each side")
-    tree = cKDTree(new_pts)
+    rng = np.random.default_rng(seed)
+    old_c, new_c = _subsample(old_pts, coarse_points, rng), _subsample(new_pts, coarse_points, rng)
+    tree_c = cKDTree(new_c)
     co, cn = old_pts.mean(0), new_pts.mean(0)
     axis = up / np.linalg.norm(up)
+    icp = dict(trim=0.7, iters=30, tol_m=0.01 * voxel_size_m, max_dist_m=np.inf)
     best = None
     for k in range(turns):
         R = Rotation.from_rotvec(axis * (2 * np.pi * k / turns)).as_matrix()
         T0 = np.eye(4)
         T0[:3, :3], T0[:3, 3] = R, cn - R @ co
-        T, rms, _ = trimmed_icp(
-            old_pts, tree, new_pts, T0, trim=0.7, iters=30, tol_m=0.01 * voxel_size_m,
-            max_dist_m=np.inf,
-        )  # fmt: skip
+        T, rms, _ = trimmed_icp(old_c, tree_c, new_c, T0, **icp)
         if best is None or rms < best[1]:
             best = (T, rms)
-    return best[0]
+    if len(old_c) == len(old_pts) and len(new_c) == len(new_pts):
+        return best[0]
+    return trimmed_icp(old_pts, cKDTree(new_pts), new_pts, best[0], **icp)[0]

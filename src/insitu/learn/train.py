@@ -297,6 +297,45 @@ def _memory(pool: GraphPool, cfg: TrainConfig) -> GraphPool:
     )
 
 
+class Adam:
+    """Adam (Kingma and Ba, 2015) with ``torch.optim.Adam``'s defaults and arithmetic
+    (betas 0.9 / 0.999, eps 1e-8 added after the bias-corrected square root; no weight decay,
+    no AMSGrad), in plain tensor ops.
+
+    Why not ``torch.optim.Adam``: its ``step`` imports ``torch._dynamo`` on a process's first
+    call, 1.5-3 s on this project's 2-core CPU, which every ``insitu learn`` and server
+    training paid before its first batch (a fifth to a third of a 10-object training). The
+    same parameter trajectory as torch's (tested)."""
+
+    def __init__(self, params: Iterable[torch.Tensor], *, lr: float = 1e-3) -> None:
+        self.params = [q for q in params if q.requires_grad]
+        self.lr, self.beta1, self.beta2, self.eps = lr, 0.9, 0.999, 1e-8
+        self.m = [torch.zeros_like(q) for q in self.params]
+        self.v = [torch.zeros_like(q) for q in self.params]
+        self.t = [0] * len(self.params)  # steps per parameter, as torch counts them
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        for q in self.params:
+            if set_to_none:
+                q.grad = None
+            elif q.grad is not None:
+                q.grad.zero_()
+
+    @torch.no_grad()
+    def step(self) -> None:
+        b1, b2 = self.beta1, self.beta2
+        for i, (q, m, v) in enumerate(zip(self.params, self.m, self.v, strict=True)):
+            if q.grad is None:  # no gradient, no step (its moments and count stay)
+                continue
+            self.t[i] += 1
+            step_size = self.lr / (1 - b1 ** self.t[i])
+            root_c2 = math.sqrt(1 - b2 ** self.t[i])
+            g = q.grad
+            m.lerp_(g, 1 - b1)
+            v.mul_(b2).addcmul_(g, g, value=1 - b2)
+            q.addcdiv_(m, (v.sqrt() / root_c2).add_(self.eps), value=-step_size)
+
+
 def _class_table(pool: GraphPool, n_classes: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(C, G_max) group ids of each class (padded) and (C,) their counts."""
     per = [np.flatnonzero(pool.classes == c) for c in range(n_classes)]
@@ -330,7 +369,7 @@ def _fit(
     p[0] = p_null
     mask = labels.active_mask(device)
     n_batches = max(1, math.ceil(len(present) * cfg.graphs_per_class / cfg.batch_size))
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    opt = Adam(net.parameters(), lr=cfg.lr)
     history: list[dict] = []
     cooldown: int | None = None
     stopped, acc, loss_v = "epochs", 0.0, float("nan")

@@ -22,7 +22,6 @@ import numpy as np
 import torch
 
 from insitu.capture.frame import Frame
-from insitu.memory import release_mapped_pages
 from insitu.models.crops import encode_regions
 from insitu.scene import calibrate as cal
 from insitu.scene.scene import Scene, assign_keys
@@ -304,15 +303,19 @@ def name_objects(
 
 def object_feature_sums(scene: Scene) -> torch.Tensor:
     """(K + 1, D) float32 sums of each object's surface-voxel features (row 0: voxels of no
-    object), the fp16 rows taken as float32 a slice at a time rather than copied whole."""
-    vo = torch.from_numpy(np.asarray(scene.voxel_object, dtype=np.int64))
-    feats = np.asarray(scene.voxel_features)
-    sums = torch.zeros((len(scene.objects) + 1, feats.shape[1]), dtype=torch.float32)
+    object): each (object, cell) pair's row once, times the voxels of that object on it,
+    the fp16 cell rows taken as float32 a slice at a time rather than copied whole."""
+    n_obj = len(scene.objects) + 1
+    table = np.asarray(scene.cell_features)
+    vo = np.asarray(scene.voxel_object, dtype=np.int64)
+    cell = np.asarray(scene.voxel_cell, dtype=np.int64)
+    pairs, count = np.unique(vo * len(table) + cell, return_counts=True)
+    pair_obj = torch.from_numpy(pairs // len(table))
+    pair_cell = pairs % len(table)
+    weight = torch.from_numpy(count.astype(np.float32))
+    sums = torch.zeros((n_obj, table.shape[1]), dtype=torch.float32)
     step = 16384
-    for i in range(0, len(feats), step):
-        part = torch.from_numpy(np.asarray(feats[i : i + step], dtype=np.float32))
-        sums.index_add_(0, vo[i : i + step], part)
-        # A stored scene's features are read through once here (a searcher's setup): their
-        # pages need not stay resident beside the vertex features every search reads.
-        release_mapped_pages(scene.voxel_features)
+    for i in range(0, len(pairs), step):
+        part = torch.from_numpy(np.asarray(table[pair_cell[i : i + step]], dtype=np.float32))
+        sums.index_add_(0, pair_obj[i : i + step], part * weight[i : i + step, None])
     return sums

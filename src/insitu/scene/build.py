@@ -4,16 +4,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numba as nb
 import numpy as np
 import torch
 
 from insitu.errors import ConfigError
-from insitu.fusion.fp16 import from_half, nonzero_rows, normalize_rows_, to_half
+from insitu.fusion.fp16 import nonzero_rows, normalize_rows_
 from insitu.memory import trim_heap
 from insitu.models.vocabulary import Vocabulary
 from insitu.scene import calibrate as cal
-from insitu.scene.geometry import surface_normals, up_direction, upright_box, voxel_edges
+from insitu.scene.geometry import (
+    surface_normals,
+    up_direction,
+    upright_box,
+    vertex_sources,
+    voxel_edges,
+)
 from insitu.scene.mesh import extract_mesh
 from insitu.scene.objects import flood_objects, segment_objects
 from insitu.scene.scene import FEATURE, SEMANTIC, Scene, assign_keys
@@ -112,9 +117,10 @@ def build_scene(
     mesh = extract_mesh(volume, min_weight=cfg.min_mesh_weight)
     if release_volume:
         volume.release_geometry()
-    # Surface features stay fp16, as fused and as the scene keeps them: the widest arrays.
-    feats_np = volume.channels[FEATURE].mean(flat, dtype=torch.float16)[0].cpu().numpy()
-    normalize_rows_(feats_np.view(np.uint16))
+    # Surface features stay fp16, as fused and as the scene keeps them: once per cell of the
+    # volume's pooled rows (a row per 2^3 voxels at 2 cm), not once per voxel and per vertex.
+    cell_features, voxel_cell = _feature_cells(volume.channels[FEATURE], flat)
+    normalize_rows_(cell_features.view(np.uint16))
     if release_volume:
         volume.release_pooled(FEATURE)
     probs, pw = volume.channels[SEMANTIC].mean(flat)
@@ -132,9 +138,10 @@ def build_scene(
         )
         min_voxels = max(cfg.min_object_voxels, round(cfg.min_object_area_m2 / vs**2))
         voxel_object, voxel_class, objects = segment_objects(
-            coords, points, normals, voxel_color, feats_np, probs_np, structure,
+            coords, points, normals, voxel_color, cell_features, probs_np, structure,
             voxel_edges(coords), vocabulary, vs,
             min_voxels=min_voxels, min_ratio=cfg.min_class_ratio, config=cfg.segment, up=up,
+            feature_rows=voxel_cell,
         )  # fmt: skip
     else:
         voxel_class = cal.confident_class(
@@ -149,14 +156,12 @@ def build_scene(
     del probs_np
     trim_heap()  # the objects' temporaries, before the per-vertex arrays
 
-    corner_idx, corner_w, corner_d = _vertex_sources(mesh.vertices / vs, coords, feats_np)
-    vertex_index = _nearest_corner(corner_idx, corner_d)
-    del corner_d  # (V, 8) float64: freed before the vertex features are allocated
+    has_feature = nonzero_rows(cell_features.view(np.uint16))[voxel_cell]
+    vertex_index = vertex_sources(mesh.vertices / vs, coords, has_feature)
     has = vertex_index >= 0
     vertex_class = np.where(has, voxel_class[np.maximum(vertex_index, 0)], -1).astype(np.int16)
     vertex_object = np.where(has, voxel_object[np.maximum(vertex_index, 0)], 0).astype(np.int32)
-    vertex_features = np.empty((mesh.n_vertices, feats_np.shape[1]), dtype=np.float16)
-    _blend_rows(corner_idx, corner_w, feats_np.view(np.uint16), vertex_features.view(np.uint16))
+    vertex_cell = np.where(has, voxel_cell[np.maximum(vertex_index, 0)], 0).astype(np.int32)
     face_object = _face_objects(mesh.faces, vertex_object)
     voxel_object, vertex_object, face_object, objects = _drop_small_meshes(
         voxel_object, vertex_object, face_object, objects, cfg.min_object_faces
@@ -166,13 +171,14 @@ def build_scene(
         mesh=mesh,
         voxel_size_m=vs,
         voxel_coords=coords,
-        voxel_features=feats_np,
+        cell_features=cell_features,
+        voxel_cell=voxel_cell,
         voxel_probs=voxel_probs,
         up=up,
         voxel_class=voxel_class,
         voxel_object=voxel_object,
         voxel_color=voxel_color,
-        vertex_features=vertex_features,
+        vertex_cell=vertex_cell,
         vertex_class=vertex_class,
         vertex_object=vertex_object,
         face_object=face_object,
@@ -182,114 +188,31 @@ def build_scene(
     )
 
 
-def _vertex_sources(p: np.ndarray, coords: np.ndarray, feats: np.ndarray):
-    """Which surface voxels each vertex takes its attributes from: the corners of its cell
-    that carry a feature (trilinear weights), else the nearest such voxel within
-    ``_REACH_VOXELS``. Feature, class and object all come from this one set, so a vertex
-    with a class always has a feature too.
-
-    Returns ``(idx (V, 8), weights (V, 8), distances (V, 8))`` with -1 for unused slots.
-    """
-    from scipy.spatial import cKDTree
-
-    idx, w, dist = _corner_table(p, coords)
-    has_feature = nonzero_rows(feats.view(np.uint16))
-    idx = np.where((idx >= 0) & has_feature[np.maximum(idx, 0)], idx, -1)
-    # A vertex on a corner without a feature has zero weight on every valid corner: those
-    # then count equally.
-    valid = idx >= 0
-    stuck = valid.any(1) & (np.where(valid, w, 0).sum(1) <= 1e-6)
-    w[stuck] = valid[stuck].astype(w.dtype)
-    orphan = np.flatnonzero((idx < 0).all(1))
-    sources = np.flatnonzero(has_feature)
-    if len(orphan) and len(sources):
-        d, j = cKDTree(coords[sources]).query(p[orphan], distance_upper_bound=_REACH_VOXELS)
-        found = np.isfinite(d)
-        rows = orphan[found]
-        idx[rows] = -1
-        idx[rows, 0] = sources[j[found]]
-        w[rows] = 0
-        w[rows, 0] = 1
-        dist[rows, 0] = d[found]
-    return idx, w, dist
-
-
-_REACH_VOXELS = 2.0
-"""A vertex farther than this (in voxels) from every surface voxel with a feature gets none."""
-
-
-def _corner_table(p: np.ndarray, coords: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For continuous voxel-unit points (V, 3): the 8 integer voxel corners of each point's
-    cell as indices into ``coords`` (V, 8; -1 where a corner is not a surface voxel), their
-    trilinear weights (V, 8) and distances (V, 8)."""
-    V = len(p)
-    idx = np.full((V, 8), -1, dtype=np.int64)
-    w = np.empty((V, 8), dtype=np.float32)
-    dist = np.empty((V, 8), dtype=np.float64)
-    offs = np.array(list(np.ndindex(2, 2, 2)))
-    search = None
-    if len(coords) and V:
-        lo = coords.min(0).astype(np.int64) - 1
-        dims = coords.max(0).astype(np.int64) - lo + 2
-
-        def pack(c):
-            c = np.clip(c - lo, 0, dims - 1)
-            return (c[..., 0] * dims[1] + c[..., 1]) * dims[2] + c[..., 2]
-
-        keys = pack(coords.astype(np.int64))
-        order = np.argsort(keys)
-        search = (lo, dims, pack, keys[order], order)
-    # A slice of points at a time: the (V, 8, 3) corner, offset and weight tables of a 2 cm
-    # room's 100k vertices were a dozen temporaries of 20 MB each.
-    for k in range(0, V, _CORNER_SLICE):
-        part = slice(k, k + _CORNER_SLICE)
-        base = np.floor(p[part]).astype(np.int64)
-        corners = base[:, None, :] + offs[None]
-        frac = p[part] - base
-        w[part] = np.prod(np.where(offs[None] == 1, frac[:, None, :], 1 - frac[:, None, :]), axis=2)
-        dist[part] = np.linalg.norm(corners - p[part][:, None, :], axis=2)
-        if search is not None:
-            lo, dims, pack, sk, order = search
-            inside = np.all((corners >= lo) & (corners < lo + dims), axis=2)
-            q = pack(corners)
-            pos = np.clip(np.searchsorted(sk, q), 0, len(sk) - 1)
-            found = (sk[pos] == q) & inside
-            idx[part] = np.where(found, order[pos], -1)
-    return idx, w, dist
-
-
-_CORNER_SLICE = 16384
-
-
-def _nearest_corner(idx: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """(V,) index of the nearest surface-voxel corner (-1 when none)."""
-    d = np.where(idx >= 0, dist, np.inf)
-    best = d.argmin(1)
-    out = idx[np.arange(len(idx)), best]
-    out[~np.isfinite(d.min(1))] = -1
-    return out
-
-
-@nb.njit(parallel=True, cache=True)
-def _blend_rows(idx, w, F_bits, out_bits):
-    """out[v] = normalize(sum_k w[v, k] * F[idx[v, k]]) over corners with idx >= 0 and a
-    non-zero feature; F and out are fp16, as bits (float32 arithmetic, rounded once)."""
-    V, K = idx.shape
-    D = F_bits.shape[1]
-    for v in nb.prange(V):
-        acc = np.zeros(D, dtype=np.float32)
-        for k in range(K):
-            j = idx[v, k]
-            if j < 0 or w[v, k] <= 0:
-                continue
-            for d in range(D):
-                acc[d] += w[v, k] * from_half(F_bits[j, d])
-        n = np.float32(0.0)
-        for d in range(D):
-            n += acc[d] * acc[d]
-        inv = np.float32(1.0) / np.float32(np.sqrt(n)) if n > 0 else np.float32(0.0)
-        for d in range(D):
-            out_bits[v, d] = to_half(acc[d] * inv)
+def _feature_cells(channel, flat: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """The feature rows of the surface voxels ``flat`` once per storage row of ``channel``
+    (its cells): ``(table (M + 1, D) fp16, voxel_cell (N,) int32)``, row 0 of the table zeros
+    (voxels never sampled point at it), the others in storage order."""
+    rows = channel.rows_for(flat)
+    if channel.w.numel():
+        sampled = rows >= 0
+        sampled &= channel.w[rows.clamp(min=0)] > 0
+    else:  # nothing sampled yet
+        sampled = torch.zeros(len(flat), dtype=torch.bool, device=rows.device)
+    cells, inverse = torch.unique(rows[sampled], return_inverse=True)
+    table = np.zeros((len(cells) + 1, channel.spec.width), dtype=np.float16)
+    if channel.spec.pooled:
+        # The fp16 means straight into the table, a slice at a time (not a whole-size copy
+        # of it first).
+        out, step = torch.from_numpy(table), 16384
+        for i in range(0, len(cells), step):
+            out[1 + i : 1 + i + step] = channel.means[cells[i : i + step]].cpu()
+    else:  # a row per voxel: read through one voxel of each
+        first = torch.full((len(cells),), len(flat), dtype=torch.int64, device=rows.device)
+        first.scatter_reduce_(0, inverse, torch.nonzero(sampled, as_tuple=True)[0], reduce="amin")
+        table[1:] = channel.mean(flat[first], dtype=torch.float16)[0].cpu().numpy()
+    voxel_cell = np.zeros(len(flat), dtype=np.int32)
+    voxel_cell[sampled.cpu().numpy()] = (inverse + 1).to(torch.int32).cpu().numpy()
+    return table, voxel_cell
 
 
 def _face_objects(faces: np.ndarray, vertex_object: np.ndarray) -> np.ndarray:

@@ -23,15 +23,19 @@ def surface_normals(volume, coords: np.ndarray) -> np.ndarray:
     one is; zero rows where neither axis has an observed neighbour.
     """
     c = torch.as_tensor(np.asarray(coords, dtype=np.int64))
-    tsdf = volume.tsdf().reshape(-1)
+    # The TSDF at the sampled voxels only (the volume's whole table was 40 MB at 2 cm, at
+    # the peak of building a scene); the same quotient as Volume.tsdf.
+    tsdf_sum = volume.tsdf_sum.reshape(-1)
     weight = volume.weight.reshape(-1)
 
     def sample(cc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         idx = volume.flat_index(cc)
         ok = idx >= 0
         safe = idx.clamp(min=0)
-        ok &= weight[safe] > 0
-        return torch.where(ok, tsdf[safe], torch.zeros_like(tsdf[safe])), ok
+        w = weight[safe]
+        ok &= w > 0
+        value = tsdf_sum[safe] / w.clamp(min=1e-12)
+        return torch.where(ok, value, torch.zeros_like(value)), ok
 
     centre, _ = sample(c)
     grad = torch.zeros((len(c), 3), dtype=torch.float32)
@@ -145,12 +149,29 @@ def voxel_normals(scene) -> np.ndarray:
     if mesh.n_faces == 0 or n == 0:
         out = np.zeros((n, 3), np.float32)
     else:
-        vn = np.asarray(mesh.to_trimesh().vertex_normals, dtype=np.float32)
+        vn = vertex_normals(mesh.vertices, mesh.faces)
         centres = np.asarray(scene.voxel_coords, dtype=np.float64) * scene.voxel_size_m
         _, nearest = cKDTree(np.asarray(mesh.vertices)).query(centres, k=1)
         out = np.ascontiguousarray(vn[nearest])
     _VOXEL_NORMALS[scene] = out
     return out
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) float32 unit area-weighted vertex normals: the sum over each vertex's faces of
+    their cross products (twice the face's area along its normal); zeros for a vertex with
+    no face of non-zero area. Summed by ``bincount``, 15 times faster than building a
+    trimesh for its angle-weighted normals (1.4 s for a 3 cm room's 324k faces)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    corners = f.ravel()
+    acc = np.stack(
+        [np.bincount(corners, np.repeat(cross[:, c], 3), minlength=len(v)) for c in range(3)],
+        axis=1,
+    )
+    norm = np.linalg.norm(acc, axis=1, keepdims=True)
+    return (acc / np.where(norm > 0, norm, 1.0)).astype(np.float32)
 
 
 def gravity_rotation(up: np.ndarray | None, target: tuple[float, float, float]) -> np.ndarray:
@@ -222,3 +243,77 @@ def box_corners(box: dict) -> np.ndarray:
     half = np.asarray(box["size"], dtype=np.float64) / 2
     signs = np.array(list(np.ndindex(2, 2, 2)), dtype=np.float64) * 2 - 1
     return np.asarray(box["center"], dtype=np.float64) + (signs * half) @ axes
+
+
+def vertex_sources(p: np.ndarray, coords: np.ndarray, has_feature: np.ndarray) -> np.ndarray:
+    """(V,) the surface voxel each vertex takes its attributes from (-1: none): the nearest
+    corner of its cell that carries a feature, else the nearest such voxel within
+    ``_REACH_VOXELS``. Feature, class and object all come from this one voxel, so a vertex
+    with a class always has a feature too.
+    """
+    from scipy.spatial import cKDTree
+
+    idx, dist = _corner_table(p, coords)
+    idx = np.where((idx >= 0) & has_feature[np.maximum(idx, 0)], idx, -1)
+    nearest = _nearest_corner(idx, dist)
+    del idx, dist
+    orphan = np.flatnonzero(nearest < 0)
+    sources = np.flatnonzero(has_feature)
+    if len(orphan) and len(sources):
+        d, j = cKDTree(coords[sources]).query(p[orphan], distance_upper_bound=_REACH_VOXELS)
+        found = np.isfinite(d)
+        nearest[orphan[found]] = sources[j[found]]
+    return nearest
+
+
+_REACH_VOXELS = 2.0
+"""A vertex farther than this (in voxels) from every surface voxel with a feature gets none."""
+
+
+def _corner_table(p: np.ndarray, coords: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For continuous voxel-unit points (V, 3): the 8 integer voxel corners of each point's
+    cell as indices into ``coords`` (V, 8; -1 where a corner is not a surface voxel) and
+    their distances (V, 8)."""
+    V = len(p)
+    idx = np.full((V, 8), -1, dtype=np.int64)
+    dist = np.empty((V, 8), dtype=np.float64)
+    offs = np.array(list(np.ndindex(2, 2, 2)))
+    search = None
+    if len(coords) and V:
+        lo = coords.min(0).astype(np.int64) - 1
+        dims = coords.max(0).astype(np.int64) - lo + 2
+
+        def pack(c):
+            c = np.clip(c - lo, 0, dims - 1)
+            return (c[..., 0] * dims[1] + c[..., 1]) * dims[2] + c[..., 2]
+
+        keys = pack(coords.astype(np.int64))
+        order = np.argsort(keys)
+        search = (lo, dims, pack, keys[order], order)
+    # A slice of points at a time: the (V, 8, 3) corner and offset tables of a 2 cm room's
+    # 100k vertices were a dozen temporaries of 20 MB each.
+    for k in range(0, V, _CORNER_SLICE):
+        part = slice(k, k + _CORNER_SLICE)
+        base = np.floor(p[part]).astype(np.int64)
+        corners = base[:, None, :] + offs[None]
+        dist[part] = np.linalg.norm(corners - p[part][:, None, :], axis=2)
+        if search is not None:
+            lo, dims, pack, sk, order = search
+            inside = np.all((corners >= lo) & (corners < lo + dims), axis=2)
+            q = pack(corners)
+            pos = np.clip(np.searchsorted(sk, q), 0, len(sk) - 1)
+            found = (sk[pos] == q) & inside
+            idx[part] = np.where(found, order[pos], -1)
+    return idx, dist
+
+
+_CORNER_SLICE = 16384
+
+
+def _nearest_corner(idx: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """(V,) index of the nearest surface-voxel corner (-1 when none)."""
+    d = np.where(idx >= 0, dist, np.inf)
+    best = d.argmin(1)
+    out = idx[np.arange(len(idx)), best]
+    out[~np.isfinite(d.min(1))] = -1
+    return out

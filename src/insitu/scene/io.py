@@ -13,18 +13,22 @@ from insitu.errors import InsituError
 from insitu.models.vocabulary import Vocabulary
 from insitu.scene.export import scene_mesh
 from insitu.scene.mesh import Mesh
-from insitu.scene.scene import Scene, SceneObject
+from insitu.scene.scene import Scene, SceneObject, nonzero_cells
 
 FORMAT = "insitu-scene"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2: features once per cell (``cell_features``, ``voxel_cell``, ``vertex_cell``); 1: one
+feature row per surface voxel and per vertex (``voxel_features``, ``vertex_features``),
+still read (see :func:`load_scene`)."""
 ARRAYS = (
     "voxel_coords",
-    "voxel_features",
+    "cell_features",
+    "voxel_cell",
     "voxel_probs",
     "voxel_class",
     "voxel_object",
     "voxel_color",
-    "vertex_features",
+    "vertex_cell",
     "vertex_class",
     "vertex_object",
     "face_object",
@@ -60,6 +64,7 @@ def save_scene(scene: Scene, folder: str | Path) -> Path:
         "up": None if scene.up is None else [round(float(v), 6) for v in scene.up],
         "counts": {
             "surface_voxels": len(scene.voxel_coords),
+            "feature_cells": len(scene.cell_features),
             "vertices": scene.mesh.n_vertices,
             "faces": scene.mesh.n_faces,
             "objects": len(scene.objects),
@@ -109,7 +114,10 @@ def _remember_spilled(array: np.ndarray, path: Path) -> None:
 
 
 def load_scene(folder: str | Path, *, mmap: bool = True) -> Scene:
-    """Read a scene written by :func:`save_scene`; arrays are memory-mapped by default."""
+    """Read a scene written by :func:`save_scene`; arrays are memory-mapped by default.
+
+    A scene written per voxel and per vertex (format 1) is converted as it is read (see
+    :func:`_cells_of_format1`); processing its capture again writes it per cell."""
     folder = Path(folder)
     hpath = folder / "scene.json"
     if not hpath.is_file():
@@ -134,10 +142,25 @@ def load_scene(folder: str | Path, *, mmap: bool = True) -> Scene:
 
     mesh = Mesh(arr("mesh_vertices"), arr("mesh_faces"), arr("mesh_colors"))
     vocab = Vocabulary(tuple(header["vocabulary"]), tuple(header["stuff"]))
+    version = header.get("format_version", 1)
+    if not isinstance(version, int) or version > FORMAT_VERSION:
+        raise InsituError(
+            f"{hpath}: scene format {version!r} is newer than this insitu reads "
+            f"({FORMAT_VERSION}); upgrade insitu"
+        )
+    if version >= 2:
+        arrays = {name: arr(name) for name in ARRAYS}
+    else:
+        arrays = {
+            n: arr(n) for n in ARRAYS if n not in ("cell_features", "voxel_cell", "vertex_cell")
+        }
+        arrays |= _cells_of_format1(
+            arr("voxel_features"), arrays["voxel_coords"], mesh.vertices, header["voxel_size_m"]
+        )
     return Scene(
         mesh=mesh,
         voxel_size_m=float(header["voxel_size_m"]),
-        **{name: arr(name) for name in ARRAYS},
+        **arrays,
         objects=objects,
         vocabulary=vocab,
         encoder_name=header["encoder"],
@@ -147,6 +170,33 @@ def load_scene(folder: str | Path, *, mmap: bool = True) -> Scene:
         up=None if header.get("up") is None else np.asarray(header["up"], dtype=np.float64),
         meta=header.get("meta", {}),
     )
+
+
+def _cells_of_format1(voxel_features, coords, vertices, voxel_size_m: float) -> dict:
+    """The cell arrays of a format-1 scene: its per-voxel rows, still memory-mapped, are the
+    table (each voxel its own row), and each vertex takes the row of the surface voxel that
+    gave it its class and object (the nearest with a feature, as scenes are built now), not
+    the interpolated row of its own the folder also holds (``vertex_features.npy``, not
+    read): the 0.45 GB of a 2 cm room's vertex rows stay on disk. Voxels never sampled, and
+    vertices without a source, point at one of the zero rows (an in-memory table with a zero
+    row appended where every voxel was sampled)."""
+    from insitu.memory import release_mapped_pages
+    from insitu.scene.geometry import vertex_sources
+
+    has = nonzero_cells(voxel_features)
+    release_mapped_pages(voxel_features)  # read through once; search reads it again by cell
+    zero = np.flatnonzero(~has)
+    table = voxel_features
+    if len(zero):
+        none = int(zero[0])
+    else:
+        table = np.concatenate([voxel_features, np.zeros((1, voxel_features.shape[1]), np.float16)])
+        none = len(voxel_features)
+    voxel_cell = np.arange(len(has), dtype=np.int32)
+    voxel_cell[~has] = none
+    source = vertex_sources(np.asarray(vertices) / voxel_size_m, np.asarray(coords), has)
+    vertex_cell = np.where(source >= 0, voxel_cell[np.maximum(source, 0)], none).astype(np.int32)
+    return {"cell_features": table, "voxel_cell": voxel_cell, "vertex_cell": vertex_cell}
 
 
 def read_up(folder: str | Path) -> np.ndarray | None:

@@ -20,6 +20,7 @@ from collections import Counter
 import cc3d
 import numpy as np
 from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
 
 from insitu.models.vocabulary import Vocabulary
 from insitu.scene.calibrate import confident_class
@@ -49,10 +50,13 @@ def flood_objects(
 def segment_objects(
     coords, points, normals, colors, features, q, structure: Structure, edges, vocab: Vocabulary, vs: float,
     *, min_voxels: int, min_ratio: float, config: SegmentConfig, up: np.ndarray | None = None,
+    feature_rows: np.ndarray | None = None,
 ):  # fmt: skip
     """Geometry-first objects (see the module docstring).
 
     Args:
+        features: (N, D) per voxel, or with ``feature_rows`` ((N,) row of each voxel) a
+        table of rows shared by voxels (the scene's cells);
         q: (N, C) calibrated class probabilities; structure: the room's planes and roles;
         edges: (E, 2) 26-adjacent voxel pairs; min_ratio: see
         :func:`~insitu.scene.calibrate.confident_class`; up: (3,) unit vector against
@@ -69,11 +73,16 @@ def segment_objects(
     free = role == NONE
     same = free[edges[:, 0]] & free[edges[:, 1]]
     e = edges[same]
-    w = edge_weights(points, normals, colors, features, e, config)
+    w = edge_weights(points, normals, colors, features, e, config, feature_rows)
     min_size = max(2, int(round(config.min_segment_area_m2 / vs**2)))
     seg = felzenszwalb(n, e, w, k=config.k, min_size=min_size)
     small_voxels = round(SMALL_SEGMENT_M2 / vs**2)
     _absorb_into_structure(role, seg, points, normals, edges, structure, small_voxels=small_voxels)
+    if up is not None:
+        seg = _split_protrusions(
+            seg, points, normals, up, role == NONE, e, tol=structure.tolerance_m,
+            min_size=min_size, support_voxels=small_voxels,
+        )  # fmt: skip
     # Structure: each role one group, named by the best of its vocabulary classes.
     for r, classes in role_class.items():
         members = role == r
@@ -196,6 +205,70 @@ def _absorb_into_structure(
     role[take] = best[seg[take]]
 
 
+SUPPORT_MAX_TILT_DEG = 25.0
+"""A voxel faces up when its normal is within this angle of up; a support (a table top, a
+shelf) is a segment most of whose voxels do."""
+
+
+def _facing_up(s_of, normals, up, n_seg: int) -> tuple[np.ndarray, np.ndarray]:
+    """Whether each voxel (of segment ``s_of``, with ``normals``) faces up, and per segment
+    the share of its voxels that do: the share, not the mean normal, since a table top's rim
+    and noisy normals at coarse voxels pull its mean normal past the angle while most of it
+    faces up."""
+    up_facing = normals @ up > np.cos(np.radians(SUPPORT_MAX_TILT_DEG))
+    size = np.maximum(np.bincount(s_of, minlength=n_seg), 1)
+    return up_facing, np.bincount(s_of, weights=up_facing, minlength=n_seg) / size
+
+
+def _split_protrusions(
+    seg, points, normals, up, free, edges, *, tol: float, min_size: int, support_voxels: int
+):
+    """Segments with the parts of supports that stand above them split off.
+
+    A support (a segment of at least ``support_voxels`` most of whose voxels face up: a table
+    top, a shelf, as :func:`_resting_segments` has them) is flat: its voxels more than
+    ``tol`` above its level (the median height of its up-facing voxels) are something on it
+    that the over-segmentation joined to it, a book whose sides blend into the table's colour
+    over a voxel. Each connected group of at least ``min_size`` such
+    voxels becomes a segment of its own (labels past the existing ones); smaller groups
+    stay.
+    """
+    n_seg = int(seg.max()) + 1 if len(seg) else 0
+    f = np.flatnonzero(free)
+    s_of = seg[f]
+    size = np.bincount(s_of, minlength=n_seg)
+    up_facing, facing = _facing_up(s_of, normals[f], up, n_seg)
+    support = (facing > 0.5) & (size >= support_voxels)
+    h = points[f] @ up
+    level = np.full(n_seg, np.inf)
+    cand = np.flatnonzero(support[s_of] & up_facing)
+    if cand.size == 0:
+        return seg
+    order = cand[np.lexsort((h[cand], s_of[cand]))]  # by segment, then height
+    segs, first, count = np.unique(s_of[order], return_index=True, return_counts=True)
+    level[segs] = h[order[first + count // 2]]
+    above = np.zeros(len(seg), bool)
+    above[f] = support[s_of] & (h > level[s_of] + tol)
+    if not above.any():
+        return seg
+    # Connected groups of raised voxels within one support segment.
+    a, b = edges[:, 0], edges[:, 1]
+    keep = above[a] & above[b] & (seg[a] == seg[b])
+    idx = np.flatnonzero(above)
+    local = np.full(len(seg), -1, np.int64)
+    local[idx] = np.arange(len(idx))
+    graph = csr_matrix(
+        (np.ones(int(keep.sum())), (local[a[keep]], local[b[keep]])), shape=(len(idx), len(idx))
+    )
+    _, comp = connected_components(graph, directed=False)
+    comp_size = np.bincount(comp)
+    big = comp_size[comp] >= min_size
+    out = seg.copy()
+    new_label = np.unique(comp[big], return_inverse=True)[1] if big.any() else comp[:0]
+    out[idx[big]] = n_seg + new_label
+    return out
+
+
 SMALL_SEGMENT_M2 = 0.05
 """Segments and object pieces smaller than this are fragments unless their evidence says
 otherwise (see :func:`_smooth_small_segments`, :func:`_join_fragments`)."""
@@ -265,10 +338,7 @@ def _resting_segments(
     s_of = seg[f]
     h = points[f] @ up
     size = np.maximum(np.bincount(s_of, minlength=n_seg), 1)
-    # The share of voxels facing up, not the mean normal: a table top's rim and noisy normals
-    # at coarse voxels pull its mean normal past the angle while most of it faces up.
-    up_facing = normals[f] @ up > np.cos(np.radians(25.0))
-    facing = np.bincount(s_of, weights=up_facing, minlength=n_seg) / size
+    _, facing = _facing_up(s_of, normals[f], up, n_seg)
     level = np.bincount(s_of, weights=h, minlength=n_seg) / size
     colour = np.stack(
         [np.bincount(s_of, weights=colors[f, c].astype(np.float64), minlength=n_seg) for c in range(3)],

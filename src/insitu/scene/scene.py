@@ -95,6 +95,33 @@ class SceneObject:
         )
 
 
+def nonzero_cells(table) -> np.ndarray:
+    """(M,) bool: which rows of an fp16 feature table are not all zero (-0 counts as 0), a
+    slice at a time (no float copy of the table)."""
+    bits = np.asarray(table).view(np.uint16)
+    out = np.empty(len(bits), dtype=bool)
+    for i in range(0, len(bits), 16384):
+        out[i : i + 16384] = (bits[i : i + 16384] & np.uint16(0x7FFF)).any(axis=1)
+    return out
+
+
+def cells_of_rows(*tables: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """A cell table holding every row of ``tables`` as its own cell (after the zero row 0),
+    and each table's (n,) int32 rows in it: for features that were never pooled by cell
+    (scenes written per voxel and per vertex, tests). All-zero rows point at row 0."""
+    dim = tables[0].shape[1]
+    parts = [np.zeros((1, dim), np.float16)]
+    indices, start = [], 1
+    for t in tables:
+        t = np.asarray(t, dtype=np.float16)
+        idx = np.arange(start, start + len(t), dtype=np.int32)
+        idx[~nonzero_cells(t)] = 0
+        parts.append(t)
+        indices.append(idx)
+        start += len(t)
+    return np.concatenate(parts), indices
+
+
 def assign_keys(objects: list[SceneObject]) -> None:
     """Give ``objects`` their keys ``"<class>:<n>"``, numbered in list order within a class
     (objects are listed largest first, so ``chair:0`` is the largest chair)."""
@@ -111,18 +138,29 @@ class Scene:
 
     Surface voxels are the observed voxels within one voxel of the fused surface; they carry
     fp16 features and class probabilities (computed in fp32) and are what objects, search and
-    in-situ learning work on. Vertices get features by trilinear interpolation, class and
-    object by the nearest surface voxel.
+    in-situ learning work on.
+
+    Features are kept once per cell of the fused volume (its pooled rows, one per 2³ voxels
+    at 2 cm): one table ``cell_features`` and, per surface voxel and per vertex, the index of
+    its row (``voxel_cell``, ``vertex_cell``). What was never sampled points at a zero row
+    (row 0 in scenes built per cell). A 2 cm room's 522k surface voxels and 615k vertices
+    carried 0.87 GB of fp16 features one row each; its 157k cells carry 0.12 GB. Vertices
+    take the feature, class and object of one surface voxel with a feature (the nearest
+    corner of their voxel cell, else the nearest within two voxels): its cell's row, not a
+    blend of their own.
 
     Attributes:
         mesh: the triangle mesh (world metres, vertex colours).
         voxel_coords: (N, 3) int32 integer voxel coordinates (centre = coords * voxel_size_m).
-        voxel_features: (N, D) float16 unit features (zero rows where never sampled).
+        cell_features: (M, D) float16 unit features, zero rows where never sampled (row 0
+            in scenes built per cell).
+        voxel_cell: (N,) int32 row of ``cell_features`` of each surface voxel.
         voxel_probs: (N, C) float16 class probabilities.
         voxel_class: (N,) int16 argmax class (-1 where never sampled).
         voxel_object: (N,) int32 object id (0 = none).
         voxel_color: (N, 3) uint8.
-        vertex_features: (V, D) float16; vertex_class (V,) int16; vertex_object (V,) int32.
+        vertex_cell: (V,) int32 row of ``cell_features``; vertex_class (V,) int16;
+            vertex_object (V,) int32.
         face_object: (F,) int32 object id of each face (0 = none).
         objects: object records, by object id order.
         vocabulary: the classes of ``voxel_probs``.
@@ -133,12 +171,13 @@ class Scene:
     mesh: Mesh
     voxel_size_m: float
     voxel_coords: np.ndarray
-    voxel_features: np.ndarray
+    cell_features: np.ndarray
+    voxel_cell: np.ndarray
     voxel_probs: np.ndarray
     voxel_class: np.ndarray
     voxel_object: np.ndarray
     voxel_color: np.ndarray
-    vertex_features: np.ndarray
+    vertex_cell: np.ndarray
     vertex_class: np.ndarray
     vertex_object: np.ndarray
     face_object: np.ndarray
@@ -155,7 +194,39 @@ class Scene:
 
     @property
     def feature_dim(self) -> int:
-        return int(self.voxel_features.shape[1])
+        return int(self.cell_features.shape[1])
+
+    def voxel_features_at(self, rows) -> np.ndarray:
+        """(n, D) fp16 features of the surface voxels ``rows`` (indices or a mask)."""
+        return np.asarray(self.cell_features)[np.asarray(self.voxel_cell)[rows]]
+
+    def vertex_features_at(self, rows) -> np.ndarray:
+        """(n, D) fp16 features of the mesh vertices ``rows`` (indices or a mask)."""
+        return np.asarray(self.cell_features)[np.asarray(self.vertex_cell)[rows]]
+
+    @property
+    def voxel_features(self) -> np.ndarray:
+        """(N, D) fp16 feature of every surface voxel: a gathered copy, one row per voxel
+        (the size the cells avoid: whole-scene readers use ``cell_features`` and
+        ``voxel_cell``)."""
+        return self.voxel_features_at(slice(None))
+
+    @property
+    def vertex_features(self) -> np.ndarray:
+        """(V, D) fp16 feature of every vertex: a gathered copy (see :attr:`voxel_features`)."""
+        return self.vertex_features_at(slice(None))
+
+    def with_voxel_features(self, features: np.ndarray) -> Scene:
+        """A copy of the scene whose surface voxels carry ``features`` (N, D), a row each
+        (its vertices keep theirs): for edits of a few voxels' evidence, not whole scenes."""
+        from dataclasses import replace
+
+        table, (voxel_cell, vertex_cell) = cells_of_rows(features, self.vertex_features)
+        return replace(self, cell_features=table, voxel_cell=voxel_cell, vertex_cell=vertex_cell)
+
+    def has_feature(self, cells) -> np.ndarray:
+        """(n,) bool: which of the rows ``cells`` of ``cell_features`` are not all zero."""
+        return nonzero_cells(self.cell_features)[np.asarray(cells)]
 
     def object(self, key: str) -> SceneObject:
         from insitu.errors import NotFound

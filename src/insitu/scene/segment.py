@@ -40,21 +40,29 @@ def edge_weights(
     features: np.ndarray,
     edges: np.ndarray,
     config: SegmentConfig,
+    feature_rows: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(E,) float32 dissimilarity of each edge's two voxels (see the module docstring)."""
+    """(E,) float32 dissimilarity of each edge's two voxels (see the module docstring).
+
+    ``feature_rows``: (N,) the row of ``features`` of each voxel, when ``features`` is a
+    table of rows shared by voxels (a scene's cells); None: a row per voxel."""
     # A slice of edges at a time: the per-edge float64 normals, offsets and colours of all
     # 1.4 M edges of a 2 cm room at once were 150 MB of temporaries.
     out = np.empty(len(edges), np.float32)
     for k in range(0, len(edges), _EDGE_SLICE):
         part = slice(k, k + _EDGE_SLICE)
-        out[part] = _edge_weights(points, normals, colors, features, edges[part], config)
+        out[part] = _edge_weights(
+            points, normals, colors, features, edges[part], config, feature_rows
+        )
     return out
 
 
 _EDGE_SLICE = 1 << 17
 
 
-def _edge_weights(points, normals, colors, features, edges, config: SegmentConfig) -> np.ndarray:
+def _edge_weights(
+    points, normals, colors, features, edges, config: SegmentConfig, feature_rows=None
+) -> np.ndarray:
     i, j = edges[:, 0], edges[:, 1]
     ni, nj = normals[i], normals[j]
     w_normal = 1.0 - np.einsum("ij,ij->i", ni, nj)
@@ -64,10 +72,11 @@ def _edge_weights(points, normals, colors, features, edges, config: SegmentConfi
     w_color = np.linalg.norm(ci - cj, axis=1) / (255.0 * np.sqrt(3.0))
     w_feature = np.zeros(len(edges), np.float32)
     if features is not None and config.feature_weight > 0:
+        fi, fj = (i, j) if feature_rows is None else (feature_rows[i], feature_rows[j])
         if features.dtype == np.float16:  # numba has no fp16 on the CPU: read its bits
-            dots = _rowdot_half(features.view(np.uint16), i, j)
+            dots = _rowdot_half(features.view(np.uint16), fi, fj)
         else:
-            dots = _rowdot(features, i, j)
+            dots = _rowdot(features, fi, fj)
         w_feature = 0.5 * (1.0 - dots)
     return (w_normal + config.color_weight * w_color + config.feature_weight * w_feature).astype(
         np.float32

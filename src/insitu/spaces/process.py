@@ -159,9 +159,7 @@ def store_fused(
                 # sums, taken first).
                 sums = object_feature_sums(scene)
                 t1 = time.perf_counter()
-                spill_arrays(
-                    scene, draft.path, ("vertex_features", "voxel_features", "voxel_probs")
-                )
+                spill_arrays(scene, draft.path, ("cell_features", "voxel_probs"))
                 spill_s = time.perf_counter() - t1
                 if on_progress is not None:
                     on_progress(0.95, "views")
