@@ -23,16 +23,16 @@ and ``z`` = ``QueryConfig.full_z`` to 1. Objects rank by their own calibrated sc
 
 from __future__ import annotations
 
+import sys
 import warnings
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
+from insitu.defaults import DEFAULT_TEMPLATE as PROMPT_TEMPLATE
 from insitu.errors import ConfigError, InsituError
-from insitu.models.base import Encoder
-from insitu.models.segment import PROMPT_TEMPLATE
-from insitu.scene.scene import Scene, nonzero_cells
+from insitu.models.base import TextEncoder
+from insitu.scene.scene import Scene, nonzero_cells, object_feature_sums
 
 
 @dataclass(frozen=True)
@@ -166,6 +166,12 @@ def heat_colors(relevance: np.ndarray, base_rgb: np.ndarray, low: float, high: f
 class SceneSearch:
     """Search one scene; holds the scene's fp16 cell features and a text-embedding cache.
 
+    Everything is numpy but the one product of the query's direction with the fp16 cell
+    table: torch's fp16 kernels read the table about 20 times faster than numpy converts it,
+    so the product runs in torch where ``use_torch`` says so (default: when torch is already
+    imported, as in a server or after processing), and in numpy slices otherwise: a cold
+    ``insitu query`` makes one product and never imports torch (2 s of its start).
+
     Example:
         >>> search = SceneSearch(scene, encoder)
         >>> result = search("things that might be dangerous to babies")
@@ -176,10 +182,11 @@ class SceneSearch:
     def __init__(
         self,
         scene: Scene,
-        encoder: Encoder,
+        encoder: TextEncoder,
         config: QueryConfig | None = None,
         *,
-        text_cache: dict[str, torch.Tensor] | None = None,
+        text_cache: dict[str, np.ndarray] | None = None,
+        use_torch: bool | None = None,
     ) -> None:
         if encoder.name != scene.encoder_name:
             raise InsituError(
@@ -195,19 +202,20 @@ class SceneSearch:
         # 615k vertices), and a stored scene's map is read in place, not copied.
         # Similarities differ from float32's by under 1e-4 (standardised: 0.004).
         self.features = _fp16_rows(scene.cell_features)
-        self.vertex_cell = torch.from_numpy(np.asarray(scene.vertex_cell, dtype=np.int64))
+        self.vertex_cell = np.asarray(scene.vertex_cell, dtype=np.intp)
         self.has_feature, g = _nonzero_and_sum(self.features, self.vertex_cell)
-        self.global_feature = g / g.norm().clamp(min=1e-12)
+        self.global_feature = g / max(float(np.linalg.norm(g)), 1e-12)
+        self.use_torch = "torch" in sys.modules if use_torch is None else bool(use_torch)
         self.vertex_object = np.asarray(scene.vertex_object)
         self.object_features = _object_features(scene)  # (K + 1, D), row 0: no object
-        self._text_cache: dict[str, torch.Tensor] = {} if text_cache is None else text_cache
+        self._text_cache: dict[str, np.ndarray] = {} if text_cache is None else text_cache
         """Prompt embeddings by text; shareable by searchers of one encoder and template (a
         live session's scene is built again as frames arrive, its texts stay embedded)."""
         self.negatives = list(scene.vocabulary.names)
         self.vertex_class = np.asarray(scene.vertex_class, dtype=np.int64)
         # The encoder's similarity scale, for spreading text-to-class similarities.
         self.text_temperature = float(getattr(encoder, "zero_shot_temperature", 0.01))
-        self._class_prompts: torch.Tensor | None = None
+        self._class_prompts: np.ndarray | None = None
         """(C, D) the vocabulary's prompt embeddings, stacked on the first search that
         blends labels (the same every query)."""
         self._unranked = set() if self.config.include_stuff else _structure_classes(scene)
@@ -219,14 +227,14 @@ class SceneSearch:
         self._prior_vertices = self.config.prior_area_m2 * density
         """The size prior of :meth:`_rank` in vertices (``prior_area_m2`` at this density)."""
 
-    def embed(self, texts: list[str]) -> torch.Tensor:
-        """(N, D) prompt embeddings, cached per text."""
+    def embed(self, texts: list[str]) -> np.ndarray:
+        """(N, D) float32 prompt embeddings, cached per text."""
         missing = [t for t in dict.fromkeys(texts) if t not in self._text_cache]
         if missing:
             emb = self.encoder.encode_text([self.config.template.format(t) for t in missing])
-            for t, e in zip(missing, emb.float(), strict=True):
+            for t, e in zip(missing, np.asarray(emb, dtype=np.float32), strict=True):
                 self._text_cache[t] = e
-        return torch.stack([self._text_cache[t] for t in texts])
+        return np.stack([self._text_cache[t] for t in texts])
 
     def __call__(self, text: str) -> QueryResult:
         text = text.strip()
@@ -235,19 +243,19 @@ class SceneSearch:
         negatives = [n for n in self.negatives if n.lower() != text.lower()]
         T = self.embed([text, *negatives])  # (1 + K, D)
         if self.config.surgery and len(negatives) > 0:
-            w = torch.softmax(2 * (T @ self.global_feature), dim=0)
+            w = _softmax(2 * (T @ self.global_feature))
             w = w / w.mean()
             Tw = w[:, None] * T
             direction = Tw[0] - Tw.mean(0)
         else:
             direction = T[0]
-        cell_sim = (self.features @ direction.half()).float()  # (M,): each cell once
-        sim = cell_sim[self.vertex_cell].numpy()  # (V,)
-        obj_sim = (self.object_features @ direction).numpy()  # (K + 1,)
+        cell_sim = _cell_scores(self.features, direction, self.use_torch)  # (M,): each once
+        sim = cell_sim[self.vertex_cell]  # (V,)
+        obj_sim = self.object_features @ direction  # (K + 1,)
         has_obj = self.vertex_object > 0
         a = self.config.object_blend
         sim = np.where(has_obj, (1 - a) * sim + a * obj_sim[self.vertex_object], sim)
-        ok = self.has_feature.numpy()
+        ok = self.has_feature
         sim = np.where(ok, sim, np.nan).astype(np.float32)
         mu = float(np.nanmean(sim)) if ok.any() else 0.0
         sd = float(np.nanstd(sim)) if ok.any() else 1.0
@@ -259,12 +267,11 @@ class SceneSearch:
         objects = self._rank(z, relevance)
         return QueryResult(text, relevance, z, objects, negatives, 1.0 / self.config.full_z)
 
-    def _with_labels(self, z: np.ndarray, text_emb: torch.Tensor, ok: np.ndarray) -> np.ndarray:
+    def _with_labels(self, z: np.ndarray, text_emb: np.ndarray, ok: np.ndarray) -> np.ndarray:
         """``z`` blended with the standardised label evidence, standardised again."""
         if self._class_prompts is None:
             self._class_prompts = self.embed(list(self.scene.vocabulary.names))
-        affinity = torch.softmax((self._class_prompts @ text_emb) / self.text_temperature, dim=0)
-        affinity = affinity.numpy()
+        affinity = _softmax((self._class_prompts @ text_emb) / self.text_temperature)
         labelled = ok & (self.vertex_class >= 0)
         if not labelled.any():
             return z
@@ -312,21 +319,45 @@ def _structure_classes(scene: Scene) -> set[int]:
     return {int(i) for classes in role_classes(scene.vocabulary).values() for i in classes}
 
 
-def _object_features(scene: Scene) -> torch.Tensor:
+def _object_features(scene: Scene) -> np.ndarray:
     """(K + 1, D) float32 object vectors, row 0 and objects without features zero: the unit
     mean feature of each object's surface voxels, averaged half and half with its
     object-centred views' feature where it has one (similarity is linear, so this is the
     mean of the two similarities)."""
-    from insitu.scene.appearance import object_feature_sums
-
     out = object_feature_sums(scene)
     out[0] = 0
-    out = torch.nn.functional.normalize(out, dim=1)
+    out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
     views = scene.object_features
     if views is not None and len(views) == len(out):
-        views = torch.from_numpy(np.asarray(views, dtype=np.float32))
-        viewed = (views.abs().sum(1) > 0)[:, None]
-        out = torch.where(viewed, 0.5 * (out + views), out)
+        views = np.asarray(views, dtype=np.float32)
+        viewed = (np.abs(views).sum(1) > 0)[:, None]
+        out = np.where(viewed, 0.5 * (out + views), out)
+    return out.astype(np.float32, copy=False)
+
+
+def _softmax(x: np.ndarray) -> np.ndarray:
+    e = np.exp(x - x.max())
+    return e / e.sum()
+
+
+CELL_SLICE = 8192
+"""Cells converted from fp16 at a time by the numpy product (3 MB of float32 at 384-d)."""
+
+
+def _cell_scores(F: np.ndarray, direction: np.ndarray, use_torch: bool) -> np.ndarray:
+    """(M,) float32 ``F @ direction`` of the (M, D) fp16 cell table: in torch's fp16 kernels
+    (similarities within 1e-4 of float32's; standardised 0.004), or in numpy, a slice of
+    cells converted to float32 at a time (no float32 copy of the table)."""
+    if use_torch:
+        import torch
+
+        with warnings.catch_warnings():  # torch warns that a read-only map stays read-only
+            warnings.filterwarnings("ignore", message=".*not writable.*", category=UserWarning)
+            table = torch.from_numpy(F)
+        return (table @ torch.from_numpy(direction).half()).float().numpy()
+    out = np.empty(len(F), dtype=np.float32)
+    for i in range(0, len(F), CELL_SLICE):
+        np.matmul(F[i : i + CELL_SLICE].astype(np.float32), direction, out=out[i : i + CELL_SLICE])
     return out
 
 
@@ -345,38 +376,29 @@ def turbo(x: np.ndarray) -> np.ndarray:
     return np.clip(np.stack([r, g, b], axis=-1), 0, 1)
 
 
-def _fp16_rows(a) -> torch.Tensor:
-    """(M, D) fp16 tensor of a feature array, sharing its memory when it is fp16 already
-    (in memory, or a stored scene's read-only memory map); other dtypes are copied as fp16.
+def _fp16_rows(a) -> np.ndarray:
+    """(M, D) fp16 rows of a feature array, itself when it is fp16 already (in memory, or a
+    stored scene's read-only memory map); other dtypes are copied as fp16.
 
     A stored scene's features are not copied: the copy and the map's pages read to make it
     were twice the features in memory (0.95 GB for a 2 cm room's 615k vertex rows), and the
     map's pages are the page cache's, which the system can take back from an idle server.
     The searcher only reads these rows (a product and sums), never writes them."""
     a = np.asarray(a)
-    if a.dtype != np.float16:
-        return torch.from_numpy(np.array(a, dtype=np.float16))
-    if a.flags.writeable:
-        return torch.from_numpy(a)
-    with warnings.catch_warnings():  # torch warns that a read-only array stays read-only
-        warnings.filterwarnings("ignore", message=".*not writable.*", category=UserWarning)
-        return torch.from_numpy(a)
+    return a if a.dtype == np.float16 else np.array(a, dtype=np.float16)
 
 
-def _nonzero_and_sum(
-    F: torch.Tensor, vertex_cell: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
+def _nonzero_and_sum(F: np.ndarray, vertex_cell: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Which vertices have a non-zero feature row of the fp16 cell table ``F`` (V,) and the
     float32 mean of their rows (D,), each cell's row counted once per vertex on it: the
     test on the bit patterns (-0 counts as 0), the weighted sum accumulated in float32 a
     slice of cells at a time (no float32 copy of ``F``)."""
-    bits = F.numpy().view(np.uint16)
+    bits = F.view(np.uint16)
     has_cell = np.empty(len(bits), dtype=bool)
-    per_cell = torch.bincount(vertex_cell, minlength=len(bits)).to(torch.float32)
-    total = torch.zeros(F.shape[1], dtype=torch.float32)
-    step = 4096
-    for i in range(0, len(bits), step):
-        has_cell[i : i + step] = nonzero_cells(bits[i : i + step])
-        total += per_cell[i : i + step] @ F[i : i + step].float()
-    has = torch.from_numpy(has_cell)[vertex_cell]
+    per_cell = np.bincount(vertex_cell, minlength=len(bits)).astype(np.float32)
+    total = np.zeros(F.shape[1], dtype=np.float32)
+    for i in range(0, len(bits), CELL_SLICE):
+        has_cell[i : i + CELL_SLICE] = nonzero_cells(bits[i : i + CELL_SLICE])
+        total += per_cell[i : i + CELL_SLICE] @ F[i : i + CELL_SLICE].astype(np.float32)
+    has = has_cell[vertex_cell]
     return has, total / max(int(has.sum()), 1)

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -139,7 +141,10 @@ def test_query_writes_a_heat_map_only_when_asked(redkitchen, tmp_path, monkeypat
     args = ["process", str(redkitchen), "--max-frames", "2", "--stride", "20", "--voxel", "0.08"]
     args += ["--data", str(data), "--space", "k", "--create", "--encoder", "bridge:lite0"]
     assert main([*args, "--no-object-views", "--no-progress", "--no-cache"]) == 0
-    assert not (tmp_path / "xdg").exists()  # --no-cache: nothing written
+    # --no-cache: no feature map or text written (the bridge keeps its 1000 class-name
+    # embeddings in the user cache folder all the same, when this process embedded them)
+    written = {p.parent.name for p in (tmp_path / "xdg").glob("**/*.np*")}
+    assert written <= {"bridge-classes"}, written
     assert "feature_cache" not in Store(data).get_version("k", "latest").manifest["timings"]
     monkeypatch.chdir(tmp_path)
     capsys.readouterr()
@@ -150,6 +155,23 @@ def test_query_writes_a_heat_map_only_when_asked(redkitchen, tmp_path, monkeypat
     out = tmp_path / "heat.glb"
     assert main(["query", "--data", str(data), "k", "a chair", "--out", str(out)]) == 0
     assert out.stat().st_size > 0 and f"heat map -> {out}" in capsys.readouterr().out
+
+    # A cold process searches without torch (numpy MiniLM, numpy products over the fp16
+    # cells) and ranks as this process does with torch's kernels.
+    probe = (
+        "import atexit, json, sys\n"
+        "atexit.register(lambda: print(json.dumps('torch' in sys.modules), file=sys.__stderr__))\n"
+        "from insitu.cli import main\n"
+        f"sys.exit(main({['query', '--data', str(data), 'k', 'a chair', '--json', '--no-server']!r}))\n"
+    )
+    cold = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+    assert cold.returncode == 0, cold.stderr
+    assert json.loads(cold.stderr.strip().splitlines()[-1]) is False, "the search imported torch"
+    got = json.loads(cold.stdout)["objects"]
+    assert [o["key"] for o in got] == [o["key"] for o in res["objects"]]
+    assert [o["score"] for o in got] == pytest.approx(
+        [o["score"] for o in res["objects"]], abs=2e-3
+    )
 
 
 @pytest.mark.parametrize(

@@ -25,13 +25,15 @@ class TestZeroShot:
         ("photo", "text"), [("chelsea", "a cat"), ("coffee", "a cup of coffee")]
     )
     def test_photo_matches_its_text(self, lite0, photo, text):
-        sims = lite0.encode_text(TEXTS) @ mean_feature(lite0, getattr(skdata, photo)())
+        sims = torch.as_tensor(lite0.encode_text(TEXTS)) @ mean_feature(
+            lite0, getattr(skdata, photo)()
+        )
         assert TEXTS[int(sims.argmax())] == text, dict(zip(TEXTS, sims.tolist(), strict=True))
 
     def test_coffee_query_ranks_coffee_photo_first(self, lite0):
         photos = [skdata.chelsea(), skdata.coffee(), skdata.rocket(), skdata.astronaut()]
         feats = torch.stack([mean_feature(lite0, p) for p in photos])
-        query = lite0.encode_text(["a cup of coffee"])[0]
+        query = torch.as_tensor(lite0.encode_text(["a cup of coffee"]))[0]
         assert int((feats @ query).argmax()) == 1
 
     def test_whole_crops_match_their_text(self, lite0):
@@ -44,7 +46,7 @@ class TestZeroShot:
         emb = lite0.encode_images(crops)
         assert emb.shape == (4, 384)
         torch.testing.assert_close(emb.norm(dim=1), torch.ones(4))
-        text = lite0.encode_text(TEXTS)
+        text = torch.as_tensor(lite0.encode_text(TEXTS))
         assert int((emb[1] @ text.T).argmax()) == 1  # the coffee crop: "a cup of coffee"
         assert int((emb @ text[1]).argmax()) == 1  # "a cup of coffee": the coffee crop
 
@@ -59,15 +61,16 @@ class TestTextEmbedder:
     def test_matches_sentence_transformers_reference(self, lite0):
         # Values from sentence-transformers' all-MiniLM-L6-v2 (encode, normalize_embeddings).
         e = lite0.encode_text(["a cup of coffee", "espresso", "a rocket"])
-        ref = torch.tensor([-0.033568, 0.06589, 0.02798, 0.115837])
-        assert torch.allclose(e[0, :4], ref, atol=1e-5)
+        assert isinstance(e, np.ndarray) and e.dtype == np.float32
+        ref = np.array([-0.033568, 0.06589, 0.02798, 0.115837])
+        np.testing.assert_allclose(e[0, :4], ref, atol=1e-5)
         sims = e @ e.T
         assert sims[0, 1] == pytest.approx(0.463351, abs=1e-5)
         assert sims[0, 2] == pytest.approx(0.343725, abs=1e-5)
 
     def test_long_and_empty_texts(self, lite0):
         e = lite0.encode_text(["word " * 600, ""])
-        assert e.shape == (2, 384) and torch.isfinite(e).all()
+        assert e.shape == (2, 384) and np.isfinite(e).all()
 
     def test_texts_need_no_image_side(self):
         """A search embeds texts only: the classifier and the 1000 class embeddings (seconds

@@ -78,7 +78,7 @@ class TestCachedEncoder:
         enc = CachedEncoder(fake, tmp_path)
         a = enc.encode_text(["a", "b"])
         b = enc.encode_text(["b", "a"])
-        assert fake.text_calls == 1 and torch.equal(a[0], b[1])
+        assert fake.text_calls == 1 and np.array_equal(a[0], b[1])
         assert enc.encode_text([]).shape == (0, 16)
 
     def test_passes_extras_through(self, tmp_path):
@@ -144,8 +144,10 @@ class TestTextMemo:
         fake.zero_shot_temperature = 0.3
         memo = TextMemo(fake, max_texts=2)
         a = memo.encode_text(["a", "b", "a"])
-        assert fake.text_calls == 1 and torch.equal(a[0], a[2])
-        assert torch.equal(memo.encode_text(["b"])[0], a[1]) and fake.text_calls == 1
+        # numpy whatever the encoder returns (the fake: torch), so a search needs no torch
+        assert isinstance(a, np.ndarray) and a.dtype == np.float32
+        assert fake.text_calls == 1 and np.array_equal(a[0], a[2])
+        assert np.array_equal(memo.encode_text(["b"])[0], a[1]) and fake.text_calls == 1
         memo.encode_text(["c"])  # over max_texts: "a", the least recently used, is dropped
         memo.encode_text(["b"])
         assert fake.text_calls == 2
@@ -159,11 +161,11 @@ class TestTextMemo:
         fake = FakeEncoder()
         first = TextMemo(fake, root=tmp_path).encode_text(["a cat", "a dog"])
         again = TextMemo(fake, root=tmp_path)  # what a new process builds
-        assert torch.equal(again.encode_text(["a dog", "a cat"]), first.flip(0))
+        assert np.array_equal(again.encode_text(["a dog", "a cat"]), first[::-1])
         assert fake.text_calls == 1
         (path,) = [p for p in again.folder.iterdir() if p.name == again._path("a cat").name]
         path.write_bytes(b"not an array")  # unreadable: embedded again, not an error
-        assert torch.equal(TextMemo(fake, root=tmp_path).encode_text(["a cat"])[0], first[0])
+        assert np.array_equal(TextMemo(fake, root=tmp_path).encode_text(["a cat"])[0], first[0])
         assert fake.text_calls == 2
         other = FakeEncoder("fake-b")  # another encoder never reads these
         TextMemo(other, root=tmp_path).encode_text(["a cat"])

@@ -42,6 +42,8 @@ class TestProtocol:
     def test_text_unit_vectors(self, encoders, backend):
         enc = encoders[backend]
         t = enc.encode_text(["a chair", "a dining table", "a chair"])
+        assert isinstance(t, np.ndarray | torch.Tensor)  # on the CPU, either (the protocol)
+        t = torch.as_tensor(t)
         assert t.shape == (3, enc.dim) and t.dtype == torch.float32 and t.device.type == "cpu"
         assert torch.allclose(t.norm(dim=1), torch.ones(3), atol=1e-4)
         assert torch.allclose(t[0], t[2], atol=1e-6)

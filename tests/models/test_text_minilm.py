@@ -1,12 +1,15 @@
-"""The default text embedder (MiniLM) under concurrent use: one instance serves every search
-thread of the server, so encoding new texts from several threads at once must give exactly
-what one thread gives."""
+"""The default text embedder (MiniLM, in numpy): the same sentence vectors as the BERT of
+torch's own attention and GELU, and under concurrent use (one instance serves every search
+thread of the server) exactly what one thread gives."""
 
 from __future__ import annotations
 
 import threading
 
+import numpy as np
+import pytest
 import torch
+import torch.nn.functional as F
 
 from insitu.models.text_minilm import MiniLMText
 
@@ -16,12 +19,61 @@ def _texts(worker: int, n: int) -> list[str]:
     return [f"object {worker}-{i} " + "with many words " * ((i * 7 + worker) % 9) for i in range(n)]
 
 
-def test_concurrent_encodes_of_new_texts_match_one_thread():
-    model = MiniLMText()
+@pytest.fixture(scope="module")
+def model() -> MiniLMText:
+    return MiniLMText()
+
+
+def _torch_sentence_vectors(model: MiniLMText, texts: list[str]) -> np.ndarray:
+    """A reference in torch's ops (scaled_dot_product_attention, exact GELU, layer_norm) on
+    the same weights, padded batch and mean pooling as sentence-transformers."""
+    p = {k: torch.from_numpy(v) for k, v in model.model.p.items()}
+    heads, eps = model.model.heads, model.model.eps
+    tokens = [e.ids for e in model.tokenizer.encode_batch(texts)]
+    width = max(map(len, tokens))
+    ids = torch.zeros(len(texts), width, dtype=torch.long)
+    mask = torch.zeros(len(texts), width, dtype=torch.bool)
+    for row, t in enumerate(tokens):
+        ids[row, : len(t)] = torch.tensor(t)
+        mask[row, : len(t)] = True
+
+    def lin(x, key):
+        return F.linear(x, p[key + ".weight"], p[key + ".bias"])
+
+    def ln(x, key):
+        return F.layer_norm(x, x.shape[-1:], p[key + ".weight"], p[key + ".bias"], eps)
+
+    e = "embeddings."
+    x = p[e + "word_embeddings.weight"][ids] + p[e + "position_embeddings.weight"][:width]
+    x = ln(x + p[e + "token_type_embeddings.weight"][0], e + "LayerNorm")
+    n = len(texts)
+    for i in range(model.model.layers):
+        pre = f"encoder.layer.{i}."
+        q, k, v = (
+            lin(x, pre + f"attention.self.{name}").view(n, width, heads, -1).transpose(1, 2)
+            for name in ("query", "key", "value")
+        )
+        ctx = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :])
+        ctx = ctx.transpose(1, 2).reshape(n, width, -1)
+        x = ln(lin(ctx, pre + "attention.output.dense") + x, pre + "attention.output.LayerNorm")
+        h = F.gelu(lin(x, pre + "intermediate.dense"))
+        x = ln(lin(h, pre + "output.dense") + x, pre + "output.LayerNorm")
+    m = mask.unsqueeze(-1).float()
+    return F.normalize((x * m).sum(1) / m.sum(1), dim=-1).numpy()
+
+
+def test_numpy_bert_matches_torch_ops(model):
+    texts = ["a chair", "things that might be dangerous to babies", "x", *_texts(0, 6)]
+    got = model.encode(texts)
+    assert got.dtype == np.float32 and got.shape == (len(texts), 384)
+    np.testing.assert_allclose(got, _torch_sentence_vectors(model, texts), atol=2e-6)
+
+
+def test_concurrent_encodes_of_new_texts_match_one_thread(model):
     n_threads, per_thread = 4, 40
     batches = [_texts(w, per_thread) for w in range(n_threads)]
     expected = [model.encode(b) for b in batches]
-    results: dict[int, list[torch.Tensor]] = {w: [] for w in range(n_threads)}
+    results: dict[int, list[np.ndarray]] = {w: [] for w in range(n_threads)}
     errors: list[BaseException] = []
     start = threading.Barrier(n_threads)
 
@@ -40,13 +92,11 @@ def test_concurrent_encodes_of_new_texts_match_one_thread():
         t.join()
     assert not errors, errors
     for w in range(n_threads):
-        got = torch.cat(results[w])
-        assert torch.allclose(got, expected[w], atol=1e-5), w
+        np.testing.assert_allclose(np.concatenate(results[w]), expected[w], atol=1e-5)
 
 
-def test_batched_and_single_encodes_agree():
-    model = MiniLMText()
+def test_batched_and_single_encodes_agree(model):
     texts = ["a chair", "things that might be dangerous to babies", "x"]
-    single = torch.cat([model.encode([t]) for t in texts])
-    assert torch.allclose(model.encode(texts), single, atol=1e-5)
-    assert torch.allclose(single.norm(dim=1), torch.ones(3), atol=1e-5)
+    single = np.concatenate([model.encode([t]) for t in texts])
+    np.testing.assert_allclose(model.encode(texts), single, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(single, axis=1), np.ones(3), atol=1e-5)

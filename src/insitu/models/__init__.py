@@ -1,42 +1,10 @@
 """Vision-language encoders, segmenters and vocabularies, behind one protocol.
 
-Heavy backends (OpenCLIP, the bridge's networks) are imported only when an encoder is built.
+Heavy backends (OpenCLIP, the bridge's networks) are imported only when an encoder is built,
+and each name here loads with its submodule on first use (the names: ``__init__.pyi``): a
+search reads the registry and the bridge's text side, never torch.
 """
 
-from insitu.models.base import Encoder, FeatureMap, WeightsNotFound
-from insitu.models.cache import CachedEncoder, FeatureCache, default_cache_dir, frame_hash
-from insitu.models.registry import (
-    EncoderInfo,
-    list_encoders,
-    load_encoder,
-    register_encoder,
-    unregister_encoder,
-)
-from insitu.models.segment import (
-    Segmenter,
-    ZeroShotSegmenter,
-    load_segmenter,
-    register_segmenter,
-)
-from insitu.models.vocabulary import Vocabulary, coco_panoptic
+import lazy_loader
 
-__all__ = [
-    "CachedEncoder",
-    "Encoder",
-    "EncoderInfo",
-    "FeatureCache",
-    "FeatureMap",
-    "Segmenter",
-    "Vocabulary",
-    "WeightsNotFound",
-    "ZeroShotSegmenter",
-    "coco_panoptic",
-    "default_cache_dir",
-    "frame_hash",
-    "list_encoders",
-    "load_encoder",
-    "load_segmenter",
-    "register_encoder",
-    "register_segmenter",
-    "unregister_encoder",
-]
+__getattr__, __dir__, __all__ = lazy_loader.attach_stub(__name__, __file__)

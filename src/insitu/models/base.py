@@ -1,12 +1,18 @@
-"""The encoder protocol every vision-language backend implements, and its feature-map type."""
+"""The encoder protocol every vision-language backend implements, and its feature-map type.
+
+Torch is imported where a feature map is made, not here: a search (the text side of an
+encoder, :class:`TextEncoder`) runs without it.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
-import torch
+
+if TYPE_CHECKING:
+    import torch
 
 from insitu.errors import NotFound, ShapeError
 
@@ -57,6 +63,8 @@ class FeatureMap:
     def regular(features: torch.Tensor, image_hw: tuple[int, int]) -> FeatureMap:
         """A map whose (h, w) cells evenly tile the image (cell centres at cell-box centres),
         as a CNN's or ViT's last feature map does."""
+        import torch
+
         h, w, _ = features.shape
         H, W = image_hw
         x = (torch.arange(w, dtype=torch.float32) + 0.5) * (W / w) - 0.5
@@ -70,6 +78,19 @@ class FeatureMap:
             self.x.detach().float().cpu().numpy(),
             self.y.detach().float().cpu().numpy(),
         )
+
+
+@runtime_checkable
+class TextEncoder(Protocol):
+    """The text side of an encoder: all a search needs (see :class:`Encoder`)."""
+
+    name: str
+    dim: int
+
+    def encode_text(self, texts: list[str]) -> np.ndarray | torch.Tensor:
+        """(N, D) float32 unit vectors on the CPU: a numpy array (the bridge) or a torch
+        tensor (OpenCLIP); read them with ``np.asarray`` or ``torch.as_tensor``."""
+        ...
 
 
 @runtime_checkable
@@ -89,8 +110,8 @@ class Encoder(Protocol):
     dim: int
     """Feature dimension D."""
 
-    def encode_text(self, texts: list[str]) -> torch.Tensor:
-        """(N, D) float32 unit vectors, on the CPU."""
+    def encode_text(self, texts: list[str]) -> np.ndarray | torch.Tensor:
+        """(N, D) float32 unit vectors on the CPU, as :meth:`TextEncoder.encode_text`."""
         ...
 
     def encode_image_dense(self, rgb: np.ndarray) -> FeatureMap:

@@ -27,11 +27,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from insitu import __version__
 from insitu.models.base import Encoder, FeatureMap
-from insitu.models.tiling import check_rgb
 
 CACHE_ENV = "INSITU_CACHE"
 
@@ -49,6 +47,8 @@ def default_cache_dir() -> Path:
 
 def frame_hash(rgb: np.ndarray) -> str:
     """Content hash (hex) of one (H, W, 3) uint8 image: its shape and its pixels."""
+    from insitu.models.tiling import check_rgb  # (tiling's torch stays out of a search)
+
     rgb = check_rgb(rgb)
     h = hashlib.blake2b(digest_size=16)
     h.update(f"{rgb.shape}".encode())
@@ -113,6 +113,8 @@ class FeatureCache:
         if not path.is_file():
             self.stats.misses += 1
             return None
+        import torch
+
         try:
             with np.load(path, allow_pickle=False) as z:
                 feats, x, y, hw = z["features"], z["x"], z["y"], z["image_hw"]
@@ -167,7 +169,8 @@ class TextMemo:
     repeated queries), at most ``max_texts`` of them in memory, least recently used dropped
     first, and on disk under ``root`` when given (the feature cache's folder for this encoder,
     ``texts/<hash>.npy``), so a new process embeds only texts never seen before; everything
-    else passes through to the wrapped encoder.
+    else passes through to the wrapped encoder. Embeddings come back as (N, D) float32 numpy
+    arrays whatever the encoder returns (a search then needs no torch).
     """
 
     def __init__(
@@ -182,13 +185,13 @@ class TextMemo:
             if root is None
             else Path(root).expanduser() / _slug(encoder_key(encoder)) / "texts"
         )
-        self._texts: OrderedDict[str, torch.Tensor] = OrderedDict()
+        self._texts: OrderedDict[str, np.ndarray] = OrderedDict()
         self._lock = threading.Lock()
 
     def _path(self, text: str) -> Path:
         return self.folder / f"{hashlib.blake2b(text.encode(), digest_size=16).hexdigest()}.npy"
 
-    def _read(self, texts: list[str]) -> dict[str, torch.Tensor]:
+    def _read(self, texts: list[str]) -> dict[str, np.ndarray]:
         out = {}
         for t in texts if self.folder is not None else ():
             try:
@@ -196,10 +199,10 @@ class TextMemo:
             except (OSError, ValueError):  # absent or unreadable: embed it again
                 continue
             if v.shape == (self.dim,) and v.dtype == np.float32:
-                out[t] = torch.from_numpy(v)
+                out[t] = v
         return out
 
-    def _write(self, fresh: dict[str, torch.Tensor]) -> None:
+    def _write(self, fresh: dict[str, np.ndarray]) -> None:
         if self.folder is None or not fresh:
             return
         try:
@@ -207,7 +210,7 @@ class TextMemo:
             for t, v in fresh.items():
                 path = self._path(t)
                 tmp = path.with_name(f".{path.stem}.{os.getpid()}.{threading.get_ident()}.tmp.npy")
-                np.save(tmp, v.detach().float().cpu().numpy())
+                np.save(tmp, v)
                 os.replace(tmp, path)
         except OSError:  # a read-only or full cache only costs the next process the embedding
             pass
@@ -217,9 +220,9 @@ class TextMemo:
             raise AttributeError(item)
         return getattr(self.encoder, item)
 
-    def encode_text(self, texts: list[str]) -> torch.Tensor:
+    def encode_text(self, texts: list[str]) -> np.ndarray:
         if not texts:
-            return torch.zeros(0, self.dim)
+            return np.zeros((0, self.dim), dtype=np.float32)
         unique = list(dict.fromkeys(texts))
         with self._lock:
             known = {t: self._texts[t] for t in unique if t in self._texts}
@@ -228,7 +231,8 @@ class TextMemo:
         known |= self._read(missing)
         missing = [t for t in missing if t not in known]
         if missing:
-            fresh = dict(zip(missing, self.encoder.encode_text(missing), strict=True))
+            emb = np.asarray(self.encoder.encode_text(missing), dtype=np.float32)
+            fresh = dict(zip(missing, emb, strict=True))
             self._write(fresh)
             known |= fresh
         with self._lock:
@@ -237,7 +241,7 @@ class TextMemo:
                 self._texts.move_to_end(t)
             while len(self._texts) > self.max_texts:
                 self._texts.popitem(last=False)
-        return torch.stack([known[t] for t in texts])
+        return np.stack([known[t] for t in texts])
 
 
 class CachedEncoder:
@@ -272,7 +276,7 @@ class CachedEncoder:
             raise AttributeError(item)
         return getattr(self.encoder, item)
 
-    def encode_text(self, texts: list[str]) -> torch.Tensor:
+    def encode_text(self, texts: list[str]) -> np.ndarray:
         return self._texts.encode_text(texts)
 
     def encode_image_dense(self, rgb: np.ndarray) -> FeatureMap:

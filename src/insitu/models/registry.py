@@ -20,10 +20,14 @@ from pathlib import Path
 from typing import Any
 
 from insitu.errors import ConfigError
-from insitu.models.base import Encoder, WeightsNotFound
+from insitu.models.base import Encoder, TextEncoder, WeightsNotFound
 
 EncoderFactory = Callable[..., Encoder]
 """``factory(arg: str, *, device=None, options: dict | None = None) -> Encoder``."""
+TextEncoderFactory = Callable[..., TextEncoder]
+"""``factory(arg: str, *, device=None, options: dict | None = None) -> TextEncoder``: the
+encoder's text side alone, when it loads faster than the whole encoder (see
+:func:`load_text_encoder`)."""
 
 
 @dataclass(frozen=True)
@@ -41,6 +45,7 @@ class EncoderInfo:
 class _Entry:
     factory: EncoderFactory
     describe: Callable[[], list[EncoderInfo]] | None = None
+    text_factory: TextEncoderFactory | None = None
 
 
 _REGISTRY: dict[str, _Entry] = {}
@@ -52,6 +57,7 @@ def register_encoder(
     factory: EncoderFactory,
     *,
     describe: Callable[[], list[EncoderInfo]] | None = None,
+    text_factory: TextEncoderFactory | None = None,
 ) -> None:
     """Make ``prefix`` (and ``prefix:ARG``) loadable by :func:`load_encoder`; a later
     registration of the same prefix replaces the earlier one.
@@ -60,10 +66,12 @@ def register_encoder(
         prefix: the spec's part before the first ``:`` (letters, digits, ``_``, ``-``).
         factory: builds the encoder, see the module docstring.
         describe: optional, lists concrete specs and whether their weights are present.
+        text_factory: optional, builds the encoder's text side alone (same name, cache key
+            and text embeddings) for :func:`load_text_encoder`.
     """
     if not prefix or not all(c.isalnum() or c in "_-" for c in prefix):
         raise ConfigError(f"encoder prefix must be letters, digits, '_' or '-', got {prefix!r}")
-    _REGISTRY[prefix] = _Entry(factory, describe)
+    _REGISTRY[prefix] = _Entry(factory, describe, text_factory)
 
 
 def unregister_encoder(prefix: str) -> None:
@@ -114,6 +122,22 @@ def load_encoder(
 
         encoder = CachedEncoder(encoder, cache_dir)
     return encoder
+
+
+def load_text_encoder(
+    spec: str, *, device=None, options: Mapping[str, Any] | None = None
+) -> TextEncoder:
+    """The text side of the encoder named by ``spec``: what a search needs. Encoders that
+    register a ``text_factory`` (the bridge: numpy MiniLM, no torch) load only it; the
+    others load whole, as :func:`load_encoder`.
+
+    Raises:
+        ConfigError, WeightsNotFound: as :func:`load_encoder`.
+    """
+    prefix, _, arg = spec.strip().partition(":")
+    entry = _entry(prefix)
+    factory = entry.text_factory or entry.factory
+    return factory(arg, device=device, options=dict(options or {}))
 
 
 def list_encoders() -> list[EncoderInfo]:
@@ -230,17 +254,29 @@ def _convert(value: Any, hint: Any, where: str) -> Any:
 # --- built-in backends --------------------------------------------------------------------
 
 
-def _bridge_factory(arg: str, *, device=None, options: dict | None = None) -> Encoder:
-    from insitu.models.bridge import BridgeConfig, BridgeEncoder
+def _bridge_config(arg: str, options: dict | None):
+    from insitu.models.bridge_text import BridgeConfig
 
     opts = dict(options or {})
     if arg:
         opts["variant"] = arg
-    return BridgeEncoder(config_from_options(BridgeConfig, opts, where="bridge"), device=device)
+    return config_from_options(BridgeConfig, opts, where="bridge")
+
+
+def _bridge_factory(arg: str, *, device=None, options: dict | None = None) -> Encoder:
+    from insitu.models.bridge import BridgeEncoder
+
+    return BridgeEncoder(_bridge_config(arg, options), device=device)
+
+
+def _bridge_text_factory(arg: str, *, device=None, options: dict | None = None) -> TextEncoder:
+    from insitu.models.bridge_text import BridgeText
+
+    return BridgeText(_bridge_config(arg, options))
 
 
 def _bridge_describe() -> list[EncoderInfo]:
-    from insitu.models.bridge import efficientnet_weights_path
+    from insitu.models.bridge_text import efficientnet_weights_path
     from insitu.models.text_minilm import minilm_dir
 
     out = []
@@ -305,7 +341,9 @@ def _openclip_describe() -> list[EncoderInfo]:
     return out
 
 
-register_encoder("bridge", _bridge_factory, describe=_bridge_describe)
+register_encoder(
+    "bridge", _bridge_factory, describe=_bridge_describe, text_factory=_bridge_text_factory
+)
 register_encoder("openclip", _openclip_factory, describe=_openclip_describe)
 
 __all__ = [

@@ -76,7 +76,7 @@ class ZeroShotSegmenter:
             raise ConfigError(f"temperature must be > 0, got {self.temperature}")
         self.name = f"zeroshot[{encoder.name}]"
         prompts = [template.format(n) for n in self.vocabulary.names]
-        self.text_embeddings = encoder.encode_text(prompts).float()  # (C, D)
+        self.text_embeddings = torch.as_tensor(encoder.encode_text(prompts)).float()  # (C, D)
 
     def probabilities(self, features: FeatureMap) -> FeatureMap:
         """(h, w, D) unit features -> (h, w, C) class probabilities on the same cells."""

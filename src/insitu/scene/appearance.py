@@ -24,7 +24,7 @@ import torch
 from insitu.capture.frame import Frame
 from insitu.models.crops import encode_regions
 from insitu.scene import calibrate as cal
-from insitu.scene.scene import Scene, assign_keys
+from insitu.scene.scene import Scene, assign_keys, object_feature_sums
 
 
 @dataclass(frozen=True)
@@ -188,9 +188,9 @@ def add_object_features(
     frames: Iterable[Frame],
     encoder,
     *,
-    text_embeddings: torch.Tensor | None = None,
+    text_embeddings: np.ndarray | torch.Tensor | None = None,
     config: AppearanceConfig | None = None,
-    feature_sums: torch.Tensor | None = None,
+    feature_sums: np.ndarray | None = None,
 ) -> int:
     """Encode each thing object's best views into ``scene.object_features`` and name the
     objects from their pooled surface feature and their views together; returns the number
@@ -231,11 +231,11 @@ def _softmax(logits: np.ndarray) -> np.ndarray:
 
 def name_objects(
     scene: Scene,
-    text_embeddings: torch.Tensor,
+    text_embeddings: np.ndarray | torch.Tensor,
     *,
     temperature: float,
     config: AppearanceConfig | None = None,
-    feature_sums: torch.Tensor | None = None,
+    feature_sums: np.ndarray | None = None,
 ) -> None:
     """Name every thing object by its pooled evidence: the mean feature of its surface
     voxels classified against the vocabulary's prompts as one object (as OpenScene and
@@ -257,10 +257,10 @@ def name_objects(
     objs = [o for o in scene.objects if not o.stuff]
     if not objs or not things.any():
         return
-    T = text_embeddings.float().numpy()
+    T = np.asarray(text_embeddings, dtype=np.float32)
     vo = np.asarray(scene.voxel_object, dtype=np.int64)
     K = len(scene.objects) + 1
-    sums = (feature_sums if feature_sums is not None else object_feature_sums(scene)).numpy()
+    sums = feature_sums if feature_sums is not None else object_feature_sums(scene)
     sums = sums.astype(np.float64)
     size = np.bincount(vo, minlength=K).astype(np.float64)
     ids = np.array([o.object_id for o in objs])
@@ -299,23 +299,3 @@ def name_objects(
     scene.voxel_class = np.where(vo > 0, cls_of[vo], scene.voxel_class).astype(np.int16)
     vobj = np.asarray(scene.vertex_object)
     scene.vertex_class = np.where(vobj > 0, cls_of[vobj], scene.vertex_class).astype(np.int16)
-
-
-def object_feature_sums(scene: Scene) -> torch.Tensor:
-    """(K + 1, D) float32 sums of each object's surface-voxel features (row 0: voxels of no
-    object): each (object, cell) pair's row once, times the voxels of that object on it,
-    the fp16 cell rows taken as float32 a slice at a time rather than copied whole."""
-    n_obj = len(scene.objects) + 1
-    table = np.asarray(scene.cell_features)
-    vo = np.asarray(scene.voxel_object, dtype=np.int64)
-    cell = np.asarray(scene.voxel_cell, dtype=np.int64)
-    pairs, count = np.unique(vo * len(table) + cell, return_counts=True)
-    pair_obj = torch.from_numpy(pairs // len(table))
-    pair_cell = pairs % len(table)
-    weight = torch.from_numpy(count.astype(np.float32))
-    sums = torch.zeros((n_obj, table.shape[1]), dtype=torch.float32)
-    step = 16384
-    for i in range(0, len(pairs), step):
-        part = torch.from_numpy(np.asarray(table[pair_cell[i : i + step]], dtype=np.float32))
-        sums.index_add_(0, pair_obj[i : i + step], part * weight[i : i + step, None])
-    return sums

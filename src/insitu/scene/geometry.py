@@ -5,7 +5,6 @@ from __future__ import annotations
 import weakref
 
 import numpy as np
-import torch
 
 _AXES = np.eye(3, dtype=np.int64)
 # The 13 offsets of the 26-neighbourhood that are lexicographically positive (each pair once).
@@ -22,13 +21,15 @@ def surface_normals(volume, coords: np.ndarray) -> np.ndarray:
     camera stood. Central differences where both neighbours are observed, one-sided where only
     one is; zero rows where neither axis has an observed neighbour.
     """
+    import torch  # the volume's tables are torch's (a search, which loads this, has none)
+
     c = torch.as_tensor(np.asarray(coords, dtype=np.int64))
     # The TSDF at the sampled voxels only (the volume's whole table was 40 MB at 2 cm, at
     # the peak of building a scene); the same quotient as Volume.tsdf.
     tsdf_sum = volume.tsdf_sum.reshape(-1)
     weight = volume.weight.reshape(-1)
 
-    def sample(cc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def sample(cc):
         idx = volume.flat_index(cc)
         ok = idx >= 0
         safe = idx.clamp(min=0)

@@ -105,6 +105,27 @@ def nonzero_cells(table) -> np.ndarray:
     return out
 
 
+def object_feature_sums(scene: Scene) -> np.ndarray:
+    """(K + 1, D) float32 sums of each object's surface-voxel features (row 0: voxels of no
+    object): each (object, cell) pair's row once, times the voxels of that object on it,
+    the fp16 cell rows taken as float32 a slice at a time rather than copied whole."""
+    n_obj = len(scene.objects) + 1
+    table = np.asarray(scene.cell_features)
+    vo = np.asarray(scene.voxel_object, dtype=np.int64)
+    cell = np.asarray(scene.voxel_cell, dtype=np.int64)
+    # Sorted by object, then cell: each slice's pairs of one object are consecutive.
+    pairs, count = np.unique(vo * len(table) + cell, return_counts=True)
+    pair_obj, pair_cell = pairs // len(table), pairs % len(table)
+    weight = count.astype(np.float32)[:, None]
+    sums = np.zeros((n_obj, table.shape[1]), dtype=np.float32)
+    step = 16384
+    for i in range(0, len(pairs), step):
+        part = table[pair_cell[i : i + step]].astype(np.float32) * weight[i : i + step]
+        objects, first = np.unique(pair_obj[i : i + step], return_index=True)
+        sums[objects] += np.add.reduceat(part, first, axis=0)
+    return sums
+
+
 def cells_of_rows(*tables: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
     """A cell table holding every row of ``tables`` as its own cell (after the zero row 0),
     and each table's (n,) int32 rows in it: for features that were never pooled by cell

@@ -6,7 +6,7 @@ from __future__ import annotations
 from functools import lru_cache
 
 from insitu.models.cache import TextMemo, default_cache_dir
-from insitu.models.registry import check_weights, load_encoder
+from insitu.models.registry import check_weights, load_encoder, load_text_encoder
 from insitu.scene.scene import Scene
 from insitu.store import Version
 
@@ -18,11 +18,13 @@ def loaded_encoder(spec: str, device: str | None = None):
 
 
 @lru_cache(maxsize=4)
-def cached_encoder(spec: str, device: str | None = None):
-    """The searching encoder: :func:`loaded_encoder` remembering its text embeddings, in
-    memory and in the user cache folder: every search of every version shares the class-name
-    negatives, and a new process embeds only texts never seen before."""
-    return TextMemo(loaded_encoder(spec, device), root=default_cache_dir())
+def cached_encoder(spec: str, device: str | None = None) -> TextMemo:
+    """The searching encoder: the text side of the spec's encoder
+    (:func:`~insitu.models.registry.load_text_encoder`: the bridge's loads no torch and no
+    image model) remembering its text embeddings, in memory and in the user cache folder:
+    every search of every version shares the class-name negatives, and a new process embeds
+    only texts never seen before."""
+    return TextMemo(load_text_encoder(spec, device=device), root=default_cache_dir())
 
 
 def version_encoder_spec(v: Version, scene: Scene) -> str:

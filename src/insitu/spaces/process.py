@@ -22,9 +22,9 @@ from insitu.models.cache import CachedEncoder, TextMemo
 from insitu.models.registry import full_spec, weights_sha256
 from insitu.models.vocabulary import Vocabulary, coco_panoptic
 from insitu.pipeline import ProcessOptions, ProgressFn, describe_objects, scene_from_volume
-from insitu.scene.appearance import AppearanceConfig, object_feature_sums
+from insitu.scene.appearance import AppearanceConfig
 from insitu.scene.io import load_scene, save_scene, spill_arrays
-from insitu.scene.scene import Scene
+from insitu.scene.scene import Scene, object_feature_sums
 from insitu.spaces.encoders import loaded_encoder
 from insitu.store import Store, Version
 
