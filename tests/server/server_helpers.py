@@ -236,7 +236,8 @@ class MiniLMOracle:
     def encode_text(self, texts):
         import torch
 
-        return torch.nn.functional.normalize(self.text.encode(list(texts)) @ self.proj, dim=-1)
+        text = torch.from_numpy(self.text.encode(list(texts)))
+        return torch.nn.functional.normalize(text @ self.proj, dim=-1)
 
     def encode_image_dense(self, rgb):
         return self.oracle.encode_image_dense(rgb)

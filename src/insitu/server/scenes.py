@@ -76,7 +76,10 @@ class SceneCache:
         with entry.lock:
             if entry.search is None:
                 encoder = self.encoder_for(version_encoder_spec(v, entry.scene))
-                entry.search = SceneSearch(entry.scene, encoder, QueryConfig(top_k=1000))
+                # A server searches many times: torch's fp16 product is worth its import.
+                entry.search = SceneSearch(
+                    entry.scene, encoder, QueryConfig(top_k=1000), use_torch=True
+                )
             return entry.search
 
     def evict_all(self) -> None:
