@@ -32,7 +32,7 @@ import numpy as np
 from insitu.defaults import DEFAULT_TEMPLATE as PROMPT_TEMPLATE
 from insitu.errors import ConfigError, InsituError
 from insitu.models.base import TextEncoder
-from insitu.scene.scene import Scene, nonzero_cells, object_feature_sums
+from insitu.scene.scene import Scene, as_float32, nonzero_cells, object_feature_sums
 
 
 @dataclass(frozen=True)
@@ -340,8 +340,9 @@ def _softmax(x: np.ndarray) -> np.ndarray:
     return e / e.sum()
 
 
-CELL_SLICE = 8192
-"""Cells converted from fp16 at a time by the numpy product (3 MB of float32 at 384-d)."""
+CELL_SLICE = 1024
+"""Cells converted from fp16 at a time by the numpy product (1.5 MB of float32 at 384-d:
+the slice stays in the cache between its conversion and its product)."""
 
 
 def _cell_scores(F: np.ndarray, direction: np.ndarray, use_torch: bool) -> np.ndarray:
@@ -356,8 +357,10 @@ def _cell_scores(F: np.ndarray, direction: np.ndarray, use_torch: bool) -> np.nd
             table = torch.from_numpy(F)
         return (table @ torch.from_numpy(direction).half()).float().numpy()
     out = np.empty(len(F), dtype=np.float32)
+    buf = np.empty((min(CELL_SLICE, len(F)), F.shape[1]), dtype=np.float32)
     for i in range(0, len(F), CELL_SLICE):
-        np.matmul(F[i : i + CELL_SLICE].astype(np.float32), direction, out=out[i : i + CELL_SLICE])
+        rows = as_float32(F[i : i + CELL_SLICE], out=buf[: min(CELL_SLICE, len(F) - i)])
+        np.matmul(rows, direction, out=out[i : i + CELL_SLICE])
     return out
 
 
@@ -399,6 +402,6 @@ def _nonzero_and_sum(F: np.ndarray, vertex_cell: np.ndarray) -> tuple[np.ndarray
     total = np.zeros(F.shape[1], dtype=np.float32)
     for i in range(0, len(bits), CELL_SLICE):
         has_cell[i : i + CELL_SLICE] = nonzero_cells(bits[i : i + CELL_SLICE])
-        total += per_cell[i : i + CELL_SLICE] @ F[i : i + CELL_SLICE].astype(np.float32)
+        total += per_cell[i : i + CELL_SLICE] @ as_float32(F[i : i + CELL_SLICE])
     has = has_cell[vertex_cell]
     return has, total / max(int(has.sum()), 1)

@@ -27,7 +27,7 @@ def model() -> MiniLMText:
 def _torch_sentence_vectors(model: MiniLMText, texts: list[str]) -> np.ndarray:
     """A reference in torch's ops (scaled_dot_product_attention, exact GELU, layer_norm) on
     the same weights, padded batch and mean pooling as sentence-transformers."""
-    p = {k: torch.from_numpy(v) for k, v in model.model.p.items()}
+    p = {k: torch.from_numpy(np.array(v)) for k, v in model.model.p.items()}  # (maps: read-only)
     heads, eps = model.model.heads, model.model.eps
     tokens = [e.ids for e in model.tokenizer.encode_batch(texts)]
     width = max(map(len, tokens))
@@ -100,3 +100,24 @@ def test_batched_and_single_encodes_agree(model):
     single = np.concatenate([model.encode([t]) for t in texts])
     np.testing.assert_allclose(model.encode(texts), single, atol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(single, axis=1), np.ones(3), atol=1e-5)
+
+
+def test_weights_are_mapped_not_read(model, tmp_path):
+    """The model's tensors are memory maps of its file, equal to what the safetensors
+    package reads; a file that is not safetensors is a clear error."""
+    from safetensors.numpy import load_file
+
+    from insitu.models.base import WeightsNotFound
+    from insitu.models.text_minilm import map_safetensors
+
+    mapped = map_safetensors(model.weights_file)
+    read = load_file(str(model.weights_file))
+    assert set(mapped) == set(read)
+    for key, value in read.items():
+        assert mapped[key].dtype == value.dtype and np.array_equal(mapped[key], value), key
+    word = mapped["embeddings.word_embeddings.weight"]
+    assert isinstance(word.base, np.memmap) or isinstance(word, np.memmap)
+    bad = tmp_path / "model.safetensors"
+    bad.write_bytes(b"\x05\x00\x00\x00\x00\x00\x00\x00{oops")
+    with pytest.raises(WeightsNotFound, match="not a readable safetensors file"):
+        map_safetensors(bad)

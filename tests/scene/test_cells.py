@@ -14,7 +14,7 @@ from insitu.models.vocabulary import Vocabulary
 from insitu.pipeline import process_frames
 from insitu.query import SceneSearch
 from insitu.scene.io import FORMAT_VERSION, load_scene, save_scene
-from insitu.scene.scene import FEATURE, cells_of_rows
+from insitu.scene.scene import FEATURE, as_float32, cells_of_rows
 from insitu.synth import CLASS_NAMES, make_room, write_capture
 from insitu.synth.oracle import OracleEncoder
 
@@ -180,4 +180,31 @@ def test_search_is_the_same_per_cell_and_a_row_per_vertex(cell_scene):
         assert [o.key for o in ra.objects] == [o.key for o in rb.objects]
         np.testing.assert_allclose(
             [o.score for o in ra.objects], [o.score for o in rb.objects], atol=1e-4
+        )
+
+
+def test_the_fp16_rows_read_as_float32_exactly():
+    """Every finite half converts bit for bit as numpy's own cast (zeros, -0, subnormals and
+    the largest halves included), in place into a reused buffer too."""
+    halves = np.arange(65536, dtype=np.uint16).view(np.float16)
+    finite = halves[np.isfinite(halves)].reshape(-1, 31)
+    want = finite.astype(np.float32).view(np.uint32)
+    assert np.array_equal(as_float32(finite).view(np.uint32), want)
+    buf = np.empty(finite.shape, np.float32)
+    assert np.array_equal(as_float32(finite, out=buf).view(np.uint32), want)
+    assert as_float32(finite).dtype == np.float32
+    assert as_float32(np.ones((2, 3))).dtype == np.float32  # other dtypes: a plain cast
+
+
+def test_search_without_torch_ranks_as_with_torch(cell_scene):
+    """The numpy product over the fp16 cells (a cold `insitu query`) and torch's fp16 kernels
+    (a server) give the same map and ranking, to fp16's rounding."""
+    scene, enc = cell_scene["scene"], cell_scene["encoder"]
+    a, b = SceneSearch(scene, enc, use_torch=False), SceneSearch(scene, enc, use_torch=True)
+    for text in ("chair", "a table", "something to sit on"):
+        ra, rb = a(text), b(text)
+        np.testing.assert_allclose(ra.z, rb.z, atol=1e-2, equal_nan=True)
+        assert [o.key for o in ra.objects][:3] == [o.key for o in rb.objects][:3]
+        np.testing.assert_allclose(
+            [o.score for o in ra.objects], [o.score for o in rb.objects], atol=1e-2
         )

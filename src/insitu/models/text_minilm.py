@@ -9,6 +9,7 @@ token states over the attention mask, L2-normalised (what sentence-transformers'
 from __future__ import annotations
 
 import json
+import struct
 import threading
 from functools import cached_property
 from pathlib import Path
@@ -35,6 +36,35 @@ def minilm_dir() -> Path:
     if not (path / "model.safetensors").is_file():
         raise WeightsNotFound(f"{path}: model.safetensors missing; reinstall {PACKAGE}")
     return path
+
+
+_SAFETENSORS_DTYPES = {"F32": "<f4", "F16": "<f2", "I64": "<i8", "I32": "<i4"}
+
+
+def map_safetensors(path: str | Path) -> dict[str, np.ndarray]:
+    """The tensors of a ``.safetensors`` file as read-only numpy memory maps (the format:
+    an 8-byte little-endian header length, a JSON header of dtype, shape and byte offsets,
+    then the raw data). Nothing is read until used: a search's few tokens page in their rows
+    of the 47 MB word-embedding table, not the table (``safetensors.numpy.load_file`` copied
+    all 90 MB, a fifth of a second of every cold search)."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            (size,) = struct.unpack("<Q", f.read(8))
+            header = json.loads(f.read(size))
+    except (OSError, ValueError, struct.error) as exc:
+        raise WeightsNotFound(f"{path}: not a readable safetensors file ({exc})") from None
+    data = np.memmap(path, dtype=np.uint8, mode="r", offset=8 + size)
+    out = {}
+    for key, info in header.items():
+        if key == "__metadata__":
+            continue
+        if info["dtype"] not in _SAFETENSORS_DTYPES:
+            raise WeightsNotFound(f"{path}: tensor {key!r} has unsupported dtype {info['dtype']}")
+        start, end = info["data_offsets"]
+        dtype = np.dtype(_SAFETENSORS_DTYPES[info["dtype"]])
+        out[key] = data[start:end].view(dtype).reshape(info["shape"])
+    return out
 
 
 class _Bert:
@@ -144,12 +174,10 @@ class MiniLMText:
         """The BERT stack, loaded on the first text to embed: a process whose texts all come
         from a cache (processing a capture with the class names embedded before) never
         pays its 90 MB."""
-        from safetensors.numpy import load_file
-
         with self._lock:  # concurrent first searches build it once
             if "model" in self.__dict__:
                 return self.__dict__["model"]
-            return _Bert(load_file(str(self.weights_file)), self._config)
+            return _Bert(map_safetensors(self.weights_file), self._config)
 
     def encode(self, texts: list[str]) -> np.ndarray:
         """Thread-safe: the tokenizer's settings never change after construction."""

@@ -105,6 +105,30 @@ def nonzero_cells(table) -> np.ndarray:
     return out
 
 
+_HALF_TO_SINGLE = np.float32(2.0**112)
+"""A half's exponent and mantissa bits moved into a single's place read 2^-112 of its value
+(zeros and subnormals alike): the factor that makes it exact."""
+
+
+def as_float32(a, out: np.ndarray | None = None) -> np.ndarray:
+    """``a.astype(np.float32)``; for fp16 ``a`` by integer arithmetic on the bits (sign
+    extended, shifted into a single's place, rescaled by 2^112), about three times as fast
+    as numpy's own fp16 cast, which is scalar on CPUs without AVX-512: a search then needs
+    neither a float32 copy of the fp16 cell table nor torch's fp16 kernels, converting a
+    slice of rows at a time. Finite values only (features are: infinities and NaN come out as
+    large finite numbers). ``out``: an int32 or float32 array of ``a``'s shape to reuse."""
+    a = np.asarray(a)
+    if a.dtype != np.float16:
+        return a.astype(np.float32)
+    b = np.empty(a.shape, dtype=np.int32) if out is None else out.view(np.int32)
+    np.copyto(b, a.view(np.int16), casting="unsafe")
+    np.left_shift(b, 13, out=b)
+    np.bitwise_and(b, np.int32(-0x70002000), out=b)  # 0x8FFFE000: sign, exponent, mantissa
+    f = b.view(np.float32)
+    np.multiply(f, _HALF_TO_SINGLE, out=f)
+    return f
+
+
 def object_feature_sums(scene: Scene) -> np.ndarray:
     """(K + 1, D) float32 sums of each object's surface-voxel features (row 0: voxels of no
     object): each (object, cell) pair's row once, times the voxels of that object on it,
@@ -113,16 +137,22 @@ def object_feature_sums(scene: Scene) -> np.ndarray:
     table = np.asarray(scene.cell_features)
     vo = np.asarray(scene.voxel_object, dtype=np.int64)
     cell = np.asarray(scene.voxel_cell, dtype=np.int64)
-    # Sorted by object, then cell: each slice's pairs of one object are consecutive.
+    # Sorted by object, then cell: a slice of pairs holds few objects.
     pairs, count = np.unique(vo * len(table) + cell, return_counts=True)
     pair_obj, pair_cell = pairs // len(table), pairs % len(table)
-    weight = count.astype(np.float32)[:, None]
+    weight = count.astype(np.float32)
     sums = np.zeros((n_obj, table.shape[1]), dtype=np.float32)
-    step = 16384
+    step = 1024
+    buf = np.empty((min(step, len(pairs)), table.shape[1]), dtype=np.float32)
     for i in range(0, len(pairs), step):
-        part = table[pair_cell[i : i + step]].astype(np.float32) * weight[i : i + step]
-        objects, first = np.unique(pair_obj[i : i + step], return_index=True)
-        sums[objects] += np.add.reduceat(part, first, axis=0)
+        n = min(step, len(pairs) - i)
+        part = as_float32(table[pair_cell[i : i + n]], out=buf[:n])
+        # The slice's few objects (pairs are sorted by object) as a weighted indicator
+        # matrix: one BLAS product sums their rows.
+        objects, local = np.unique(pair_obj[i : i + n], return_inverse=True)
+        indicator = np.zeros((len(objects), n), dtype=np.float32)
+        indicator[local, np.arange(n)] = weight[i : i + n]
+        sums[objects] += indicator @ part
     return sums
 
 
