@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from encoder_fakes import FakeEncoder
 
@@ -10,6 +11,7 @@ from insitu.models import (
     CachedEncoder,
     list_encoders,
     load_encoder,
+    load_text_encoder,
     register_encoder,
     unregister_encoder,
 )
@@ -41,6 +43,36 @@ def test_register_and_load(registered):
 def test_cache_dir_wraps(registered, tmp_path):
     enc = load_encoder("toy", cache_dir=tmp_path)
     assert isinstance(enc, CachedEncoder) and enc.name == "toy"
+
+
+def test_a_search_loads_the_text_side_where_one_is_registered(registered):
+    """``load_text_encoder`` builds a registered text side alone; an encoder without one
+    loads whole; the bridge's text side has the whole encoder's name, key and texts."""
+    assert isinstance(load_text_encoder("toy:abc"), FakeEncoder) and registered[-1][0] == "abc"
+    texts = []
+
+    class TextSide:
+        name, dim = "toy", 16
+
+        def encode_text(self, t):
+            texts.append(t)
+            return np.zeros((len(t), 16), np.float32)
+
+    register_encoder(
+        "toy", lambda *a, **k: FakeEncoder("toy"), text_factory=lambda *a, **k: TextSide()
+    )
+    side = load_text_encoder("toy")
+    assert isinstance(side, TextSide) and side.encode_text(["a"]).shape == (1, 16)
+
+    from insitu.models.bridge_text import BridgeText
+
+    text = load_text_encoder("bridge:lite0", options={"top_k": "5"})
+    assert isinstance(text, BridgeText) and text.config.top_k == 5
+    whole = load_encoder("bridge:lite0", device="cpu", options={"top_k": "5"})
+    assert (text.name, text.cache_key, text.weights_files) == (
+        whole.name, whole.cache_key, whole.weights_files
+    )  # fmt: skip
+    np.testing.assert_array_equal(text.encode_text(["a mug"]), whole.encode_text(["a mug"]))
 
 
 def test_unknown_prefix_lists_known():
