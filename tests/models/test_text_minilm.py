@@ -121,3 +121,7 @@ def test_weights_are_mapped_not_read(model, tmp_path):
     bad.write_bytes(b"\x05\x00\x00\x00\x00\x00\x00\x00{oops")
     with pytest.raises(WeightsNotFound, match="not a readable safetensors file"):
         map_safetensors(bad)
+    header = b'{"w": {"dtype": "F32", "shape": [4], "data_offsets": [0, 8]}}'
+    bad.write_bytes(len(header).to_bytes(8, "little") + header + bytes(8))
+    with pytest.raises(WeightsNotFound, match="tensor 'w' cannot be read"):
+        map_safetensors(bad)
