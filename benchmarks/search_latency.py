@@ -107,19 +107,36 @@ def child_server(data: str, space: str) -> dict:
     return dict(zip(("first_ms", "p50_ms"), _ms(times), strict=True))
 
 
-def cli_cold(src: Path, data: str, space: str, repeat: int, env: dict, tag: str = "") -> float:
+# The console script's entry, reporting the process's peak RSS (kB on Linux) when it exits.
+CLI_WITH_RSS = (
+    "import atexit, resource, sys\n"
+    "atexit.register(lambda: print('maxrss', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,"
+    " file=sys.__stderr__))\n"
+    "from insitu.cli import main\n"
+    "sys.exit(main())\n"
+)
+
+
+def cli_cold(
+    src: Path, data: str, space: str, repeat: int, env: dict, tag: str = ""
+) -> tuple[float, float]:
+    """Median seconds and largest peak RSS (MB) of ``repeat`` cold ``insitu query`` runs."""
     env = env | {"PYTHONPATH": str(src)}
-    code = "import sys; from insitu.cli import main; sys.exit(main())"
-    times = []
+    times, rss = [], []
     with tempfile.TemporaryDirectory() as cwd:  # older versions wrote ./query.glb
         for text in new_texts(f"cli {src}{tag}")[:repeat]:
             t0 = time.perf_counter()
-            subprocess.run(
-                [sys.executable, "-c", code, "query", "--data", data, space, text, "--json"],
-                env=env, check=True, capture_output=True, cwd=cwd,
+            out = subprocess.run(
+                [sys.executable, "-c", CLI_WITH_RSS, "query", "--data", data, space, text, "--json"],
+                env=env, check=True, capture_output=True, cwd=cwd, text=True,
             )  # fmt: skip
             times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+            rss += [
+                int(line.split()[1]) / 1024
+                for line in out.stderr.splitlines()
+                if line.startswith("maxrss ")
+            ]
+    return statistics.median(times), max(rss, default=float("nan"))
 
 
 def main() -> None:
@@ -167,12 +184,18 @@ def main() -> None:
         ok = r["p50_ms"] <= 20 and r["first_ms"] <= 200
         print(f"{name:<37} p50 {r['p50_ms']:6.1f} ms, first search {r['first_ms']:.0f} ms "
               f"(load {r['load']:.2f}; 4 cm targets 20 / 200 ms: {'met' if ok else 'MISSED'})")  # fmt: skip
-    ours = cli_cold(ROOT / "src", args.data, args.space, args.repeat, env)
+    ours, ours_rss = cli_cold(ROOT / "src", args.data, args.space, args.repeat, env)
     load = os.getloadavg()[0]
-    line = f"insitu query, cold process: {ours:.2f} s (load {load:.2f}; target 2 s)"
+    line = (
+        f"insitu query, cold process: {ours:.2f} s, peak RSS {ours_rss:.0f} MB "
+        f"(load {load:.2f}; target 2 s)"
+    )
     if (args.peer_src / "insitu").is_dir():
-        peer = cli_cold(args.peer_src, args.data, args.space, args.repeat, env)
-        line += f"; peer {args.peer_src}: {peer:.2f} s (load {os.getloadavg()[0]:.2f}), ratio {ours / peer:.2f}"
+        peer, peer_rss = cli_cold(args.peer_src, args.data, args.space, args.repeat, env)
+        line += (
+            f"; peer {args.peer_src}: {peer:.2f} s, {peer_rss:.0f} MB "
+            f"(load {os.getloadavg()[0]:.2f}), ratios {ours / peer:.2f} / {ours_rss / peer_rss:.2f}"
+        )
     print(line)
     served = cli_with_server(args.data, args.space, args.repeat, env)
     print(
@@ -204,7 +227,7 @@ def cli_with_server(data: str, space: str, repeat: int, env: dict) -> float:
             except OSError:
                 time.sleep(0.2)
         cli_cold(ROOT / "src", data, space, 1, env, " warm-up")  # the server opens the version
-        return cli_cold(ROOT / "src", data, space, repeat, env, " served")
+        return cli_cold(ROOT / "src", data, space, repeat, env, " served")[0]
     finally:
         serve.terminate()
         serve.wait(30)
