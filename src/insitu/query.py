@@ -396,12 +396,10 @@ def _nonzero_and_sum(F: np.ndarray, vertex_cell: np.ndarray) -> tuple[np.ndarray
     float32 mean of their rows (D,), each cell's row counted once per vertex on it: the
     test on the bit patterns (-0 counts as 0), the weighted sum accumulated in float32 a
     slice of cells at a time (no float32 copy of ``F``)."""
-    bits = F.view(np.uint16)
-    has_cell = np.empty(len(bits), dtype=bool)
-    per_cell = np.bincount(vertex_cell, minlength=len(bits)).astype(np.float32)
+    has_cell = nonzero_cells(F)
+    per_cell = np.bincount(vertex_cell, minlength=len(F)).astype(np.float32)
     total = np.zeros(F.shape[1], dtype=np.float32)
-    for i in range(0, len(bits), CELL_SLICE):
-        has_cell[i : i + CELL_SLICE] = nonzero_cells(bits[i : i + CELL_SLICE])
+    for i in range(0, len(F), CELL_SLICE):
         total += per_cell[i : i + CELL_SLICE] @ as_float32(F[i : i + CELL_SLICE])
     has = has_cell[vertex_cell]
     return has, total / max(int(has.sum()), 1)

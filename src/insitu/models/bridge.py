@@ -130,15 +130,15 @@ class BridgeEncoder(BridgeText):
         except (OSError, ValueError):  # absent or unreadable: embed them again
             pass
         prompts = [self.config.class_template.format(n) for n in self.class_names]
-        emb = torch.from_numpy(self.text.encode(prompts))
+        emb = self.text.encode(prompts)
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f".{path.stem}.{os.getpid()}.{threading.get_ident()}.tmp.npy")
-            np.save(tmp, emb.float().numpy())
+            np.save(tmp, emb)
             os.replace(tmp, path)
         except OSError:  # a read-only or full cache only costs the next process the time
             pass
-        return emb.to(self.device)
+        return torch.from_numpy(emb).to(self.device)
 
     def _class_embeddings_path(self) -> Path:
         from importlib.metadata import version
