@@ -94,6 +94,12 @@ def thread_budget(threads: int | None = None) -> int:
     return int(threads)
 
 
+def current_budget() -> int:
+    """The thread budget in force: the one :func:`apply_thread_budget` last applied, else
+    :func:`thread_budget` (for pools sized per call, such as scipy's KD-tree queries)."""
+    return _APPLIED if _APPLIED is not None else thread_budget()
+
+
 def set_thread_environment(threads: int, *, override: bool) -> None:
     """The variables OpenMP, MKL, OpenBLAS and numba read when they load. ``override``
     False keeps what the user set; the wait policy is never overridden."""

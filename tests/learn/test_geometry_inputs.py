@@ -30,6 +30,9 @@ def test_node_attributes_carry_unit_normals_and_centred_offsets(days):
     floor = next(o for o in scene.objects if o.class_name == "floor")
     n = voxel_normals(scene)[np.asarray(scene.voxel_object) == floor.object_id]
     assert np.abs(n.mean(0)).max() > 0.9
+    # looked up for some voxels only (what a diff's graphs need), the same normals
+    np.testing.assert_array_equal(voxel_normals(scene, rows), voxel_normals(scene)[rows])
+    assert voxel_normals(scene, rows[:0]).shape == (0, 3)
     assert NodeSpec.from_dict({"feature_dim": 8, "use_color": 1, "use_offset": 0}).in_dim == 11
 
 

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from insitu.scene.objects import _resting_segments, _split_protrusions
+from insitu.scene.objects import _resting_segments, _split_protrusions, grid_steps
 
 VS = 0.04
 
@@ -183,3 +184,29 @@ def test_a_flat_book_joined_to_the_table_top_is_split_off_and_the_top_kept_whole
         seg, pts, nrm, up, np.ones(len(seg), bool), edges, tol=0.03, min_size=6, support_voxels=31
     )
     assert np.array_equal(out, seg)
+
+
+def test_a_step_of_exactly_the_tolerance_is_decided_by_the_grid_not_by_float_noise():
+    # A cup whose segment took one voxel of the table's rim, one voxel below the top, at a
+    # tolerance of one voxel: it rests on the table whether the fused top's level lies a hair
+    # above or below its voxel centres (room 42's moved bottle joined its table over 0.04
+    # mm), and so does a book one voxel thick.
+    cup = [(i, j, k) for i in (5, 6) for j in (5, 6) for k in (1, 2, 3)] + [(5, 4, -1)]
+    book = [(i, j, 1) for i in range(1, 4) for j in range(1, 4)]
+    for hair in (-1e-5, 1e-5):
+        pts, nrm, seg, edges = _table_with({1: cup, 2: book})
+        pts[seg == 0, 2] += hair
+        colors = np.where((seg > 0)[:, None], [200, 40, 40], [120, 90, 60]).astype(np.uint8)
+        small = np.bincount(seg) < 31
+        up, free = np.array([0, 0, 1.0]), np.ones(len(seg), bool)
+        resting, _ = _resting_segments(
+            seg, pts, nrm, colors, up, free, edges, small, tol=VS, voxel_size_m=VS
+        )
+        assert resting.tolist() == [False, True, True], hair
+
+
+def test_grid_steps_keep_a_tolerance_off_the_voxel_steps():
+    assert grid_steps(0.04, 0.04) == pytest.approx((0.06, 0.02))  # one step: within / past
+    assert grid_steps(0.03, 0.02) == pytest.approx((0.03, 0.03))  # 1.5 voxels: as it is
+    assert grid_steps(0.03, 0.01) == pytest.approx((0.035, 0.025))
+    assert grid_steps(0.01, 0.04) == pytest.approx((0.02, 0.02))  # under a voxel

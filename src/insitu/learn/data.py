@@ -33,7 +33,7 @@ def node_attributes(scene: Scene, members: np.ndarray, nodes: NodeSpec) -> np.nd
     if nodes.use_color:
         parts.append(np.asarray(scene.voxel_color)[members].astype(np.float32) / 255.0 - 0.5)
     if nodes.use_normal:
-        parts.append(voxel_normals(scene)[members])
+        parts.append(voxel_normals(scene, members))
     if nodes.use_offset:
         p = np.asarray(scene.voxel_coords)[members].astype(np.float64) * scene.voxel_size_m
         parts.append((p - p.mean(0)).astype(np.float32))

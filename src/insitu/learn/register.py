@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from insitu.errors import ConfigError, ShapeError
 from insitu.scene.scene import Scene
+from insitu.threads import current_budget
 
 
 @dataclass(frozen=True)
@@ -84,10 +85,12 @@ def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return T
 
 
-def estimate_normals(points: np.ndarray, tree: cKDTree, *, k: int = 10) -> np.ndarray:
+def estimate_normals(
+    points: np.ndarray, tree: cKDTree, *, k: int = 10, workers: int = 1
+) -> np.ndarray:
     """(N, 3) unit normals of ``points``: the smallest principal axis of each point's k
     nearest neighbours among the points of ``tree``."""
-    _, j = tree.query(points, k=min(k, tree.n))
+    _, j = tree.query(points, k=min(k, tree.n), workers=workers)
     data = np.asarray(tree.data)
     nb = data[j] - data[j].mean(1, keepdims=True)
     _, V = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
@@ -120,6 +123,7 @@ def trimmed_icp(
     tol_m: float,
     max_dist_m: float,
     normals: np.ndarray | None = None,
+    workers: int = 1,
 ) -> tuple[np.ndarray, float, int]:
     """Refine ``T`` (src -> dst frame); return (T, trimmed RMS residual, iterations).
 
@@ -132,7 +136,7 @@ def trimmed_icp(
     while it < iters:
         it += 1
         moved = transform_points(T, src)
-        d, j = tree.query(moved, k=1, distance_upper_bound=max_dist_m)
+        d, j = tree.query(moved, k=1, distance_upper_bound=max_dist_m, workers=workers)
         keep = np.argpartition(d, n_keep - 1)[:n_keep]
         keep = keep[np.isfinite(d[keep])]
         if len(keep) < 6:
@@ -144,7 +148,9 @@ def trimmed_icp(
         T = step @ T
         if np.linalg.norm(step[:3, 3]) < tol_m and rotation_angle(step[:3, :3]) < tol_m / 10.0:
             break
-    d, _ = tree.query(transform_points(T, src), k=1, distance_upper_bound=max_dist_m)
+    d, _ = tree.query(
+        transform_points(T, src), k=1, distance_upper_bound=max_dist_m, workers=workers
+    )
     d = np.minimum(d, max_dist_m)
     rms = float(np.sqrt(np.mean(np.sort(d)[:n_keep] ** 2)))
     return T, rms, it
@@ -222,9 +228,12 @@ def register_points(
     if salient_new is not None and np.count_nonzero(salient_new) >= 10:
         csal = _subsample(new_points[np.asarray(salient_new, bool)], coarse_points, rng)
     tol, vs = 0.01 * voxel_size_m, voxel_size_m
+    workers = current_budget()  # the queries of 20,000 points against the whole old version
+    icp = dict(trim=trim, tol_m=tol, workers=workers)
 
     def inliers(T, p) -> float:
-        d = tree.query(transform_points(T, p), k=1, distance_upper_bound=1.5 * vs)[0]
+        moved = transform_points(T, p)
+        d = tree.query(moved, k=1, distance_upper_bound=1.5 * vs, workers=workers)[0]
         return float(np.mean(np.isfinite(d)))
 
     def score(T) -> float:
@@ -234,9 +243,7 @@ def register_points(
     best = None
     cands = [("identity", np.eye(4))]
     for i, (name, T0) in enumerate(cands):
-        T, rms, _ = trimmed_icp(
-            csrc, tree, dst, T0, trim=trim, iters=15, tol_m=tol, max_dist_m=20 * vs
-        )
+        T, rms, _ = trimmed_icp(csrc, tree, dst, T0, iters=15, max_dist_m=20 * vs, **icp)
         key = (score(T), -rms)
         if best is None or key > best[2]:
             best = (name, T, key)
@@ -246,21 +253,20 @@ def register_points(
     name, T, _ = best
     # Point-to-plane on the surfaces of the old version: walls and floor converge in a few
     # steps, where point-to-point crawls along them.
-    used = np.unique(tree.query(transform_points(T, src), k=1, distance_upper_bound=20 * vs)[1])
+    moved = transform_points(T, src)
+    used = np.unique(tree.query(moved, k=1, distance_upper_bound=20 * vs, workers=workers)[1])
     used = used[used < len(dst)]
     normals = np.zeros_like(dst)
-    normals[used] = estimate_normals(dst[used], tree) if len(used) else 0.0
+    normals[used] = estimate_normals(dst[used], tree, workers=workers) if len(used) else 0.0
     T, rms, it = trimmed_icp(
-        src, tree, dst, T, trim=trim, iters=iters, tol_m=tol, max_dist_m=5 * vs, normals=normals
+        src, tree, dst, T, iters=iters, max_dist_m=5 * vs, normals=normals, **icp
     )
     # Point-to-point polish: on two voxel grids point-to-plane can stall a fraction of a
     # voxel off (staircase normals); pairing points directly snaps grid onto grid.
-    T2, rms2, it2 = trimmed_icp(
-        src, tree, dst, T, trim=trim, iters=iters, tol_m=tol, max_dist_m=2 * vs
-    )
+    T2, rms2, it2 = trimmed_icp(src, tree, dst, T, iters=iters, max_dist_m=2 * vs, **icp)
     if rms2 <= rms:
         T, rms, it = T2, rms2, it + it2
-    d, _ = tree.query(transform_points(T, src), k=1, distance_upper_bound=2 * vs)
+    d, _ = tree.query(transform_points(T, src), k=1, distance_upper_bound=2 * vs, workers=workers)
     inliers = float(np.mean(np.isfinite(d)))
     return Registration(T, rms, inliers, name, it)
 

@@ -129,33 +129,41 @@ def _sphere_points(n: int) -> np.ndarray:
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
-_VOXEL_NORMALS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_NORMAL_INDEX: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+"""Scene -> (its mesh's vertex normals, a KD-tree of its vertices), built on first use."""
 
 
-def voxel_normals(scene) -> np.ndarray:
-    """(N, 3) float32 unit surface normal at each surface voxel of ``scene``.
+def voxel_normals(scene, members: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) float32 unit surface normal at each surface voxel of ``scene``, or at the
+    voxels ``members`` (indices) only.
 
     A voxel takes the area-weighted normal of its nearest mesh vertex (marching cubes
     orients every face the same way against the TSDF's sign, so normals are consistent
-    across versions); a scene without faces gives zeros. Computed once per scene object:
-    a scene is read-only once built.
+    across versions); a scene without faces gives zeros. The vertex normals and their
+    KD-tree are built once per scene object (a scene is read-only once built); the voxels
+    are looked up as asked, so a diff that draws its objects' graphs pays for their few
+    thousand voxels, not for the walls' and floor's hundred thousand (0.23 s of room 42's
+    first diff).
     """
-    cached = _VOXEL_NORMALS.get(scene)
-    if cached is not None:
-        return cached
-    from scipy.spatial import cKDTree
-
+    n = len(scene.voxel_coords) if members is None else len(members)
     mesh = scene.mesh
-    n = len(scene.voxel_coords)
     if mesh.n_faces == 0 or n == 0:
-        out = np.zeros((n, 3), np.float32)
-    else:
+        return np.zeros((n, 3), np.float32)
+    index = _NORMAL_INDEX.get(scene)
+    if index is None:
+        from scipy.spatial import cKDTree
+
         vn = vertex_normals(mesh.vertices, mesh.faces)
-        centres = np.asarray(scene.voxel_coords, dtype=np.float64) * scene.voxel_size_m
-        _, nearest = cKDTree(np.asarray(mesh.vertices)).query(centres, k=1)
-        out = np.ascontiguousarray(vn[nearest])
-    _VOXEL_NORMALS[scene] = out
-    return out
+        index = _NORMAL_INDEX[scene] = (vn, cKDTree(np.asarray(mesh.vertices)))
+    vn, tree = index
+    coords = np.asarray(scene.voxel_coords)
+    if members is not None:
+        coords = coords[np.asarray(members)]
+    from insitu.threads import current_budget
+
+    centres = coords.astype(np.float64) * scene.voxel_size_m
+    _, nearest = tree.query(centres, k=1, workers=current_budget())
+    return np.ascontiguousarray(vn[nearest])
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -269,6 +269,19 @@ def _split_protrusions(
     return out
 
 
+def grid_steps(tol_m: float, voxel_size_m: float) -> tuple[float, float]:
+    """``tol_m`` moved off the voxel grid: ``(within, beyond)``, half a voxel past the
+    whole number of voxels ``tol_m`` holds, and half a voxel short of the whole number that
+    reaches it. Height differences between voxel centres on level surfaces come in whole
+    voxels and the tolerance is often exactly one, so a comparison at the step itself was
+    decided by float noise (room 42's moved bottle joined its table over 0.04 mm); against
+    ``within`` a step equal to ``tol_m`` counts as within it, against ``beyond`` as past it."""
+    steps = tol_m / voxel_size_m
+    within = (np.floor(steps + 1e-6) + 0.5) * voxel_size_m
+    beyond = (max(np.ceil(steps - 1e-6), 1.0) - 0.5) * voxel_size_m
+    return float(within), float(beyond)
+
+
 SMALL_SEGMENT_M2 = 0.05
 """Segments and object pieces smaller than this are fragments unless their evidence says
 otherwise (see :func:`_smooth_small_segments`, :func:`_join_fragments`)."""
@@ -359,7 +372,11 @@ def _resting_segments(
     both = both[support[both[:, 1]] & (size[both[:, 0]] < size[both[:, 1]])]
     pairs = np.unique(both[:, 0] * n_seg + both[:, 1])
     x, y = pairs // n_seg, pairs % n_seg
-    rests = (x != y) & (lo[x] >= level[y] - tol) & (hi[x] > level[y] + tol)
+    # Off the grid, in the piece's favour: its voxels one tolerance below the support's
+    # level are the support's rim that the over-segmentation gave it, one tolerance above
+    # it stands on it.
+    within, beyond = grid_steps(tol, voxel_size_m)
+    rests = (x != y) & (lo[x] >= level[y] - within) & (hi[x] > level[y] + beyond)
     x, y = x[rests], y[rests]
     alike = (
         np.linalg.norm(colour[x] - colour[y], axis=1) / (255.0 * np.sqrt(3.0)) < RESTING_MIN_COLOR
