@@ -10,8 +10,8 @@ and processes do).
 
 Needs a processed space: ``--data DIR --space NAME`` (e.g. RedKitchen processed with
 ``insitu process ../shared/data/7scenes-redkitchen --space kitchen --create --encoder bridge:lite0``).
-Targets: a new text on an open space p50 <= 20 ms at 4 cm (text embedding included), the
-first search of a space <= 200 ms, a cold ``insitu query`` <= 2 s.
+Targets: a new text on an open space p50 <= 20 ms at 4 cm and <= 60 ms at 2 cm (text
+embedding included), the first search of a space <= 200 ms, a cold ``insitu query`` <= 2 s.
 
 Usage: ``python benchmarks/search_latency.py --data DIR --space NAME [--peer-src ../main/src]``
 """
@@ -180,10 +180,17 @@ def main() -> None:
     floor, api, server = child("floor"), child("api"), child("server")
     print(f"floor (SceneSearch on an open scene)  p50 {floor['p50_ms']:6.1f} ms, set-up with an "
           f"empty text cache {floor['setup_ms']:.0f} ms (load {floor['load']:.2f})")  # fmt: skip
+    # The issue's targets: a new text in 20 ms at 4 cm, in 60 ms at 2 cm; a first search
+    # in 200 ms (stated for 4 cm; held to it at every voxel size).
+    cm = v.manifest["voxel_size_m"] * 100
+    target = 20 if cm >= 4 else 60 if cm >= 2 else None
     for name, r in (("Python API (spaces.search)", api), ("HTTP API (server)", server)):
-        ok = r["p50_ms"] <= 20 and r["first_ms"] <= 200
+        verdict = "no target below 2 cm"
+        if target is not None:
+            ok = r["p50_ms"] <= target and r["first_ms"] <= 200
+            verdict = f"targets {target} / 200 ms: {'met' if ok else 'MISSED'}"
         print(f"{name:<37} p50 {r['p50_ms']:6.1f} ms, first search {r['first_ms']:.0f} ms "
-              f"(load {r['load']:.2f}; 4 cm targets 20 / 200 ms: {'met' if ok else 'MISSED'})")  # fmt: skip
+              f"(load {r['load']:.2f}; {cm:g} cm {verdict})")  # fmt: skip
     ours, ours_rss = cli_cold(ROOT / "src", args.data, args.space, args.repeat, env)
     load = os.getloadavg()[0]
     line = (
