@@ -91,6 +91,22 @@ def test_graphs_cover_the_object():
     assert float((g[..., 2].amax(1) - g[..., 2].amin(1)).min()) > 0.9  # end to end
 
 
+def test_farthest_points_pick_as_the_textbook_greedy_rule_does():
+    # Each pick the point farthest from those picked so far, distances from the coordinates.
+    gen = torch.Generator().manual_seed(3)
+    p = torch.rand(16, 120, 3, generator=gen)
+    pick = farthest_points(p, 30, torch.Generator().manual_seed(5)).numpy()
+    start = torch.randint(120, (16,), generator=torch.Generator().manual_seed(5)).numpy()
+    pts = p.numpy().astype(np.float64)
+    for b in range(16):
+        chosen = [int(start[b])]
+        dist = np.full(120, np.inf)
+        for _ in range(29):
+            dist = np.minimum(dist, ((pts[b] - pts[b, chosen[-1]]) ** 2).sum(1))
+            chosen.append(int(dist.argmax()))
+        assert pick[b].tolist() == chosen
+
+
 def test_evidence_is_zero_for_the_same_object_and_about_one_between_objects(days):
     from insitu.learn.data import object_members
 

@@ -187,10 +187,12 @@ def farthest_points(p: torch.Tensor, n: int, gen: torch.Generator) -> torch.Tens
     start = torch.randint(M, (B,), generator=gen).numpy()
     pts = p.detach().cpu().float()
     # All pairwise squared distances at once (B x M x M, a few MB): each step then reads
-    # one row per set instead of recomputing it from the coordinates. The product by
-    # torch's batched kernel: NumPy's stacked matmul of (M, 3) sets took 60 % of a draw.
+    # one row per set instead of recomputing it from the coordinates. One fused product and
+    # one in-place sum: the textbook sq_i + sq_j - 2 p_i.p_j made three B x M x M
+    # temporaries, and their fresh pages cost 13 ms a draw against 0.6 ms now.
     sq = (pts * pts).sum(2)
-    pair = (sq[:, :, None] + sq[:, None, :] - 2.0 * torch.bmm(pts, pts.transpose(1, 2))).numpy()
+    pair = torch.baddbmm(sq[:, None, :], pts, pts.transpose(1, 2), alpha=-2.0)
+    pair = pair.add_(sq[:, :, None]).numpy()
     pick = np.empty((B, n), dtype=np.int64)
     dist = np.full((B, M), np.inf, dtype=np.float32)
     rows = np.arange(B)
