@@ -170,3 +170,23 @@ class TestTextMemo:
         other = FakeEncoder("fake-b")  # another encoder never reads these
         TextMemo(other, root=tmp_path).encode_text(["a cat"])
         assert other.text_calls == 1
+
+    def test_a_text_file_saved_another_way_is_still_read_and_a_wrong_one_is_not(self, tmp_path):
+        # The fast read takes the file as the memo writes it; any other valid .npy of the
+        # right shape and dtype still reads (np.load), a wrong shape or dtype is embedded again.
+        fake = FakeEncoder()
+        memo = TextMemo(fake, root=tmp_path)
+        v = memo.encode_text(["a cat", "a dog"])
+        path = memo._path("a cat")
+        np.save(path, np.asfortranarray(v[0].reshape(16, 1)).reshape(16))  # same values
+        with path.open("r+b") as f:  # a longer header than np.save writes, same array
+            data = f.read()
+        magic, rest = data[:10], data[10:]
+        hlen = int.from_bytes(magic[8:10], "little")
+        header = rest[:hlen].rstrip(b"\n") + b" " * 64 + b"\n"
+        path.write_bytes(magic[:8] + len(header).to_bytes(2, "little") + header + rest[hlen:])
+        got = TextMemo(fake, root=tmp_path).encode_text(["a cat"])
+        assert np.array_equal(got[0], v[0]) and fake.text_calls == 1
+        np.save(memo._path("a dog"), v[1].astype(np.float64))  # wrong dtype: embedded again
+        TextMemo(fake, root=tmp_path).encode_text(["a dog"])
+        assert fake.text_calls == 2

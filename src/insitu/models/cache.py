@@ -16,7 +16,9 @@ renamed into place, so an interrupted run never leaves a truncated entry behind.
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import io
 import json
 import os
 import re
@@ -164,6 +166,14 @@ class FeatureCache:
         return sum(p.stat().st_size for p in self.folder.glob("*/*.npz"))
 
 
+@functools.cache
+def _npy_header(dim: int) -> bytes:
+    """The header ``np.save`` writes before a (dim,) float32 array."""
+    buf = io.BytesIO()
+    np.save(buf, np.zeros(dim, np.float32))
+    return buf.getvalue()[: -4 * dim]
+
+
 class TextMemo:
     """An encoder whose text embeddings are remembered (the scene's class-name negatives,
     repeated queries), at most ``max_texts`` of them in memory, least recently used dropped
@@ -193,10 +203,22 @@ class TextMemo:
 
     def _read(self, texts: list[str]) -> dict[str, np.ndarray]:
         out = {}
-        for t in texts if self.folder is not None else ():
+        if self.folder is None:
+            return out
+        header = _npy_header(self.dim)
+        for t in texts:
             try:
-                v = np.load(self._path(t), allow_pickle=False)
-            except (OSError, ValueError):  # absent or unreadable: embed it again
+                data = self._path(t).read_bytes()
+            except OSError:  # absent or unreadable: embed it again
+                continue
+            if len(data) == len(header) + 4 * self.dim and data.startswith(header):
+                # The file as :meth:`_write` saves it: its values follow the fixed header
+                # (np.load parsed each header: 133 negatives took 53 ms of a first search).
+                out[t] = np.frombuffer(data, "<f4", offset=len(header)).astype(np.float32)
+                continue
+            try:
+                v = np.load(io.BytesIO(data), allow_pickle=False)
+            except ValueError:  # not an array: embed it again
                 continue
             if v.shape == (self.dim,) and v.dtype == np.float32:
                 out[t] = v
