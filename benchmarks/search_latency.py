@@ -94,7 +94,8 @@ def child_server(data: str, space: str) -> dict:
     settings = ServerSettings(data=data)
     token, _ = resolve_token(settings)
     version = Store(data).get_version(space, "latest")
-    cached_encoder(version.manifest["encoder"]).encode_text(["warm-up"])  # loaded at start
+    # As the server's own searches call it (its device setting is part of the cache key).
+    cached_encoder(version.manifest["encoder"], settings.device).encode_text(["warm-up"])
     url = f"/api/v1/spaces/{space}/versions/{version.name}/search"
     times = []
     with TestClient(create_app(settings)) as client:

@@ -90,3 +90,21 @@ def test_a_dead_or_foreign_server_is_not_asked(data_dir, tmp_path):
     assert local_server.running_server(data_dir) is None
     local_server.withdraw(data_dir)
     assert path.exists()  # another process's file is left alone
+
+
+def test_the_server_loads_its_default_search_encoder_when_it_starts(synth, tmp_path):
+    # A first search then finds the text side loaded (the bridge's tokenizer took 35 ms of it).
+    from fastapi.testclient import TestClient
+
+    from insitu.server.app import WARM_THREAD
+    from insitu.spaces import cached_encoder
+
+    settings = settings_for(synth, tmp_path / "data", encoder="bridge:lite0")
+    cached_encoder.cache_clear()  # what another test of this worker loaded does not count
+    with TestClient(create_app(settings)):
+        for t in threading.enumerate():
+            if t.name == WARM_THREAD:
+                t.join(60)
+        before = cached_encoder.cache_info()
+        cached_encoder("bridge:lite0", settings.device)
+        assert cached_encoder.cache_info().hits == before.hits + 1

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import shutil
+import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -28,6 +29,8 @@ from insitu.spaces import cached_encoder
 from insitu.store import Store
 
 log = logging.getLogger("insitu.server")
+WARM_THREAD = "insitu-warm-search"
+"""The thread that loads the default search encoder when the server starts."""
 
 DESCRIPTION = """\
 The virtual twins of spaces: upload RGB-D captures, follow their processing, fetch meshes,
@@ -46,6 +49,14 @@ Binary responses: meshes are GLB (model/gltf-binary, default) or binary PLY; the
 relevance is a little-endian float16 array of one value per mesh vertex
 (application/octet-stream, header X-Vertex-Count). Versions are vNNN, a number, or latest.
 """
+
+
+def _warm_search(factory: EncoderFactory, spec: str) -> None:
+    """Load the searching encoder of ``spec``; a failure is the first search's to report."""
+    try:
+        factory(spec)
+    except Exception as exc:  # a background warm-up: the search that needs it says why
+        log.debug("search encoder %r not loaded at start: %s", spec, exc)
 
 
 def _clean_uploads(ctx: ServerContext) -> None:
@@ -96,6 +107,15 @@ def create_app(
                     "ray", address=settings.ray_address, workers=settings.ray_workers
                 )
             app.state.ctx = ctx
+            if encoder_factory is None:
+                # The default encoder's text side (the bridge's tokenizer: 35 ms) loads in the
+                # background now, not in the first search of the server's life.
+                threading.Thread(
+                    target=_warm_search,
+                    args=(factory, settings.encoder),
+                    name=WARM_THREAD,
+                    daemon=True,
+                ).start()
             _clean_uploads(ctx)
             recover_live(ctx)
             if settings.demo:
