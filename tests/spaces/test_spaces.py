@@ -56,6 +56,33 @@ def test_search_a_stored_version(synthetic, tmp_path):
         assert res.objects[0].class_name == "chair"
 
 
+def test_a_version_keeps_its_objects_feature_sums_and_a_merge_drops_them(synthetic, tmp_path):
+    # The sums a first search needs are stored with the version (no pass over every cell),
+    # equal to those made from the cells; a merged copy has other objects and makes its own.
+    from insitu.learn.actions import merge_objects
+    from insitu.scene.scene import object_feature_sums
+
+    cap, enc, opts = synthetic
+    store = Store(tmp_path / "data")
+    process_capture(store, "home", cap, opts, encoder=enc, progress=False)
+    _, scene = open_scene(store, "home", "v000")
+    assert scene.object_sums is not None
+    fresh = replace(scene, object_sums=None)
+    np.testing.assert_allclose(object_feature_sums(scene), object_feature_sums(fresh), atol=1e-4)
+    things = [o.key for o in scene.objects if not o.stuff][:2]
+    merged = merge_objects(scene, things)
+    assert merged.object_sums is None
+    sums = object_feature_sums(merged)
+    assert sums.shape == (len(merged.objects) + 1, scene.feature_dim)
+    kept = merged.object(things[0]).object_id
+    np.testing.assert_allclose(
+        sums[kept],
+        sum(object_feature_sums(fresh)[scene.object(k).object_id] for k in things),
+        rtol=1e-4,
+        atol=1e-3,
+    )
+
+
 def test_a_failed_first_version_leaves_no_empty_space(synthetic, tmp_path, monkeypatch):
     cap, enc, opts = synthetic
     store = Store(tmp_path / "data")

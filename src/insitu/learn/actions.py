@@ -268,6 +268,7 @@ def merge_objects(scene: Scene, keys: list[str], *, name: str | None = None) -> 
         face_object=apply(scene.face_object),
         objects=objects,
         meta=dict(scene.meta),
+        object_sums=None,  # the sums of the objects before the merge
     )
 
 

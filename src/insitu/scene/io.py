@@ -51,6 +51,8 @@ def save_scene(scene: Scene, folder: str | Path) -> Path:
             np.save(path, getattr(scene, name))
     if scene.object_features is not None:
         np.save(folder / "object_features.npy", np.asarray(scene.object_features, np.float16))
+    if scene.object_sums is not None:
+        np.save(folder / "object_sums.npy", np.asarray(scene.object_sums, np.float32))
     (folder / "objects.json").write_text(json.dumps([o.to_dict() for o in scene.objects], indent=1))
     header = {
         "format": FORMAT,
@@ -169,6 +171,7 @@ def load_scene(folder: str | Path, *, mmap: bool = True) -> Scene:
         else None,
         up=None if header.get("up") is None else np.asarray(header["up"], dtype=np.float64),
         meta=header.get("meta", {}),
+        object_sums=arr("object_sums") if (folder / "object_sums.npy").is_file() else None,
     )
 
 

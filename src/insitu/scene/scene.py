@@ -132,9 +132,13 @@ def as_float32(a, out: np.ndarray | None = None) -> np.ndarray:
 def object_feature_sums(scene: Scene) -> np.ndarray:
     """(K + 1, D) float32 sums of each object's surface-voxel features (row 0: voxels of no
     object): each (object, cell) pair's row once, times the voxels of that object on it,
-    the fp16 cell rows taken as float32 a slice at a time rather than copied whole."""
+    the fp16 cell rows taken as float32 a slice at a time rather than copied whole; a copy
+    of ``scene.object_sums`` when it holds them."""
     n_obj = len(scene.objects) + 1
     table = np.asarray(scene.cell_features)
+    kept = scene.object_sums
+    if kept is not None and np.shape(kept) == (n_obj, table.shape[1]):
+        return np.array(kept, dtype=np.float32)
     vo = np.asarray(scene.voxel_object, dtype=np.int64)
     cell = np.asarray(scene.voxel_cell, dtype=np.int64)
     # Sorted by object, then cell: a slice of pairs holds few objects.
@@ -242,6 +246,10 @@ class Scene:
     """(3,) unit vector against gravity, estimated from the cameras and the surface (None in
     scenes written before it was recorded)."""
     meta: dict = field(default_factory=dict)
+    object_sums: np.ndarray | None = None
+    """(K + 1, D) float32 :func:`object_feature_sums` of these objects, kept with a stored
+    version so that its first search does not read every cell to make them (50 ms at 2 cm);
+    None when not computed. A copy with other objects (a merge) must drop it."""
 
     @property
     def feature_dim(self) -> int:

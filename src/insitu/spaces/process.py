@@ -157,7 +157,7 @@ def store_fused(
                 # The widest arrays go to the version before the image model loads: the views
                 # neither change nor read them (naming reads the voxel features' per-object
                 # sums, taken first).
-                sums = object_feature_sums(scene)
+                sums = scene.object_sums = object_feature_sums(scene)
                 t1 = time.perf_counter()
                 spill_arrays(scene, draft.path, ("cell_features", "voxel_probs"))
                 spill_s = time.perf_counter() - t1
@@ -171,6 +171,8 @@ def store_fused(
             if on_progress is not None:
                 on_progress(0.98, "save")
             t1 = time.perf_counter() - spill_s
+            if scene.object_sums is None:  # kept for the version's first search
+                scene.object_sums = object_feature_sums(scene)
             save_scene(scene, draft.path)
             if opts.keep_volume:
                 save_volume(volume, draft.path / VOLUME_DIR, compact=True)
