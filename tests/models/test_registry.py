@@ -17,7 +17,7 @@ from insitu.models import (
 )
 from insitu.models.bridge import BridgeConfig
 from insitu.models.openclip import OpenClipConfig
-from insitu.models.registry import config_from_options
+from insitu.models.registry import config_from_options, has_text_side
 
 
 @pytest.fixture
@@ -49,6 +49,7 @@ def test_a_search_loads_the_text_side_where_one_is_registered(registered):
     """``load_text_encoder`` builds a registered text side alone; an encoder without one
     loads whole; the bridge's text side has the whole encoder's name, key and texts."""
     assert isinstance(load_text_encoder("toy:abc"), FakeEncoder) and registered[-1][0] == "abc"
+    assert not has_text_side("toy:abc") and not has_text_side("no-such-encoder")
     texts = []
 
     class TextSide:
@@ -63,6 +64,7 @@ def test_a_search_loads_the_text_side_where_one_is_registered(registered):
     )
     side = load_text_encoder("toy")
     assert isinstance(side, TextSide) and side.encode_text(["a"]).shape == (1, 16)
+    assert has_text_side("toy") and has_text_side("bridge:lite0")
 
     from insitu.models.bridge_text import BridgeText
 

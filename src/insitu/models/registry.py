@@ -140,6 +140,16 @@ def load_text_encoder(
     return factory(arg, device=device, options=dict(options or {}))
 
 
+def has_text_side(spec: str) -> bool:
+    """Whether ``spec``'s encoder registers a text side of its own (what
+    :func:`load_text_encoder` then loads instead of the whole encoder); False for an
+    unknown encoder."""
+    try:
+        return _entry(spec.strip().partition(":")[0]).text_factory is not None
+    except ConfigError:
+        return False
+
+
 def list_encoders() -> list[EncoderInfo]:
     """Every registered encoder that can describe itself, with its weights' status."""
     out: list[EncoderInfo] = []
@@ -350,6 +360,7 @@ __all__ = [
     "EncoderFactory",
     "EncoderInfo",
     "config_from_options",
+    "has_text_side",
     "list_encoders",
     "load_encoder",
     "register_encoder",

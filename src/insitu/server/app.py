@@ -14,6 +14,7 @@ from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse
 from fastapi.routing import APIRoute
 
 from insitu import __version__
+from insitu.models.registry import has_text_side
 from insitu.server.auth import require_token, resolve_token
 from insitu.server.context import ServerContext
 from insitu.server.docs import DOCS_HTML
@@ -107,9 +108,10 @@ def create_app(
                     "ray", address=settings.ray_address, workers=settings.ray_workers
                 )
             app.state.ctx = ctx
-            if encoder_factory is None:
+            if encoder_factory is None and has_text_side(settings.encoder):
                 # The default encoder's text side (the bridge's tokenizer: 35 ms) loads in the
-                # background now, not in the first search of the server's life.
+                # background now, not in the first search of the server's life; an encoder
+                # without one (OpenCLIP: its whole model) loads when a search needs it.
                 threading.Thread(
                     target=_warm_search,
                     args=(factory, settings.encoder),
