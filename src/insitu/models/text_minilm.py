@@ -95,7 +95,12 @@ class _Bert:
         ]
 
     def _lin(self, x: np.ndarray, key: str) -> np.ndarray:
-        return x @ self.p[key + ".weight"].T + self.p[key + ".bias"]
+        # One 2-D product over all tokens: numpy's stacked (N, L, C) @ (C, C') loops over N
+        # (a batch of 133 class names took twice as long).
+        w = self.p[key + ".weight"]
+        y = x.reshape(-1, x.shape[-1]) @ w.T
+        y += self.p[key + ".bias"]
+        return y.reshape(*x.shape[:-1], w.shape[0])
 
     def __call__(self, ids: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """ids, mask: (N, L) int -> (N, L, 384) float32 token states."""
