@@ -119,17 +119,11 @@ def describe_objects(
     frames: Iterable[Frame],
     encoder: Encoder,
     config: AppearanceConfig | None = None,
-    *,
-    feature_sums=None,
 ) -> int:
     """Object features from object-centred views, and object names from them and the fused
-    evidence (:mod:`insitu.scene.appearance`); returns the number of objects viewed.
-    ``feature_sums``: the scene's per-object feature sums when already computed
-    (:func:`~insitu.scene.appearance.name_objects`)."""
+    evidence (:mod:`insitu.scene.appearance`); returns the number of objects viewed."""
     text = encoder.encode_text([PROMPT_TEMPLATE.format(n) for n in scene.vocabulary.names])
-    return add_object_features(
-        scene, frames, encoder, text_embeddings=text, config=config, feature_sums=feature_sums
-    )
+    return add_object_features(scene, frames, encoder, text_embeddings=text, config=config)
 
 
 def process_frames(

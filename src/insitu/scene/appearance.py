@@ -190,15 +190,13 @@ def add_object_features(
     *,
     text_embeddings: np.ndarray | torch.Tensor | None = None,
     config: AppearanceConfig | None = None,
-    feature_sums: np.ndarray | None = None,
 ) -> int:
     """Encode each thing object's best views into ``scene.object_features`` and name the
     objects from their pooled surface feature and their views together; returns the number
     of objects viewed.
 
     ``text_embeddings``: (C, D) prompts of the scene's vocabulary in the encoder's space (for
-    naming); without them, names stay as they are. ``feature_sums``: the scene's
-    :func:`object_feature_sums` when already computed (see :func:`name_objects`).
+    naming); without them, names stay as they are.
     """
     cfg = config or AppearanceConfig()
     views = select_views(scene, frames, cfg, crop=hasattr(encoder, "encode_images"))
@@ -218,9 +216,7 @@ def add_object_features(
     scene.object_features = feats.astype(np.float16)
     if text_embeddings is not None:
         temperature = float(getattr(encoder, "zero_shot_temperature", 0.01))
-        name_objects(
-            scene, text_embeddings, temperature=temperature, config=cfg, feature_sums=feature_sums
-        )
+        name_objects(scene, text_embeddings, temperature=temperature, config=cfg)
     return len(views)
 
 
@@ -235,7 +231,6 @@ def name_objects(
     *,
     temperature: float,
     config: AppearanceConfig | None = None,
-    feature_sums: np.ndarray | None = None,
 ) -> None:
     """Name every thing object by its pooled evidence: the mean feature of its surface
     voxels classified against the vocabulary's prompts as one object (as OpenScene and
@@ -248,9 +243,9 @@ def name_objects(
     the mean of per-voxel probabilities (what the segments are named by) lets a few
     confident cells of a hub class outvote the object's consistent but weaker evidence.
 
-    ``feature_sums``: :func:`object_feature_sums` of the scene, when the caller computed them
-    before (processing does, so that the voxel features can leave memory before the object
-    views load the image model); the voxel features are not read then."""
+    The pooled features come from :func:`object_feature_sums`: ``scene.object_sums`` when
+    the scene holds them (processing sets them before the voxel features leave memory for
+    the object views), so the voxel features are not read then."""
     cfg = config or AppearanceConfig()
     vocab = scene.vocabulary
     things = ~np.asarray(vocab.stuff)
@@ -260,8 +255,7 @@ def name_objects(
     T = np.asarray(text_embeddings, dtype=np.float32)
     vo = np.asarray(scene.voxel_object, dtype=np.int64)
     K = len(scene.objects) + 1
-    sums = feature_sums if feature_sums is not None else object_feature_sums(scene)
-    sums = sums.astype(np.float64)
+    sums = object_feature_sums(scene).astype(np.float64)
     size = np.bincount(vo, minlength=K).astype(np.float64)
     ids = np.array([o.object_id for o in objs])
     pooled = sums[ids] / np.maximum(np.linalg.norm(sums[ids], axis=1, keepdims=True), 1e-12)

@@ -6,6 +6,8 @@ import weakref
 
 import numpy as np
 
+from insitu.threads import current_budget
+
 _AXES = np.eye(3, dtype=np.int64)
 # The 13 offsets of the 26-neighbourhood that are lexicographically positive (each pair once).
 _HALF_26 = (
@@ -159,8 +161,6 @@ def voxel_normals(scene, members: np.ndarray | None = None) -> np.ndarray:
     coords = np.asarray(scene.voxel_coords)
     if members is not None:
         coords = coords[np.asarray(members)]
-    from insitu.threads import current_budget
-
     centres = coords.astype(np.float64) * scene.voxel_size_m
     _, nearest = tree.query(centres, k=1, workers=current_budget())
     return np.ascontiguousarray(vn[nearest])

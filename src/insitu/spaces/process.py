@@ -153,11 +153,12 @@ def store_fused(
     try:
         with store.new_version(space, capture_name=capture_name) as draft:
             spill_s = 0.0
+            # The objects' feature sums, kept with the version for its first search; naming
+            # reads them instead of the voxel features.
+            scene.object_sums = object_feature_sums(scene)
             if opts.object_views:
                 # The widest arrays go to the version before the image model loads: the views
-                # neither change nor read them (naming reads the voxel features' per-object
-                # sums, taken first).
-                sums = scene.object_sums = object_feature_sums(scene)
+                # neither change nor read them.
                 t1 = time.perf_counter()
                 spill_arrays(scene, draft.path, ("cell_features", "voxel_probs"))
                 spill_s = time.perf_counter() - t1
@@ -165,14 +166,12 @@ def store_fused(
                     on_progress(0.95, "views")
                 t1 = time.perf_counter()
                 enc = encoder or _process_encoder(opts)
-                describe_objects(scene, view_frames(), enc, feature_sums=sums)
+                describe_objects(scene, view_frames(), enc)
                 timings.extra["views_s"] = round(time.perf_counter() - t1, 3)
                 trim_heap()  # the image model's activations and the views' crops
             if on_progress is not None:
                 on_progress(0.98, "save")
             t1 = time.perf_counter() - spill_s
-            if scene.object_sums is None:  # kept for the version's first search
-                scene.object_sums = object_feature_sums(scene)
             save_scene(scene, draft.path)
             if opts.keep_volume:
                 save_volume(volume, draft.path / VOLUME_DIR, compact=True)
