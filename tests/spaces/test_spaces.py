@@ -245,3 +245,34 @@ def test_repeated_searches_reuse_the_open_version(synthetic, tmp_path, monkeypat
     process_capture(store, "home", cap, opts, encoder=enc, progress=False)
     search(store, "home", "chair", encoder=enc)
     assert len(opened) == 2
+
+
+def test_a_search_sees_names_given_since_the_last_one(synthetic, tmp_path):
+    """Searches reuse the version's objects as the user sees them only while nothing in the
+    store changed: a rename made through another store of the same data (another process)
+    or undone is in the next search's objects."""
+    import threading
+
+    from insitu.spaces.labels import act
+
+    cap, enc, opts = synthetic
+    store = Store(tmp_path / "data")
+    process_capture(store, "home", cap, opts, encoder=enc, progress=False)
+    _, _, first = search(store, "home", "chair", encoder=enc, config=None)
+    key = first.objects[0].key
+    before = store.revision()
+    assert store.revision() == before  # reading changes nothing
+
+    other = Store(tmp_path / "data")
+    label = act(other, "home", "v000", "rename", {"key": key, "name": "Joe's chair"})
+    assert store.revision() != before
+    _, _, named = search(store, "home", "chair", encoder=enc)
+    assert {o.key: o.name for o in named.objects}[key] == "Joe's chair"
+
+    # An undo from another thread of this process (its own connection).
+    worker = threading.Thread(target=store.undo_label, args=("home", label.id))
+    worker.start()
+    worker.join()
+    _, _, undone = search(store, "home", "chair", encoder=enc)
+    assert {o.key: o.name for o in undone.objects}[key] is None
+    other.close()

@@ -21,7 +21,9 @@ label), so undoing an early action never breaks the later ones.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import threading
+import weakref
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
@@ -109,6 +111,32 @@ def _live(objects: dict[str, dict], key: object) -> bool:
 def current_objects(store: Store, space: str, version: str) -> dict[str, dict]:
     """The objects of a version as the user sees them now."""
     return apply_labels(store.list_objects(space, version), store.list_labels(space, version))
+
+
+def current_objects_kept(store: Store, space: str, version: str) -> Mapping[str, dict]:
+    """:func:`current_objects`, kept per store and version while nothing in the store
+    changes (:meth:`Store.revision`), for readers that do not modify them (a search applies
+    names and merges to each result: reading and replaying the records was 1.7 ms of every
+    search of a 57-object version)."""
+    revision = store.revision()  # before the records it vouches for
+    with _KEPT_LOCK:
+        hit = _KEPT.get(store, {}).get((space, version))
+    if hit is not None and hit[0] == revision:
+        return hit[1]
+    objects = current_objects(store, space, version)
+    with _KEPT_LOCK:
+        kept = _KEPT.setdefault(store, {})
+        if len(kept) >= _KEPT_VERSIONS:
+            kept.clear()
+        kept[(space, version)] = (revision, objects)
+    return objects
+
+
+_KEPT: weakref.WeakKeyDictionary[Store, dict[tuple[str, str], tuple[int, dict]]] = (
+    weakref.WeakKeyDictionary()
+)
+_KEPT_VERSIONS = 16
+_KEPT_LOCK = threading.Lock()
 
 
 def check_live(

@@ -12,6 +12,7 @@ import dataclasses
 import re
 import threading
 from collections import OrderedDict
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -21,7 +22,7 @@ from insitu.query import QueryConfig, QueryResult, RankedObject, SceneSearch
 from insitu.scene.io import load_scene
 from insitu.scene.scene import Scene
 from insitu.spaces.encoders import cached_encoder, version_encoder_spec
-from insitu.spaces.labels import current_objects
+from insitu.spaces.labels import current_objects_kept
 from insitu.store import Store, Version
 
 ALL_OBJECTS = 1_000_000
@@ -54,12 +55,12 @@ def search(
     if searcher is None:
         searcher = _searcher(v, encoder, dataclasses.replace(config, top_k=ALL_OBJECTS))
     result = searcher(text)
-    objects = current_objects(store, v.space, v.name)
+    objects = current_objects_kept(store, v.space, v.name)
     return v, searcher.scene, with_names(result, searcher.scene, objects, config.top_k)
 
 
 def with_names(
-    result: QueryResult, scene: Scene, objects: dict[str, dict], top_k: int
+    result: QueryResult, scene: Scene, objects: Mapping[str, dict], top_k: int
 ) -> QueryResult:
     """``result`` with the user's merges and names applied (see :func:`search`)."""
     named = named_in(result.text, objects)
@@ -104,7 +105,7 @@ def _words(text: str) -> str:
     return " ".join(words)
 
 
-def named_in(text: str, objects: dict[str, dict]) -> list[str]:
+def named_in(text: str, objects: Mapping[str, dict]) -> list[str]:
     """Keys of the live objects whose personal name the text says, as whole words
     (case, punctuation and a leading article aside)."""
     said = f" {_words(text)} "

@@ -84,6 +84,8 @@ class Store(ActivityMixin):
         self._holders: weakref.WeakSet[_Holder] = weakref.WeakSet()
         self._holders_guard = threading.Lock()
         self._closed = False
+        self._watch: sqlite3.Connection | None = None
+        self._watch_lock = threading.Lock()
         self._owner = OwnerLock(self._internal("owners"))
         self._finalizer = weakref.finalize(self, self._owner.release)
         try:
@@ -105,6 +107,10 @@ class Store(ActivityMixin):
         for holder in holders:
             with contextlib.suppress(sqlite3.Error):
                 holder.conn.close()
+        with self._watch_lock:
+            if self._watch is not None:
+                with contextlib.suppress(sqlite3.Error):
+                    self._watch.close()
         self._finalizer()
 
     def __enter__(self) -> Store:
@@ -126,6 +132,18 @@ class Store(ActivityMixin):
             with self._holders_guard:
                 self._holders.add(holder)
         return holder.conn
+
+    def revision(self) -> int:
+        """A number that changes whenever a change to the index is committed, by any thread
+        or process: SQLite's ``data_version`` of a connection of this store that never
+        writes (every other connection is "another" to it). Read it before the records it
+        vouches for; a cache of records is current while it is unchanged."""
+        if self._closed:
+            raise InsituError(f"{self!r} is closed")
+        with self._watch_lock:
+            if self._watch is None:
+                self._watch = connect(self.db_path)
+            return int(self._watch.execute("PRAGMA data_version").fetchone()[0])
 
     def _internal(self, sub: str) -> Path:
         return self.data_dir / INTERNAL / sub
