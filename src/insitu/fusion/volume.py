@@ -104,6 +104,7 @@ class Volume:
         self._index: HashBlockIndex | None = None
         self._sorted: tuple[torch.Tensor, torch.Tensor] | None = None
         self._band: tuple[np.ndarray, ...] | None = None
+        self._depth_buffer: np.ndarray | None = None
         self._released = False
 
     # ----------------------------------------------------------------------------- views
@@ -202,7 +203,7 @@ class Volume:
     def drop_scratch(self) -> None:
         """Free the per-frame buffers kept from one frame to the next (tens of MB at 2 cm),
         when no frame will follow for a while: the next frame allocates them again."""
-        self._band = None
+        self._band = self._depth_buffer = None
 
     def _check_whole(self, action: str) -> None:
         if self._released:
@@ -275,9 +276,7 @@ class Volume:
             width = self.channels[name].spec.width
             if fmap.dim != width:
                 raise ShapeError(f"map {name!r}: expected {width} channels, got {fmap.dim}")
-        depth = frame.depth
-        if self.config.depth_max_m is not None:
-            depth = np.where(depth > self.config.depth_max_m, np.float32(0), depth)
+        depth = self._depth_within_range(frame.depth)
         T_world_cam = frame.T_world_cam.astype(np.float64)
         T_cam_world = np.linalg.inv(T_world_cam)
         view_w = view_weights(
@@ -328,6 +327,21 @@ class Volume:
         self.view_down_sum += T_world_cam[:3, 1]
         self.view_origin_sum += T_world_cam[:3, 3]
         return len(rows)
+
+    def _depth_within_range(self, depth: np.ndarray) -> np.ndarray:
+        """``depth`` with readings beyond ``config.depth_max_m`` set to 0 (none), in a buffer
+        kept from frame to frame (only for this call: nothing holds it after ``integrate``):
+        a fresh copy of each frame's depth cost its page faults, 0.6 ms of a 640 x 480 frame's
+        7 ms at 2 cm."""
+        limit = self.config.depth_max_m
+        if limit is None:
+            return depth
+        buf = self._depth_buffer
+        if buf is None or buf.shape != depth.shape:
+            buf = self._depth_buffer = np.empty(depth.shape, dtype=np.float32)
+        np.copyto(buf, depth)
+        buf[buf > limit] = 0
+        return buf
 
     def _integrate_numba(self, frame, depth, T_world_cam, T_cam_world, view_w, band_m):
         cfg = self.config
