@@ -50,6 +50,26 @@ class TestEdgeConv:
             for a, b in zip(outs["naive"], outs[mode], strict=True):
                 torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
+    @pytest.mark.parametrize("training", [True, False])
+    def test_without_gradients_the_fused_path_gives_the_same_numbers(self, training):
+        """Inference (calibration, a diff) takes the neighbours' extreme values without
+        finding which neighbour holds them: the same outputs, bit for bit, and the same
+        running statistics."""
+        torch.manual_seed(2)
+        base = EdgeConv(8, 12, k=5, mode="fused")
+        with torch.no_grad():
+            base.bn.weight.copy_(torch.randn(12))  # negative scales: the min side too
+        x = torch.randn(3, 10, 8)
+        with_grad, without = (
+            copy.deepcopy(base).train(training),
+            copy.deepcopy(base).train(training),
+        )
+        y = with_grad(x.clone().requires_grad_(True))
+        with torch.no_grad():
+            y0 = without(x)
+        assert torch.equal(y.detach(), y0)
+        assert torch.equal(with_grad.bn.running_var, without.bn.running_var)
+
     def test_extreme_neighbour_is_the_first_maximum(self):
         """The fused path's neighbour choice, on graphs with repeated nodes (a uniform draw
         repeats voxels): the node of each channel's maximum, the first of equal ones."""

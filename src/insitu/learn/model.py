@@ -180,10 +180,13 @@ class EdgeConv(nn.Module):
         B, N, k = idx.shape
         sign = torch.where(bn.weight >= 0, 1.0, -1.0).to(b.dtype)  # (C',)
         sb = b * sign
-        with torch.no_grad():  # which neighbour is extreme, per node and channel
-            j = _argmax_neighbour(sb, idx)  # (B, N, C') node index
-        # A (B, N, C') gather: autograd never sees the (B, N, k, C') edge tensor.
-        z = a + sign * torch.gather(sb, 1, j)
+        if torch.is_grad_enabled() and (a.requires_grad or sb.requires_grad):
+            with torch.no_grad():  # which neighbour is extreme, per node and channel
+                j = _argmax_neighbour(sb, idx)  # (B, N, C') node index
+            # A (B, N, C') gather: autograd never sees the (B, N, k, C') edge tensor.
+            z = a + sign * torch.gather(sb, 1, j)
+        else:  # no gradient to route: the extreme values alone (the same numbers)
+            z = a + sign * _neighbour_rows(sb, idx).amax(dim=1)
         if bn.training:
             adj = torch.zeros(B, N, N, dtype=b.dtype, device=b.device)
             adj.scatter_(2, idx, 1.0)  # adj[b, i, j] = 1 if j is a neighbour of i
@@ -211,6 +214,12 @@ class EdgeConv(nn.Module):
         return self.act(y)
 
 
+def _neighbour_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """(B, k, N, C) rows of x (B, N, C) at each node's neighbours, neighbour-major (a
+    reduction over them runs over k contiguous slices)."""
+    return _take_rows(x, idx.transpose(1, 2))
+
+
 def _argmax_neighbour(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """(B, N, C) index of the neighbour (of the k in ``idx``, (B, N, k)) where each channel
     of ``x`` (B, N, C) is largest, the first of ties. The neighbours' values are laid out
@@ -218,7 +227,7 @@ def _argmax_neighbour(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     it are plain reductions over k contiguous slices: a max with indices over a middle
     dimension was several times slower on a CPU."""
     k = idx.shape[2]
-    vals = _take_rows(x, idx.transpose(1, 2))  # (B, k, N, C)
+    vals = _neighbour_rows(x, idx)  # (B, k, N, C)
     # k - (first index of the maximum) as the max of descending weights where it is reached.
     small = torch.int8 if k < 128 else torch.int32
     down = torch.arange(k, 0, -1, dtype=small, device=x.device)[None, :, None, None]
