@@ -68,6 +68,24 @@ class TestLoading:
         with pytest.raises(ConfigError, match="could not load"):
             load_encoder(f"openclip:insitu-tiny-wide@{tiny_openclip_ckpt}", device="cpu")
 
+    def test_registered_configs_leave_no_folder_behind(self, tmp_path):
+        """A process that registers architectures (every test session does) removes the
+        folder it wrote them to when it exits."""
+        import json
+        import os
+        import subprocess
+        import sys
+
+        code = (
+            "import json, sys, open_clip\n"
+            "from insitu.models.openclip import register_openclip_config\n"
+            "register_openclip_config('insitu-left', json.loads(sys.argv[1]))\n"
+            "assert 'insitu-left' in open_clip.list_models()\n"
+        )
+        env = {**os.environ, "TMPDIR": str(tmp_path)}
+        subprocess.run([sys.executable, "-c", code, json.dumps(TINY_OPENCLIP)], env=env, check=True)
+        assert list(tmp_path.iterdir()) == []
+
     def test_missing_checkpoint_file(self, tmp_path):
         with pytest.raises(WeightsNotFound, match="does not exist"):
             load_encoder(f"openclip:insitu-tiny@{tmp_path / 'nope.pt'}")

@@ -95,7 +95,9 @@ class OpenClipSpec:
         return f"openclip:{self.model}@{Path(self.checkpoint or '').name}"
 
 
-_CONFIG_DIR: Path | None = None
+_CONFIG_DIR: tempfile.TemporaryDirectory | None = None
+"""Where registered configs are written for open_clip to read (it reads them when a folder
+is added); removed when the process exits."""
 
 
 def register_openclip_config(name: str, config: dict) -> None:
@@ -107,10 +109,10 @@ def register_openclip_config(name: str, config: dict) -> None:
 
     global _CONFIG_DIR
     if _CONFIG_DIR is None:
-        _CONFIG_DIR = Path(tempfile.mkdtemp(prefix="insitu-openclip-configs-"))
-        open_clip.add_model_config(_CONFIG_DIR)
-    (_CONFIG_DIR / f"{name}.json").write_text(json.dumps(config))
-    open_clip.add_model_config(_CONFIG_DIR)
+        _CONFIG_DIR = tempfile.TemporaryDirectory(prefix="insitu-openclip-configs-")
+    folder = Path(_CONFIG_DIR.name)
+    (folder / f"{name}.json").write_text(json.dumps(config))
+    open_clip.add_model_config(folder)
 
 
 def hub_cache_dir() -> Path:
