@@ -51,9 +51,9 @@ class Cli:
         self.run("label", "room", "forget", p["dropped"], *v)
         self.run("label", "room", "undo", *v)  # the forget: the version's last action
 
-    def learn(self):
+    def learn(self, epochs=EPOCHS):
         out = self.run(
-            "learn", "room", "--max-epochs", str(EPOCHS), "--device", "cpu", "--no-progress"
+            "learn", "room", "--max-epochs", str(epochs), "--device", "cpu", "--no-progress"
         )
         return "fine-tuned" in out
 
@@ -91,8 +91,8 @@ class Http:
         forgot = self.post(f"{objs}/{p['dropped']}/forget")
         self.post(f"{objs}/undo", {"label_id": forgot["label"]["id"]})
 
-    def learn(self):
-        job = self.post("/learn", {"max_epochs": EPOCHS})
+    def learn(self, epochs=EPOCHS):
+        job = self.post("/learn", {"max_epochs": epochs})
         for _ in range(1200):
             job = self.client.get(f"{API}/jobs/{job['id']}").json()
             if job["finished"]:
@@ -131,8 +131,8 @@ class Python:
         s.forget(p["dropped"], version="v000")
         s.undo(version="v000")
 
-    def learn(self):
-        cfg = TrainConfig(max_epochs=EPOCHS, device="cpu", progress=False)
+    def learn(self, epochs=EPOCHS):
+        cfg = TrainConfig(max_epochs=epochs, device="cpu", progress=False)
         return self.space.learn(config=cfg).model.meta["fine_tuned"]
 
     def diff(self):
@@ -211,11 +211,12 @@ def test_every_front_end_gives_the_same_objects_names_model_and_diff(
         shutil.move(folder, folder.with_name(f"{MODEL_DIR}.old-0123abcd"))
     assert {name: _states(end.diff()) for name, end in ends.items()} == diffs
 
-    # Learning again fine-tunes that model; once the encoder changed, it starts afresh.
-    assert [end.learn() for end in ends.values()] == [True, True, True]
+    # Learning again fine-tunes that model; once the encoder changed, it starts afresh (what
+    # is asked of these is how they start: an epoch each).
+    assert [end.learn(epochs=1) for end in ends.values()] == [True, True, True]
     for data in played.values():
         header = data / "room" / MODEL_DIR / "labels.json"
         meta = json.loads(header.read_text())
         meta["meta"]["encoder"] = "another-encoder"
         header.write_text(json.dumps(meta))
-    assert [end.learn() for end in ends.values()] == [False, False, False]
+    assert [end.learn(epochs=1) for end in ends.values()] == [False, False, False]
