@@ -3,8 +3,6 @@ user's teaching on day 1 (from the ground truth), and one trained in-situ model.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 
 from insitu.capture import open_capture
@@ -20,20 +18,6 @@ from insitu.synth.oracle import OracleEncoder
 
 VOXEL = 0.03
 SEED = 21
-
-
-SHARED_ROOMS = {"days", "trained", "store_of_days"}
-"""The session fixtures below (a minute of processing and training)."""
-
-
-@pytest.hookimpl(tryfirst=True)  # before xdist reads the groups
-def pytest_collection_modifyitems(config, items):
-    """Tests that use the shared rooms run on one xdist worker (``--dist loadgroup``), so
-    the rooms are processed and the model trained once, not once per worker."""
-    here = Path(__file__).parent
-    for item in items:
-        if here in item.path.parents and SHARED_ROOMS & set(getattr(item, "fixturenames", ())):
-            item.add_marker(pytest.mark.xdist_group("learn-rooms"))
 
 
 def synth_vocabulary() -> Vocabulary:
