@@ -86,7 +86,9 @@ class TestLoading:
         subprocess.run([sys.executable, "-c", code, json.dumps(TINY_OPENCLIP)], env=env, check=True)
         assert list(tmp_path.iterdir()) == []
 
-    def test_missing_checkpoint_file(self, tmp_path):
+    def test_missing_checkpoint_file(self, tiny_openclip_ckpt, tmp_path):
+        # The fixture registers the architecture (else the error is "unknown model", and
+        # whether an earlier test on this worker registered it decided the outcome).
         with pytest.raises(WeightsNotFound, match="does not exist"):
             load_encoder(f"openclip:insitu-tiny@{tmp_path / 'nope.pt'}")
 
