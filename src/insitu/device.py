@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from insitu.errors import ConfigError
+from insitu.memory import release_gpu_library_code
 
 
 def resolve_device(device: str | torch.device | None = None) -> torch.device:
@@ -17,6 +18,10 @@ def resolve_device(device: str | torch.device | None = None) -> torch.device:
     Raises:
         ConfigError: the device string is invalid or names CUDA on a machine without it.
     """
+    if not torch.cuda.is_available():
+        # Nothing in this process can run the GPU libraries torch mapped at import: their
+        # resident code (190 MB with the pinned CUDA build) goes back.
+        release_gpu_library_code()
     if device is None or (isinstance(device, str) and device == "auto"):
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     try:

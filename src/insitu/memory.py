@@ -14,6 +14,7 @@ from __future__ import annotations
 import ctypes
 import mmap
 import os
+import re
 import sys
 from functools import cache
 
@@ -80,3 +81,55 @@ def release_mapped_pages(array) -> bool:
         return False
     base.madvise(mmap.MADV_DONTNEED)
     return True
+
+
+GPU_LIBRARIES = re.compile(
+    r"/(?:nvidia/[^/]+/lib/|libtorch_cuda[^/]*\.so|libc10_cuda\.so|libcaffe2_nvrtc\.so)[^/]*$"
+)
+"""Paths of the GPU libraries a CUDA build of torch maps at import: NVIDIA's wheels
+(cuBLAS, cuBLASLt, NVRTC, nvJitLink, cuDNN, NCCL, ...) and torch's own CUDA parts."""
+
+MADV_DONTNEED = 4
+"""``madvise`` advice (Linux ``asm-generic/mman-common.h``): drop the range's pages from
+this process; a private file mapping's pages are read back from the file when touched."""
+
+
+@cache
+def release_gpu_library_code() -> int:
+    """Hand back the resident code pages of the GPU libraries that a CUDA build of torch maps
+    at import, in a process that will not run them; returns the bytes of mappings released
+    (0 where nothing was, or where the platform has no ``/proc/self/smaps`` or ``madvise``).
+
+    Importing the pinned torch build left about 190 MB of those libraries' code resident in
+    every process (cuBLASLt 60 MB, NVRTC 53, nvJitLink 22, torch's CUDA part 19, ...), a fifth
+    of a 2 cm scene's peak, for code a CPU never runs. Only executable mappings none of whose
+    pages were written (no private dirty pages) are released: every page of such a mapping is
+    the file's, so nothing is lost, and if the code is ever run (a CUDA device used later in
+    the process) its pages are read back from the page cache. Once per process."""
+    libc = _libc()
+    madvise = getattr(libc, "madvise", None) if libc is not None else None
+    if madvise is None:
+        return 0
+    madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    madvise.restype = ctypes.c_int
+    try:
+        with open("/proc/self/smaps") as f:
+            smaps = f.read().splitlines()
+    except OSError:
+        return 0
+    candidates, current = [], None
+    for line in smaps:
+        head = line.split(maxsplit=5)
+        if head and "-" in head[0] and len(head) >= 5:  # a mapping's first line
+            current = None
+            if len(head) == 6 and head[1] == "r-xp" and GPU_LIBRARIES.search(head[5].strip()):
+                lo, hi = (int(x, 16) for x in head[0].split("-"))
+                current = [lo, hi, True]
+                candidates.append(current)
+        elif current is not None and line.startswith("Private_Dirty:"):
+            current[2] = int(line.split()[1]) == 0
+    released = 0
+    for lo, hi, clean in candidates:
+        if clean and madvise(lo, hi - lo, MADV_DONTNEED) == 0:
+            released += hi - lo
+    return released

@@ -4,6 +4,7 @@ thread of the server) exactly what one thread gives."""
 
 from __future__ import annotations
 
+import os
 import threading
 
 import numpy as np
@@ -125,3 +126,33 @@ def test_weights_are_mapped_not_read(model, tmp_path):
     bad.write_bytes(len(header).to_bytes(8, "little") + header + bytes(8))
     with pytest.raises(WeightsNotFound, match="tensor 'w' cannot be read"):
         map_safetensors(bad)
+
+
+def _resident_kb(model: MiniLMText) -> int:
+    """Resident KiB of this model's memory map of its weights file."""
+    address = next(iter(model.model.p.values())).ctypes.data
+    inside = False
+    with open("/proc/self/smaps") as f:
+        for line in f:
+            head = line.split()
+            if head and "-" in head[0] and len(head) >= 5:
+                lo, hi = (int(x, 16) for x in head[0].split("-"))
+                inside = lo <= address < hi
+            elif inside and line.startswith("Rss:"):
+                return int(head[1])
+    raise AssertionError("the weights are not a mapping of this process")
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/smaps"), reason="needs Linux /proc")
+def test_a_bulk_embedding_hands_its_weight_pages_back():
+    """Processing embeds a vocabulary and the class names once, then fuses for minutes: the
+    weights' pages go back after such a bulk call (they held 70 MB through a whole fusion),
+    and a later text reads them back and embeds to the same vector."""
+    model = MiniLMText()
+    before = model.encode(["a chair"])
+    assert _resident_kb(model) > 20_000  # the layers' weights were read
+    model.encode([f"a photo of thing number {i}" for i in range(40)])
+    assert _resident_kb(model) < 2_000
+    np.testing.assert_array_equal(model.encode(["a chair"]), before)
+    assert _resident_kb(model) > 20_000  # read back for the new text
+    assert MiniLMText().release_weights() is False  # nothing loaded yet: nothing to release
