@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import zipfile
 
 import numpy as np
@@ -483,3 +484,24 @@ class TestViewWeights:
         b = np.array([dt[k] for k in common])
         assert np.mean(np.abs(a - b) > 1e-3) < 0.002  # rounding at pixel edges
         assert 0.4 < a[:, 1].max() < 0.5  # (1 m / 1.5 m)^2
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/statm"), reason="needs Linux /proc")
+def test_a_pooled_channel_s_spare_blocks_cost_no_memory():
+    """A volume doubles its block capacity as it grows; a pooled channel's voxel slots of
+    blocks not yet in use must stay untouched zero pages (marked -1 were 34 MB of two
+    channels' slots at RedKitchen's last doubling at 2 cm), and blocks that come into use
+    read as unsampled."""
+    from insitu.fusion.channels import Channel
+
+    def resident_mb() -> float:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+    ch = Channel(ChannelSpec("feature", 8, pooled=True), 512, torch.device("cpu"))
+    before = resident_mb()
+    ch.reserve_blocks(16384, 0)  # 33.5 MB of slots
+    assert resident_mb() - before < 8
+    ch.blocks_added(0, 10)
+    flat = torch.arange(0, 10 * 512, 97)
+    assert (ch.rows_for(flat) == -1).all()

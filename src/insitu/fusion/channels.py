@@ -61,9 +61,11 @@ class Channel:
     def reserve_blocks(self, block_cap: int, n_blocks: int) -> None:
         n_old, n_new = n_blocks * self.nvox, block_cap * self.nvox
         if self.spec.pooled:
-            slots = torch.full((n_new,), -1, dtype=torch.int32, device=self.device)
-            slots[:n_old] = self.slots[:n_old]
-            self.slots = slots
+            # Zeros (calloc'd on CPU): the spare blocks' slots cost no memory until the
+            # blocks come into use and :meth:`blocks_added` marks their voxels unsampled.
+            # Filled with -1 here, a doubling to 8192 blocks made 34 MB of slots of blocks
+            # not yet seen resident (RedKitchen at 2 cm, two pooled channels).
+            self.slots = _grow(self.slots, n_new, n_old)
         else:
             self.sum = _grow(self.sum, n_new, n_old)
             self.w = _grow(self.w, n_new, n_old)
@@ -97,6 +99,12 @@ class Channel:
         new_means[: self.n_rows] = self.means[: self.n_rows]
         new_w[: self.n_rows] = self.w[: self.n_rows]
         self._maps, self.means, self.w = maps, new_means, new_w
+
+    def blocks_added(self, n_old: int, n_new: int) -> None:
+        """Blocks ``n_old .. n_new - 1`` came into use: a pooled channel's slots of their
+        voxels say unsampled (-1). Every path that adds blocks calls it."""
+        if self.spec.pooled and n_new > n_old:
+            self.slots[n_old * self.nvox : n_new * self.nvox] = -1
 
     def release(self) -> None:
         """Drop a pooled channel's rows and slots (see :meth:`Volume.release_pooled`)."""

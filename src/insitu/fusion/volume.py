@@ -233,13 +233,19 @@ class Volume:
             ch.reserve_blocks(cap, self.n_blocks)
         self._cap = cap
 
+    def _blocks_added(self, n_old: int, n_new: int) -> None:
+        """Blocks ``n_old .. n_new - 1`` are in use (their keys and coordinates set)."""
+        for ch in self.channels.values():
+            ch.blocks_added(n_old, n_new)
+        self.n_blocks = n_new
+
     def _append_keys(self, keys: torch.Tensor) -> torch.Tensor:
         """Allocate blocks for new packed ``keys``; returns their rows."""
         n0, n = self.n_blocks, len(keys)
         self._reserve_blocks(n0 + n)
         self._keys[n0 : n0 + n] = keys
         self._coords[n0 : n0 + n] = unpack_keys_torch(keys)
-        self.n_blocks = n0 + n
+        self._blocks_added(n0, n0 + n)
         self._index = None
         self._sorted = None
         return torch.arange(n0, n0 + n, device=self.device)
@@ -373,7 +379,7 @@ class Volume:
             if n_blocks > self.n_blocks:  # record coordinates of the new blocks
                 new = self._keys[self.n_blocks : n_blocks]
                 self._coords[self.n_blocks : n_blocks] = unpack_keys_torch(new)
-                self.n_blocks = n_blocks
+                self._blocks_added(self.n_blocks, n_blocks)
                 self._sorted = None
             if status == kn.OK:
                 break
