@@ -72,6 +72,11 @@ def fuse_semantic(
     timings: Timings | None = None,
 ) -> Timings:
     """Encode each frame and integrate geometry, colour, features and class probabilities."""
+    # The segmenter's class names are embedded: an encoder whose text model can step aside
+    # (the bridge's memory-mapped MiniLM) hands its pages back for the fusion.
+    release = getattr(encoder, "release_text_weights", None)
+    if callable(release):
+        release()
 
     def maps(frame: Frame) -> dict:
         fmap = encoder.encode_image_dense(frame.rgb)

@@ -145,3 +145,33 @@ def test_class_embeddings_are_kept_in_the_cache(tmp_path, monkeypatch):
     assert torch.allclose(third.class_embeddings, made, atol=1e-6)
     other = BridgeEncoder(BridgeConfig(variant="lite0", class_template="a {} here"), device="cpu")
     assert other._class_embeddings_path() != path
+
+
+def test_fusing_hands_the_text_model_back_and_searches_still_embed(lite0):
+    """Processing embeds its class names, then fuses for minutes without a text: the
+    bridge's text model gives its pages back for the fusion (45-70 MB), and the next text is
+    embedded as before."""
+    from insitu.capture.frame import Frame
+    from insitu.fusion import FusionConfig
+    from insitu.models.segment import ZeroShotSegmenter
+    from insitu.models.vocabulary import Vocabulary
+    from insitu.pipeline import fuse_semantic, semantic_volume
+
+    before = lite0.encode_text(["a cup of coffee"])
+    segmenter = ZeroShotSegmenter(lite0, Vocabulary(("cup", "table"), (False, False)))
+    assert "model" in vars(lite0.text)  # the class names were embedded by the model
+    K = np.array([[100.0, 0, 31.5], [0, 100.0, 23.5], [0, 0, 1]])
+    frame = Frame(
+        rgb=skdata.coffee()[:240:5, :320:5].copy(), depth=np.full((48, 64), 1.0, np.float32),
+        K_depth=K, K_color=K, T_world_cam=np.eye(4), timestamp=0.0, index=0,
+    )  # fmt: skip
+    released = []
+    real = lite0.text.release_weights
+    lite0.text.release_weights = lambda: released.append(real()) or released[-1]
+    try:
+        volume = semantic_volume(FusionConfig(voxel_size_m=0.05), lite0, segmenter)
+        fuse_semantic([frame], volume, lite0, segmenter, progress=False)
+    finally:
+        del lite0.text.release_weights
+    assert released and released[0] is True and volume.n_blocks > 0
+    np.testing.assert_array_equal(lite0.encode_text(["a cup of coffee"]), before)

@@ -144,15 +144,17 @@ def _resident_kb(model: MiniLMText) -> int:
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/self/smaps"), reason="needs Linux /proc")
-def test_a_bulk_embedding_hands_its_weight_pages_back():
-    """Processing embeds a vocabulary and the class names once, then fuses for minutes: the
-    weights' pages go back after such a bulk call (they held 70 MB through a whole fusion),
-    and a later text reads them back and embeds to the same vector."""
+def test_released_weights_read_back_the_same_vectors():
+    """Processing embeds its class names, then fuses for minutes without a text: the text
+    model's weight pages go back for that stretch (45-70 MB), and a later text reads them
+    back and embeds to the same vector."""
     model = MiniLMText()
-    before = model.encode(["a chair"])
+    assert model.release_weights() is False  # nothing loaded yet: nothing to release
+    before = model.encode([f"a photo of thing number {i}" for i in range(20)])
     assert _resident_kb(model) > 20_000  # the layers' weights were read
-    model.encode([f"a photo of thing number {i}" for i in range(40)])
+    assert model.release_weights() is True
     assert _resident_kb(model) < 2_000
-    np.testing.assert_array_equal(model.encode(["a chair"]), before)
-    assert _resident_kb(model) > 20_000  # read back for the new text
-    assert MiniLMText().release_weights() is False  # nothing loaded yet: nothing to release
+    np.testing.assert_array_equal(
+        model.encode([f"a photo of thing number {i}" for i in range(20)]), before
+    )
+    assert _resident_kb(model) > 20_000  # read back for the new texts

@@ -131,6 +131,7 @@ class BridgeEncoder(BridgeText):
             pass
         prompts = [self.config.class_template.format(n) for n in self.class_names]
         emb = self.text.encode(prompts)
+        self.text.release_weights()  # a search or the next process reads them back
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f".{path.stem}.{os.getpid()}.{threading.get_ident()}.tmp.npy")

@@ -141,3 +141,9 @@ class BridgeText:
     def encode_text(self, texts: list[str]) -> np.ndarray:
         """(N, 384) float32 unit vectors (MiniLM sentence embeddings)."""
         return self.text.encode(list(texts))
+
+    def release_text_weights(self) -> bool:
+        """The text model's weights go back to the page cache until a text is embedded again
+        (:meth:`~insitu.models.text_minilm.MiniLMText.release_weights`): processing calls it
+        once its class names are embedded, before fusing."""
+        return self.text.release_weights()
