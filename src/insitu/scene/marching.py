@@ -132,8 +132,9 @@ def _neighbour_rows(coords, table_keys, table_vals):
 
 @nb.njit(cache=True)
 def march_blocks(
-    coords, neighbours, bdim, tsdf_sum, weight, min_weight, color_sum, color_w, table, edges
-):
+    coords, neighbours, bdim, tsdf_sum, weight, min_weight, color_sum, color_w, table, edges,
+    vertex_of,
+):  # fmt: skip
     """Marching cubes at level 0 over every allocated block.
 
     Args:
@@ -143,6 +144,10 @@ def march_blocks(
         tsdf_sum, weight: (N, B^3) fused sums; a voxel is observed when weight > min_weight.
         color_sum, color_w: (N * B^3, 3) and (N * B^3,) colour sums, or empty (no colour).
         table, edges: :data:`TABLE` and :data:`EDGES`.
+        vertex_of: (N * B^3 * 4,) int32 zeros: 1 + the vertex on each voxel's edge along each
+            axis (slot 3: at the voxel itself), 0 for none. The caller's zeros come from
+            calloc, so the slots of blocks with no surface cost no memory and no time (a
+            -1 fill here wrote 37 MB per mesh of a 2 cm kitchen, a third of the time).
 
     Returns:
         vertices (V, 3) float32 in voxel units, faces (F, 3) int64, colours (V, 3) float32.
@@ -152,8 +157,6 @@ def march_blocks(
     nvox = bdim * bdim * bdim
     P = bdim + 1  # a block's cells reach one voxel into the next blocks
     has_color = color_w.shape[0] > 0
-    # (voxel, axis) -> vertex on that voxel's edge along the axis; (voxel, 3): at the voxel
-    vertex_of = np.full(n * nvox * 4, -1, dtype=np.int32)
     cap_v = 1024
     cap_f = 2048
     verts = np.empty((cap_v, 3), dtype=np.float32)
@@ -258,7 +261,7 @@ def march_blocks(
                                     slot = f1 * 4 + 3
                                 else:
                                     slot = f0 * 4 + axis
-                                vid = vertex_of[slot]
+                                vid = vertex_of[slot] - 1
                                 if vid < 0:
                                     if n_v == cap_v:
                                         cap_v *= 2
@@ -288,7 +291,7 @@ def march_blocks(
                                         else:  # no colour seen at either end: neutral grey
                                             cols[n_v, ch] = 200.0
                                     vid = n_v
-                                    vertex_of[slot] = vid
+                                    vertex_of[slot] = vid + 1
                                     n_v += 1
                                 tri[j] = vid
                             if n_f == cap_f:

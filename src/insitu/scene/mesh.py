@@ -156,6 +156,7 @@ def extract_mesh(volume, *, min_weight: float = 0.0) -> Mesh:
         color_w,
         TABLE,
         EDGES,
+        np.zeros(n * nvox * 4, dtype=np.int32),
     )
     # A voxel exactly at level 0 is the vertex of each of its crossing edges: drop the
     # triangles that collapse onto it, and the vertices only they used.
