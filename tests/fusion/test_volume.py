@@ -490,8 +490,9 @@ class TestViewWeights:
 def test_a_pooled_channel_s_spare_blocks_cost_no_memory():
     """A volume doubles its block capacity as it grows; a pooled channel's voxel slots of
     blocks not yet in use must stay untouched zero pages (marked -1 were 34 MB of two
-    channels' slots at RedKitchen's last doubling at 2 cm), and blocks that come into use
-    read as unsampled."""
+    channels' slots at RedKitchen's last doubling at 2 cm; calloc'd, they were cleared page
+    by page in a test worker whose heap it reused), and blocks that come into use read as
+    unsampled."""
     from insitu.fusion.channels import Channel
 
     def resident_mb() -> float:

@@ -364,6 +364,25 @@ def _divide(s: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     return out
 
 
+LAZY_ZEROS_BYTES = 1 << 20
+"""Zero arrays at least this large get an anonymous map of their own (:func:`lazy_zeros`)."""
+
+
+def lazy_zeros(shape: tuple[int, ...], dtype) -> np.ndarray:
+    """A zero array whose pages cost memory only once written, whatever the C heap holds.
+
+    ``np.zeros`` is calloc, which is lazy only when it maps fresh memory: in a process whose
+    heap holds a large freed block (a long session, a test worker) calloc reuses that block
+    and clears it, touching every page (a pooled channel's 33.5 MB of spare slots became
+    resident that way). An anonymous map of its own is zero pages the kernel supplies on
+    first write, unmapped when the array goes."""
+    dtype = np.dtype(dtype)
+    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    if nbytes < LAZY_ZEROS_BYTES:
+        return np.zeros(shape, dtype)
+    return np.frombuffer(_anonymous_map(nbytes), dtype=dtype).reshape(shape)
+
+
 def _anonymous_map(nbytes: int) -> mmap.mmap:
     # Private: a shared anonymous map is a fixed-size shmem object, and its pages past the
     # original size fault (SIGBUS) after mremap grows it.
@@ -389,9 +408,9 @@ def _t(a, device: torch.device) -> torch.Tensor:
 def _grow(t: torch.Tensor, cap: int, keep: int) -> torch.Tensor:
     """``t`` with room for ``cap`` rows, the first ``keep`` copied, the rest zero."""
     if t.device.type == "cpu":
-        # numpy's zeros come from calloc: pages the volume never writes cost no memory, so
-        # spare capacity is free and only rows in use count towards RSS.
-        out = torch.from_numpy(np.zeros((cap, *t.shape[1:]), dtype=_NP_DTYPE[t.dtype]))
+        # Zero pages the kernel hands out when first written: spare capacity is free and
+        # only rows in use count towards RSS.
+        out = torch.from_numpy(lazy_zeros((cap, *t.shape[1:]), _NP_DTYPE[t.dtype]))
     else:
         out = torch.zeros((cap, *t.shape[1:]), dtype=t.dtype, device=t.device)
     out[:keep] = t[:keep]
