@@ -134,6 +134,7 @@ def extract_mesh(volume, *, min_weight: float = 0.0) -> Mesh:
     """
     # The numba kernels load here, not with the module: reading and searching a stored
     # scene (a cold `insitu query`) needs the Mesh, never marching cubes.
+    from insitu.fusion.channels import lazy_zeros
     from insitu.scene.marching import EDGES, TABLE, march_blocks, neighbour_rows
 
     if volume.n_blocks == 0:
@@ -156,7 +157,7 @@ def extract_mesh(volume, *, min_weight: float = 0.0) -> Mesh:
         color_w,
         TABLE,
         EDGES,
-        np.zeros(n * nvox * 4, dtype=np.int32),
+        lazy_zeros((n * nvox * 4,), np.int32),
     )
     # A voxel exactly at level 0 is the vertex of each of its crossing edges: drop the
     # triangles that collapse onto it, and the vertices only they used.
