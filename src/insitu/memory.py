@@ -89,10 +89,6 @@ GPU_LIBRARIES = re.compile(
 """Paths of the GPU libraries a CUDA build of torch maps at import: NVIDIA's wheels
 (cuBLAS, cuBLASLt, NVRTC, nvJitLink, cuDNN, NCCL, ...) and torch's own CUDA parts."""
 
-MADV_DONTNEED = 4
-"""``madvise`` advice (Linux ``asm-generic/mman-common.h``): drop the range's pages from
-this process; a private file mapping's pages are read back from the file when touched."""
-
 
 @cache
 def release_gpu_library_code() -> int:
@@ -108,7 +104,7 @@ def release_gpu_library_code() -> int:
     the process) its pages are read back from the page cache. Once per process."""
     libc = _libc()
     madvise = getattr(libc, "madvise", None) if libc is not None else None
-    if madvise is None:
+    if madvise is None or not hasattr(mmap, "MADV_DONTNEED"):
         return 0
     madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
     madvise.restype = ctypes.c_int
@@ -130,6 +126,35 @@ def release_gpu_library_code() -> int:
             current[2] = int(line.split()[1]) == 0
     released = 0
     for lo, hi, clean in candidates:
-        if clean and madvise(lo, hi - lo, MADV_DONTNEED) == 0:
+        # A private file mapping's dropped pages are read back from the file when touched.
+        if clean and madvise(lo, hi - lo, mmap.MADV_DONTNEED) == 0:
             released += hi - lo
     return released
+
+
+def anonymous_map(nbytes: int) -> mmap.mmap:
+    """``nbytes`` of zero pages the kernel hands out when first written."""
+    # Private: a shared anonymous map is a fixed-size shmem object, and its pages past the
+    # original size fault (SIGBUS) after mremap grows it (the fusion's pooled rows grow so).
+    return mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+
+
+LAZY_ZEROS_BYTES = 1 << 20
+"""Zero arrays at least this large get an anonymous map of their own (:func:`lazy_zeros`)."""
+
+
+def lazy_zeros(shape: tuple[int, ...], dtype):
+    """A zero array whose pages cost memory only once written, whatever the C heap holds.
+
+    ``np.zeros`` is calloc, which is lazy only when it maps fresh memory: in a process whose
+    heap holds a large freed block (a long session, a test worker) calloc reuses that block
+    and clears it, touching every page (a pooled channel's 33.5 MB of spare slots became
+    resident that way). An anonymous map of its own is zero pages the kernel supplies on
+    first write, unmapped when the array goes."""
+    import numpy as np  # here: `import insitu` (this module) stays numpy-free for the CLI
+
+    dtype = np.dtype(dtype)
+    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    if nbytes < LAZY_ZEROS_BYTES:
+        return np.zeros(shape, dtype)
+    return np.frombuffer(anonymous_map(nbytes), dtype=dtype).reshape(shape)

@@ -20,6 +20,7 @@ import torch
 from insitu.fusion import kernels_numba as kn
 from insitu.fusion import kernels_torch as kt
 from insitu.fusion.config import ChannelSpec
+from insitu.memory import anonymous_map, lazy_zeros
 
 POOLED_RTOL = 2e-3
 """How close a pooled channel's fp16 running means stay to exact float32 averages (relative
@@ -61,8 +62,8 @@ class Channel:
     def reserve_blocks(self, block_cap: int, n_blocks: int) -> None:
         n_old, n_new = n_blocks * self.nvox, block_cap * self.nvox
         if self.spec.pooled:
-            # Zeros (calloc'd on CPU): the spare blocks' slots cost no memory until the
-            # blocks come into use and :meth:`blocks_added` marks their voxels unsampled.
+            # Untouched zero pages: the spare blocks' slots cost no memory until the blocks
+            # come into use and :meth:`blocks_added` marks their voxels unsampled.
             # Filled with -1 here, a doubling to 8192 blocks made 34 MB of slots of blocks
             # not yet seen resident (RedKitchen at 2 cm, two pooled channels).
             self.slots = _grow(self.slots, n_new, n_old)
@@ -94,7 +95,7 @@ class Channel:
                 return
             except (BufferError, OSError, SystemError, ValueError):
                 self.means, self.w = _map_rows(old, width)
-        maps = (_anonymous_map(cap * 2 * width), _anonymous_map(cap * 4))
+        maps = (anonymous_map(cap * 2 * width), anonymous_map(cap * 4))
         new_means, new_w = _map_rows(maps, width)
         new_means[: self.n_rows] = self.means[: self.n_rows]
         new_w[: self.n_rows] = self.w[: self.n_rows]
@@ -362,31 +363,6 @@ def _divide(s: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     out = s / w.clamp(min=1e-12)[:, None]
     out[w <= 0] = 0
     return out
-
-
-LAZY_ZEROS_BYTES = 1 << 20
-"""Zero arrays at least this large get an anonymous map of their own (:func:`lazy_zeros`)."""
-
-
-def lazy_zeros(shape: tuple[int, ...], dtype) -> np.ndarray:
-    """A zero array whose pages cost memory only once written, whatever the C heap holds.
-
-    ``np.zeros`` is calloc, which is lazy only when it maps fresh memory: in a process whose
-    heap holds a large freed block (a long session, a test worker) calloc reuses that block
-    and clears it, touching every page (a pooled channel's 33.5 MB of spare slots became
-    resident that way). An anonymous map of its own is zero pages the kernel supplies on
-    first write, unmapped when the array goes."""
-    dtype = np.dtype(dtype)
-    nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-    if nbytes < LAZY_ZEROS_BYTES:
-        return np.zeros(shape, dtype)
-    return np.frombuffer(_anonymous_map(nbytes), dtype=dtype).reshape(shape)
-
-
-def _anonymous_map(nbytes: int) -> mmap.mmap:
-    # Private: a shared anonymous map is a fixed-size shmem object, and its pages past the
-    # original size fault (SIGBUS) after mremap grows it.
-    return mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
 
 
 def _map_rows(maps: tuple[mmap.mmap, mmap.mmap], width: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -146,7 +146,7 @@ def march_blocks(
         table, edges: :data:`TABLE` and :data:`EDGES`.
         vertex_of: (N * B^3 * 4,) int32 zeros: 1 + the vertex on each voxel's edge along each
             axis (slot 3: at the voxel itself), 0 for none. The caller's zeros are untouched
-            pages (:func:`~insitu.fusion.channels.lazy_zeros`), so only the pages of blocks
+            pages (:func:`~insitu.memory.lazy_zeros`), so only the pages of blocks
             that hold surface are ever touched (a -1 fill here wrote 37 MB per mesh of a 2 cm
             kitchen: 103 ms a mesh, 87 without).
 

@@ -134,7 +134,7 @@ def extract_mesh(volume, *, min_weight: float = 0.0) -> Mesh:
     """
     # The numba kernels load here, not with the module: reading and searching a stored
     # scene (a cold `insitu query`) needs the Mesh, never marching cubes.
-    from insitu.fusion.channels import lazy_zeros
+    from insitu.memory import lazy_zeros
     from insitu.scene.marching import EDGES, TABLE, march_blocks, neighbour_rows
 
     if volume.n_blocks == 0:
