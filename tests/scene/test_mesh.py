@@ -77,3 +77,19 @@ def test_no_surface_across_unobserved_voxels():
     # Nothing is invented at the cut (the unobserved side reads as free space, TSDF 1).
     whole = extract_mesh(sdf_volume(sphere))
     assert mesh.n_faces < 0.55 * whole.n_faces
+
+
+def test_a_surface_through_voxel_centres_is_one_sheet_on_them():
+    # z = 0 is a layer of voxel centres at level 0 exactly: each of them is one vertex shared
+    # by the crossing edges of the cells around it (slot 3 of the voxel), with no collapsed
+    # face and no vertex that no face uses (the sphere's test above has collapsed ones).
+    mesh = extract_mesh(sdf_volume(lambda p: p[..., 2]))
+    f = mesh.faces
+    assert mesh.n_faces > 1000
+    assert not np.any((f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2]))
+    assert np.array_equal(np.unique(f), np.arange(mesh.n_vertices))
+    assert np.abs(mesh.vertices[:, 2]).max() < 1e-6
+    on_grid = mesh.vertices[:, :2] / VOXEL
+    assert np.allclose(on_grid, np.rint(on_grid), atol=1e-4)
+    side = mesh.vertices[:, 0].max() - mesh.vertices[:, 0].min()
+    assert mesh.to_trimesh().area == pytest.approx(side**2, rel=1e-3)

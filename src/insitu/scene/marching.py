@@ -102,6 +102,20 @@ def triangle_table() -> np.ndarray:
 TABLE = triangle_table()
 
 
+def triangle_corners(table: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """(256, T) int64: per case and triangle of ``table``, the bit mask of the cube corners its
+    three edges end at (a triangle is made only where all of them were observed)."""
+    out = np.zeros((256, table.shape[1] // 3), dtype=np.int64)
+    for case in range(256):
+        for t in range(int(np.sum(table[case] >= 0)) // 3):
+            for e in table[case, 3 * t : 3 * t + 3]:
+                out[case, t] |= (1 << int(edges[e, 0])) | (1 << int(edges[e, 1]))
+    return out
+
+
+CORNERS = triangle_corners(TABLE, EDGES)
+
+
 def neighbour_rows(coords: np.ndarray) -> np.ndarray:
     """(N, 8) rows of the blocks at offsets (bit 0: +x, bit 1: +y, bit 2: +z) from each of
     the (N, 3) block ``coords``; -1 where none (column 0: the block itself)."""
@@ -133,7 +147,7 @@ def _neighbour_rows(coords, table_keys, table_vals):
 @nb.njit(cache=True)
 def march_blocks(
     coords, neighbours, bdim, tsdf_sum, weight, min_weight, color_sum, color_w, table, edges,
-    vertex_of,
+    corners, vertex_of,
 ):  # fmt: skip
     """Marching cubes at level 0 over every allocated block.
 
@@ -143,7 +157,7 @@ def march_blocks(
             -1 where not allocated (column 0 is the block itself).
         tsdf_sum, weight: (N, B^3) fused sums; a voxel is observed when weight > min_weight.
         color_sum, color_w: (N * B^3, 3) and (N * B^3,) colour sums, or empty (no colour).
-        table, edges: :data:`TABLE` and :data:`EDGES`.
+        table, edges, corners: :data:`TABLE`, :data:`EDGES` and :data:`CORNERS`.
         vertex_of: (N * B^3 * 4,) int32 zeros: 1 + the vertex on each voxel's edge along each
             axis (slot 3: at the voxel itself), 0 for none. The caller's zeros are untouched
             pages (:func:`~insitu.memory.lazy_zeros`), so only the pages of blocks
@@ -151,8 +165,11 @@ def march_blocks(
             kitchen: 103 ms a mesh, 87 without).
 
     Returns:
-        vertices (V, 3) float32 in voxel units, faces (F, 3) int64, colours (V, 3) float32.
-        Triangles with a vertex on an edge that touches an unobserved voxel are skipped.
+        vertices (V, 3) float32 in voxel units, faces (F, 3) int64, colours (V, 3) float32,
+        and the number of triangles left out because they collapse (a voxel exactly at level
+        0 is the vertex of each of its crossing edges): when it is not 0, some vertices may
+        be used by no face. Triangles with a vertex on an edge that touches an unobserved
+        voxel are skipped.
     """
     n = coords.shape[0]
     nvox = bdim * bdim * bdim
@@ -165,6 +182,7 @@ def march_blocks(
     faces = np.empty((cap_f, 3), dtype=np.int64)
     n_v = 0
     n_f = 0
+    n_collapsed = 0
     # The block's voxels and the next layer of its neighbours, padded to P^3: value (1 where
     # unobserved or not allocated, as free space), observed flag, and global flat index.
     pval = np.empty(P * P * P, dtype=np.float64)
@@ -175,8 +193,8 @@ def march_blocks(
     for c in range(8):
         corner_off[c] = ((c & 1) * P + ((c >> 1) & 1)) * P + ((c >> 2) & 1)
     val = np.empty(8, dtype=np.float64)
-    obs = np.empty(8, dtype=np.bool_)
     tri = np.empty(3, dtype=np.int64)
+    edge_vertex = np.empty(12, dtype=np.int64)  # the cell's vertices, by edge
     for b in range(n):
         n_neg = 0
         for x in range(P):
@@ -235,74 +253,84 @@ def march_blocks(
                     case = lower | (upper << 4)
                     if case == 0 or case == 255:
                         continue
+                    observed = 0  # bit c: corner c observed
                     for c in range(8):
                         val[c] = pval[p0 + corner_off[c]]
-                        obs[c] = pobs[p0 + corner_off[c]]
+                        if pobs[p0 + corner_off[c]]:
+                            observed |= 1 << c
+                    # Each edge's vertex is found (or made) once per cell, not once per
+                    # triangle that uses it: the lookups were most of the kernel's time.
+                    resolved = 0  # bit e: edge_vertex[e] is set
                     k = 0
                     while table[case, k] >= 0:
-                        ok = True
+                        if corners[case, k // 3] & ~observed:
+                            k += 3
+                            continue
                         for j in range(3):
                             e = table[case, k + j]
-                            if not (obs[edges[e, 0]] and obs[edges[e, 1]]):
-                                ok = False
-                        if ok:
-                            for j in range(3):
-                                e = table[case, k + j]
-                                c0 = edges[e, 0]
-                                c1 = edges[e, 1]
-                                axis = edges[e, 2]
-                                f0 = pflat[p0 + corner_off[c0]]
-                                f1 = pflat[p0 + corner_off[c1]]
-                                v0 = val[c0]
-                                t = v0 / (v0 - val[c1])
-                                # A voxel exactly at level 0 is one vertex for all its edges.
-                                if t == 0.0:
-                                    slot = f0 * 4 + 3
-                                elif t == 1.0:
-                                    slot = f1 * 4 + 3
-                                else:
-                                    slot = f0 * 4 + axis
-                                vid = vertex_of[slot] - 1
-                                if vid < 0:
-                                    if n_v == cap_v:
-                                        cap_v *= 2
-                                        grown = np.empty((cap_v, 3), dtype=np.float32)
-                                        grown[:n_v] = verts[:n_v]
-                                        verts = grown
-                                        grown = np.empty((cap_v, 3), dtype=np.float32)
-                                        grown[:n_v] = cols[:n_v]
-                                        cols = grown
-                                    verts[n_v, 0] = coords[b, 0] * bdim + x + (c0 & 1)
-                                    verts[n_v, 1] = coords[b, 1] * bdim + y + ((c0 >> 1) & 1)
-                                    verts[n_v, 2] = coords[b, 2] * bdim + z + ((c0 >> 2) & 1)
-                                    verts[n_v, axis] += t
-                                    w0 = 0.0
-                                    w1 = 0.0
-                                    if has_color:
-                                        w0 = (1.0 - t) if color_w[f0] > 0 else 0.0
-                                        w1 = t if color_w[f1] > 0 else 0.0
-                                    for ch in range(3):
-                                        if w0 + w1 > 0:
-                                            acc = 0.0
-                                            if w0 > 0:
-                                                acc += w0 * color_sum[f0, ch] / color_w[f0]
-                                            if w1 > 0:
-                                                acc += w1 * color_sum[f1, ch] / color_w[f1]
-                                            cols[n_v, ch] = acc / (w0 + w1)
-                                        else:  # no colour seen at either end: neutral grey
-                                            cols[n_v, ch] = 200.0
-                                    vid = n_v
-                                    vertex_of[slot] = vid + 1
-                                    n_v += 1
-                                tri[j] = vid
-                            if n_f == cap_f:
-                                cap_f *= 2
-                                grown_f = np.empty((cap_f, 3), dtype=np.int64)
-                                grown_f[:n_f] = faces[:n_f]
-                                faces = grown_f
-                            faces[n_f, 0] = tri[0]
-                            faces[n_f, 1] = tri[1]
-                            faces[n_f, 2] = tri[2]
-                            n_f += 1
+                            if resolved & (1 << e):
+                                tri[j] = edge_vertex[e]
+                                continue
+                            c0 = edges[e, 0]
+                            c1 = edges[e, 1]
+                            axis = edges[e, 2]
+                            f0 = pflat[p0 + corner_off[c0]]
+                            f1 = pflat[p0 + corner_off[c1]]
+                            v0 = val[c0]
+                            t = v0 / (v0 - val[c1])
+                            # A voxel exactly at level 0 is one vertex for all its edges.
+                            if t == 0.0:
+                                slot = f0 * 4 + 3
+                            elif t == 1.0:
+                                slot = f1 * 4 + 3
+                            else:
+                                slot = f0 * 4 + axis
+                            vid = vertex_of[slot] - 1
+                            if vid < 0:
+                                if n_v == cap_v:
+                                    cap_v *= 2
+                                    grown = np.empty((cap_v, 3), dtype=np.float32)
+                                    grown[:n_v] = verts[:n_v]
+                                    verts = grown
+                                    grown = np.empty((cap_v, 3), dtype=np.float32)
+                                    grown[:n_v] = cols[:n_v]
+                                    cols = grown
+                                verts[n_v, 0] = coords[b, 0] * bdim + x + (c0 & 1)
+                                verts[n_v, 1] = coords[b, 1] * bdim + y + ((c0 >> 1) & 1)
+                                verts[n_v, 2] = coords[b, 2] * bdim + z + ((c0 >> 2) & 1)
+                                verts[n_v, axis] += t
+                                w0 = 0.0
+                                w1 = 0.0
+                                if has_color:
+                                    w0 = (1.0 - t) if color_w[f0] > 0 else 0.0
+                                    w1 = t if color_w[f1] > 0 else 0.0
+                                for ch in range(3):
+                                    if w0 + w1 > 0:
+                                        acc = 0.0
+                                        if w0 > 0:
+                                            acc += w0 * color_sum[f0, ch] / color_w[f0]
+                                        if w1 > 0:
+                                            acc += w1 * color_sum[f1, ch] / color_w[f1]
+                                        cols[n_v, ch] = acc / (w0 + w1)
+                                    else:  # no colour seen at either end: neutral grey
+                                        cols[n_v, ch] = 200.0
+                                vid = n_v
+                                vertex_of[slot] = vid + 1
+                                n_v += 1
+                            edge_vertex[e] = vid
+                            resolved |= 1 << e
+                            tri[j] = vid
                         k += 3
-    return verts[:n_v], faces[:n_f], cols[:n_v]
+                        if tri[0] == tri[1] or tri[1] == tri[2] or tri[0] == tri[2]:
+                            n_collapsed += 1  # onto a voxel exactly at level 0
+                            continue
+                        if n_f == cap_f:
+                            cap_f *= 2
+                            grown_f = np.empty((cap_f, 3), dtype=np.int64)
+                            grown_f[:n_f] = faces[:n_f]
+                            faces = grown_f
+                        faces[n_f, 0] = tri[0]
+                        faces[n_f, 1] = tri[1]
+                        faces[n_f, 2] = tri[2]
+                        n_f += 1
+    return verts[:n_v], faces[:n_f], cols[:n_v], n_collapsed

@@ -135,7 +135,7 @@ def extract_mesh(volume, *, min_weight: float = 0.0) -> Mesh:
     # The numba kernels load here, not with the module: reading and searching a stored
     # scene (a cold `insitu query`) needs the Mesh, never marching cubes.
     from insitu.memory import lazy_zeros
-    from insitu.scene.marching import EDGES, TABLE, march_blocks, neighbour_rows
+    from insitu.scene.marching import CORNERS, EDGES, TABLE, march_blocks, neighbour_rows
 
     if volume.n_blocks == 0:
         return _empty()
@@ -146,7 +146,7 @@ def extract_mesh(volume, *, min_weight: float = 0.0) -> Mesh:
         color_sum, color_w = ch.sum[: n * nvox].cpu().numpy(), ch.w[: n * nvox].cpu().numpy()
     else:
         color_sum, color_w = np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
-    V, F, C = march_blocks(
+    V, F, C, n_collapsed = march_blocks(
         coords,
         neighbour_rows(coords),
         volume.config.block_voxels,
@@ -157,18 +157,17 @@ def extract_mesh(volume, *, min_weight: float = 0.0) -> Mesh:
         color_w,
         TABLE,
         EDGES,
+        CORNERS,
         lazy_zeros((n * nvox * 4,), np.int32),
     )
-    # A voxel exactly at level 0 is the vertex of each of its crossing edges: drop the
-    # triangles that collapse onto it, and the vertices only they used.
-    F = F[(F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])]
     if len(F) == 0:
         return _empty()
-    used = np.zeros(len(V), dtype=bool)
-    used[F] = True
-    if not used.all():
-        remap = np.cumsum(used) - 1
-        V, C, F = V[used], C[used], remap[F]
+    if n_collapsed:  # the kernel left out triangles: drop the vertices only they used
+        used = np.zeros(len(V), dtype=bool)
+        used[F] = True
+        if not used.all():
+            remap = np.cumsum(used) - 1
+            V, C, F = V[used], C[used], remap[F]
     return Mesh(
         vertices=V * np.float32(volume.config.voxel_size_m),
         faces=F,
