@@ -172,7 +172,9 @@ def test_point_cloud_with_and_without_features(kitchen, tmp_path):
 
 
 def test_open3d_reads_the_exports(kitchen, tmp_path):
-    o3d = pytest.importorskip("open3d")
+    # ImportError too: open3d-cpu installed without its system library (libusb-1.0) fails to
+    # load, which is the machine's state, not the exports'.
+    o3d = pytest.importorskip("open3d", exc_type=ImportError)
     scene, _ = kitchen
     scene_mesh(scene).save(tmp_path / "m.ply", up=scene.up)
     m = o3d.io.read_triangle_mesh(str(tmp_path / "m.ply"))
