@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from tqdm import tqdm
 
 from insitu.capture.frame import Frame
+from insitu.capture.prefetch import PREFETCH_FRAMES, prefetched
 from insitu.fusion.config import COLOR, ChannelSpec, FusionConfig
 from insitu.fusion.volume import Volume
 from insitu.models.base import FeatureMap
@@ -60,16 +61,21 @@ def fuse_frames(
     on_frame: Callable[[int, Frame], None] | None = None,
     timings: Timings | None = None,
     desc: str = "fuse",
+    prefetch: int = PREFETCH_FRAMES,
 ) -> tuple[Volume, Timings]:
     """Integrate ``frames`` into ``volume`` (a new one from ``config`` and ``channels`` when
-    None), with ``maps(frame)`` for its other channels when given.
+    None), with ``maps(frame)`` for its other channels when given. The next ``prefetch``
+    frames are read and decoded on a thread of their own meanwhile
+    (:func:`~insitu.capture.prefetch.prefetched`; 0: in line).
 
     ``on_frame(i, frame)`` is called after each frame (for job progress reporting). Returns
     the volume and ``timings`` (a new one when None) with this run's times added.
     """
     vol = volume if volume is not None else Volume(config, channels=channels, device=device)
     t = timings or Timings()
-    bar = tqdm(frames, total=total, desc=desc, unit="frame", disable=not progress)
+    bar = tqdm(
+        prefetched(frames, prefetch), total=total, desc=desc, unit="frame", disable=not progress
+    )
     for i, frame in enumerate(bar):
         t0 = time.perf_counter()
         frame_maps = maps(frame) if maps is not None else None
