@@ -3,6 +3,7 @@ where they happened, nothing left running, and the same fused volume."""
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 from insitu.capture import CaptureOptions, open_capture
-from insitu.capture.prefetch import prefetched
+from insitu.capture.prefetch import PREFETCH_NICE, prefetched
 from insitu.fusion import FusionConfig
 from insitu.fusion.pipeline import fuse_frames
 
@@ -99,3 +100,13 @@ def test_fusing_with_frames_read_ahead_gives_the_same_volume(redkitchen):
     np.testing.assert_array_equal(a.block_coords.numpy(), b.block_coords.numpy())
     np.testing.assert_array_equal(a.tsdf_sum.numpy(), b.tsdf_sum.numpy())
     np.testing.assert_array_equal(a.weight.numpy(), b.weight.numpy())
+
+
+@pytest.mark.skipif(not hasattr(os, "getpriority"), reason="thread priorities are Linux's")
+def test_the_reader_runs_at_the_lowest_priority_unless_it_keeps_a_pace():
+    def niceness():
+        yield os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    assert list(prefetched(niceness(), low_priority=False)) == [mine]
+    assert list(prefetched(niceness())) == [max(mine, PREFETCH_NICE)]

@@ -11,6 +11,7 @@ went 85 -> 105 ms a frame), a niced one only what they leave idle.
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
 from collections.abc import Iterable, Iterator
@@ -28,8 +29,12 @@ PREFETCH_NICE = 19
 _END = object()
 
 
-def prefetched(items: Iterable[T], depth: int = PREFETCH_FRAMES) -> Iterator[T]:
-    """The items of ``items`` in order, produced up to ``depth`` ahead by a background thread.
+def prefetched(
+    items: Iterable[T], depth: int = PREFETCH_FRAMES, *, low_priority: bool = True
+) -> Iterator[T]:
+    """The items of ``items`` in order, produced up to ``depth`` ahead by a background thread
+    (at the lowest priority unless ``low_priority`` is False: a producer that must keep a
+    pace of its own, such as a live stream's sender, runs at the caller's).
 
     An exception raised while producing an item is raised here, after the items before it.
     When the caller stops early (breaks out of its loop, or the generator is closed), the
@@ -52,7 +57,8 @@ def prefetched(items: Iterable[T], depth: int = PREFETCH_FRAMES) -> Iterator[T]:
         return False
 
     def produce() -> None:
-        _yield_cpu()
+        if low_priority:
+            _yield_cpu()
         it = None
         try:
             it = iter(items)
@@ -84,8 +90,6 @@ def prefetched(items: Iterable[T], depth: int = PREFETCH_FRAMES) -> Iterator[T]:
 
 def _yield_cpu() -> None:
     """Lower the calling thread's priority (on Linux niceness is per thread)."""
-    import os
-
     try:
         os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), PREFETCH_NICE)
     except (AttributeError, OSError):  # not Linux, or not allowed: keep the priority

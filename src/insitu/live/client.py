@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import io
 import json
-import queue
 import threading
 import time
 from collections.abc import Iterable
@@ -16,6 +15,7 @@ import numpy as np
 from PIL import Image
 
 from insitu.capture.frame import Frame
+from insitu.capture.prefetch import prefetched
 from insitu.live.protocol import LiveSetup, pack_frame
 
 
@@ -184,22 +184,13 @@ def _stream(ws, first, rest, report, fps, color_format, feature_stride, keep_vol
     reader = threading.Thread(target=receive, daemon=True)
     reader.start()
     # Frames are read and encoded a few ahead on another thread, so that sending keeps the
-    # sensor's pace while the next ones are prepared.
-    ahead: queue.Queue = queue.Queue(maxsize=8)
-
-    def prepare() -> None:
-        try:
-            for frame in _chain(first, rest):
-                ahead.put((frame.index, encode_frame(frame, color_format=color_format)))
-        finally:
-            ahead.put(None)
-
-    threading.Thread(target=prepare, daemon=True).start()
+    # sensor's pace while the next ones are prepared (at normal priority: the sender's pace
+    # depends on them).
+    encoded = ((f.index, encode_frame(f, color_format=color_format)) for f in _chain(first, rest))
     t0 = time.perf_counter()
     period = 1.0 / fps if fps > 0 else 0.0
     k = 0
-    while (item := ahead.get()) is not None:
-        index, data = item
+    for index, data in prefetched(encoded, 8, low_priority=False):
         wait = t0 + k * period - time.perf_counter()
         if wait > 0:
             time.sleep(wait)
